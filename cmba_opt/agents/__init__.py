@@ -1,0 +1,26 @@
+"""c-MARL agents: decentralised actors, the shipped zoo, and loading by name."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cmba_opt.agents.team import Team, make_actor
+from cmba_opt.agents.zoo import ZOO_DIR, zoo_path
+from cmba_opt.errors import CmbaError
+from cmba_opt.tasks import TaskSpec
+
+__all__ = ["Team", "make_actor", "load_agents", "ZOO_DIR", "zoo_path"]
+
+
+def load_agents(spec: str, task: TaskSpec, seed: int = 0) -> Team:
+    """``random`` (untrained actors, weights from ``seed``), ``zoo`` (shipped) or a checkpoint path."""
+    if spec == "random":
+        return Team.random(task, seed=seed)
+    if spec == "zoo":
+        return Team.load(zoo_path(task, "agents"), task)
+    path = Path(spec)
+    if not path.with_suffix(".safetensors").exists() and not path.with_suffix(".json").exists():
+        raise CmbaError(
+            f"--agents {spec!r} is neither 'random', 'zoo' nor an existing checkpoint (.safetensors + .json)"
+        )
+    return Team.load(path, task)

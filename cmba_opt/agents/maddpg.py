@@ -1,0 +1,506 @@
+"""MADDPG / MATD3 trainer for the c-MARL teams (decentralised actors, one centralised critic).
+
+Agent ``i`` acts with ``pi_i(o_i)`` (an MLP with tanh output, :func:`cmba_opt.agents.team.make_actor`).
+The team reward is shared, so the centralised critics of MADDPG (Lowe et al., 2017) are one critic
+``Q(s, a_1..a_n)`` on the global state ``s`` and the joint action. One update on a batch from the
+replay buffer:
+
+    y      = r + gamma (1 - term) min_g Q'_g(s', a'),   a' = clip(pi'(o') + clip(N(0, sigma~), -c, c), -1, 1)
+    L_Q    = sum_g mean (Q_g(s, a) - y)^2
+    L_pi   = - mean Q_1(s, pi_1(o_1), ..., pi_n(o_n))                    (actor_grad = "joint")
+           = - sum_i mean Q_1(s, a_1, .., pi_i(o_i), .., a_n)           (actor_grad = "maddpg")
+    theta' <- tau theta + (1 - tau) theta'
+
+With ``td3=True`` (default) this is MATD3: twin critics (``min_g`` over g = 1, 2), target-policy
+smoothing (``sigma~ = 0.2, c = 0.5``) and the actors and targets updated every ``policy_delay = 2``
+critic updates (Fujimoto et al., 2018). ``td3=False`` is plain MADDPG: one critic, no smoothing,
+``policy_delay = 1``. ``actor_grad="maddpg"`` is the original MADDPG actor gradient (the other
+agents' actions from the buffer); ``"joint"`` (default) differentiates Q through all current
+actors at once (the centralised policy gradient of FACMAC, Peng et al. 2021), which costs one
+critic pass instead of ``n``.
+
+Speed: all actors are one :class:`~cmba_opt.agents.batched.BatchedActors` and the twin critics one
+:class:`~cmba_opt.agents.batched.TwinCritic` (one ``baddbmm`` per layer), see ``docs/agents.md``.
+
+Run with ``python -m cmba_opt.agents.maddpg --task T --steps N --seed S --out DIR [--resume]
+[--time-limit SECONDS]`` or ``cmba train-agents``. The run directory holds ``checkpoint/`` (all
+networks, optimisers, RNG states, the step counter, the replay buffer as incremental npz chunks),
+``curve.csv`` (the learning curve), ``agents.safetensors|json`` (the Team with the best clean
+evaluation so far) and ``team_last.safetensors|json`` (the Team at the last step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import random
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cmba_opt.agents.batched import BatchedActors, TwinCritic
+from cmba_opt.agents.replay import ReplayBuffer
+from cmba_opt.agents.team import Team
+from cmba_opt.tasks import TaskSpec, get_task
+
+CURVE_FIELDS = ("step", "wall_s", "kind", "episode", "return", "length", "eval_std")
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters of :func:`train`. All fields are exposed as ``--<field>`` flags of the module's main."""
+
+    td3: bool = True  # twin critics + target-policy smoothing + delayed actor updates (MATD3)
+    actor_grad: str = "joint"  # "joint" (centralised policy gradient) or "maddpg" (others' actions from buffer)
+    hidden: tuple[int, ...] = (256, 256)  # actor hidden widths
+    critic_hidden: tuple[int, ...] = (256, 256)
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    batch_size: int = 128
+    buffer_size: int = 1_000_000
+    learning_starts: int = 10_000  # uniform random actions before this step, no updates
+    train_every: int = 2  # every k env steps ...
+    updates_per_train: int = 1  # ... run this many updates
+    policy_delay: int = 2  # TD3 only (plain MADDPG updates the actors every step)
+    target_noise: float = 0.2  # TD3 only
+    noise_clip: float = 0.5  # TD3 only
+    expl_noise: float = 0.1  # Gaussian exploration noise on actions in [-1, 1]
+    eval_every: int = 10_000
+    eval_episodes: int = 4
+    checkpoint_every: int = 20_000
+    threads: int = 1
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"], d["critic_hidden"] = list(self.hidden), list(self.critic_hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        kw = {k: v for k, v in d.items() if k in names}
+        for k in ("hidden", "critic_hidden"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        return cls(**kw)
+
+
+# ---------------------------------------------------------------------------- learner
+class Learner:
+    """Networks, optimisers and the update rule (module docstring)."""
+
+    def __init__(self, task: TaskSpec, cfg: TrainConfig):
+        self.task, self.cfg = task, cfg
+        self.actors = BatchedActors(task, cfg.hidden)
+        self.critic = TwinCritic(task.state_dim, task.act_dim, cfg.critic_hidden, n_critics=2 if cfg.td3 else 1)
+        self.actors_t = BatchedActors(task, cfg.hidden)
+        self.critic_t = TwinCritic(task.state_dim, task.act_dim, cfg.critic_hidden, n_critics=2 if cfg.td3 else 1)
+        self.actors_t.load_state_dict(self.actors.state_dict())
+        self.critic_t.load_state_dict(self.critic.state_dict())
+        for p in (*self.actors_t.parameters(), *self.critic_t.parameters()):
+            p.requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actors.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.n_updates = 0
+        self.delay = cfg.policy_delay if cfg.td3 else 1
+        masks = torch.zeros(task.n_agents, 1, task.act_dim)
+        for i, sl in enumerate(task.act_slices):
+            masks[i, 0, sl] = 1.0
+        self.masks = masks
+        self._online = [*self.actors.parameters(), *self.critic.parameters()]
+        self._target = [*self.actors_t.parameters(), *self.critic_t.parameters()]
+
+    def q1(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """First critic with its weights detached (the actor loss must not touch critic gradients)."""
+        h = torch.cat([state, action], dim=-1)
+        ws, bs = self.critic.net.weights, self.critic.net.biases
+        for k, (w, b) in enumerate(zip(ws, bs)):
+            h = torch.addmm(b[0].detach(), h, w[0].detach())
+            if k < len(ws) - 1:
+                h = torch.relu(h)
+        return h.squeeze(-1)
+
+    def update(self, s: np.ndarray, a: np.ndarray, r: np.ndarray, s2: np.ndarray, d: np.ndarray) -> dict[str, float]:
+        cfg = self.cfg
+        s, a, r, s2, d = (torch.from_numpy(x) for x in (s, a, r, s2, d))
+        with torch.no_grad():
+            a2 = self.actors_t(s2)
+            if cfg.td3:
+                noise = (torch.randn_like(a2) * cfg.target_noise).clamp_(-cfg.noise_clip, cfg.noise_clip)
+                a2 = (a2 + noise).clamp_(-1.0, 1.0)
+            q2 = self.critic_t(s2, a2).min(dim=0).values
+            y = r + cfg.gamma * (1.0 - d) * q2
+        q = self.critic(s, a)
+        critic_loss = (q - y).pow(2).mean(dim=1).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        self.n_updates += 1
+        out = {"critic_loss": critic_loss.item()}
+        if self.n_updates % self.delay == 0:
+            pi = self.actors(s)
+            if cfg.actor_grad == "joint":
+                actor_loss = -self.q1(s, pi).mean()
+            else:  # MADDPG: agent i's action from its policy, the others' from the buffer
+                mix = self.masks * pi.unsqueeze(0) + (1.0 - self.masks) * a.unsqueeze(0)
+                n, b = mix.shape[0], mix.shape[1]
+                qs = self.q1(s.unsqueeze(0).expand(n, -1, -1).reshape(n * b, -1), mix.reshape(n * b, -1))
+                actor_loss = -qs.view(n, b).mean(dim=1).sum()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(self._target, self._online, cfg.tau)
+            out["actor_loss"] = actor_loss.item()
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "actors": self.actors.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actors_t": self.actors_t.state_dict(),
+            "critic_t": self.critic_t.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "n_updates": self.n_updates,
+        }
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        for name in ("actors", "critic", "actors_t", "critic_t", "actor_opt", "critic_opt"):
+            getattr(self, name).load_state_dict(sd[name])
+        self.n_updates = int(sd["n_updates"])
+
+    def team(self, meta: dict[str, Any] | None = None) -> Team:
+        return Team(self.task, self.actors.to_mlps(), meta=meta)
+
+
+# ---------------------------------------------------------------------------- evaluation
+def _evaluate(task: TaskSpec, team: Team, episodes: int, seed: int) -> np.ndarray:
+    """Noise-free returns of ``team`` over ``episodes`` episodes (the project's evaluator when present)."""
+    try:
+        from cmba_opt.evaluation import evaluate
+    except ImportError:
+        evaluate = None
+    if evaluate is not None:
+        return np.asarray(evaluate(task, team, None, episodes=episodes, seed=seed).returns, dtype=np.float64)
+    env = task.make_env()  # fallback loop, same protocol: episode e is reset with seed + e
+    rets = []
+    try:
+        for e in range(episodes):
+            obs, _ = env.reset(seed=seed + e)
+            total = 0.0
+            for _ in range(task.max_episode_steps):
+                o = np.concatenate([np.asarray(obs[ag], dtype=np.float32) for ag in task.agents])[None]
+                act = team.act_numpy(o)[0]
+                obs, rew, term, trunc, _ = env.step({ag: act[sl] for ag, sl in zip(task.agents, task.act_slices)})
+                total += float(rew[task.agents[0]])
+                if any(term.values()) or any(trunc.values()):
+                    break
+            rets.append(total)
+    finally:
+        env.close()
+    return np.asarray(rets)
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def _save_checkpoint(ckdir: Path, learner: Learner, buffer: ReplayBuffer, info: dict[str, Any], rng) -> None:
+    ckdir.mkdir(parents=True, exist_ok=True)
+    buffer.save_new(ckdir / "replay")
+    payload = {
+        "learner": learner.state_dict(),
+        "torch_rng": torch.get_rng_state(),
+        "np_rng": json.dumps(rng.bit_generator.state),
+        "info": json.dumps(info),
+    }
+    tmp = ckdir / "state.pt.tmp"
+    torch.save(payload, tmp)
+    tmp.replace(ckdir / "state.pt")
+
+
+def _load_checkpoint(ckdir: Path, learner: Learner, buffer: ReplayBuffer, rng) -> dict[str, Any]:
+    payload = torch.load(ckdir / "state.pt", weights_only=True)
+    learner.load_state_dict(payload["learner"])
+    torch.set_rng_state(payload["torch_rng"])
+    rng.bit_generator.state = json.loads(payload["np_rng"])
+    info = json.loads(payload["info"])
+    buffer.load_chunks(ckdir / "replay", upto=int(info["step"]))
+    return info
+
+
+def _rewrite_curve(path: Path, upto_step: int) -> None:
+    """Drop curve rows logged after the checkpoint we resume from."""
+    if not path.exists():
+        return
+    with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= upto_step]
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+
+
+# ---------------------------------------------------------------------------- training loop
+def train(
+    task: TaskSpec,
+    *,
+    steps: int,
+    seed: int,
+    out: Path,
+    resume: bool = False,
+    config: TrainConfig | None = None,
+    progress: bool = True,
+    time_limit_s: float | None = None,
+) -> Path:
+    """Train a team on ``task`` for ``steps`` env steps; returns the path (no suffix) of the best Team.
+
+    The best Team (highest noise-free mean return over ``eval_episodes`` evaluation episodes,
+    checked every ``eval_every`` steps and at the end) is ``out/agents``; the Team at the last step
+    is ``out/team_last``. ``resume`` continues from ``out/checkpoint`` (the config saved there wins);
+    ``time_limit_s`` stops after that many seconds of this call, writing a checkpoint first; so does
+    creating a file ``out/STOP`` (removed when the run stops).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckdir = out / "checkpoint"
+    curve_path = out / "curve.csv"
+    t_call = time.monotonic()
+    resuming = resume and (ckdir / "state.pt").exists()
+    if resuming:
+        saved_cfg = json.loads((out / "config.json").read_text())
+        cfg = TrainConfig.from_dict(saved_cfg["config"])
+    else:
+        cfg = config or TrainConfig()
+    if cfg.actor_grad not in ("joint", "maddpg"):
+        raise ValueError(f"actor_grad must be 'joint' or 'maddpg', got {cfg.actor_grad!r}")
+
+    # ---- seeding (one block: python, numpy generator, torch; env reset seeds derive from `seed`)
+    random.seed(seed)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    torch.set_num_threads(cfg.threads)
+    torch.use_deterministic_algorithms(True)
+
+    learner = Learner(task, cfg)
+    buffer = ReplayBuffer(min(cfg.buffer_size, steps), task.state_dim, task.act_dim)
+    info: dict[str, Any] = {"step": 0, "episode": 0, "wall_s": 0.0, "best_eval": -math.inf, "recent": []}
+    if resuming:
+        info = _load_checkpoint(ckdir, learner, buffer, rng)
+        _rewrite_curve(curve_path, info["step"])
+    else:
+        (out / "config.json").write_text(
+            json.dumps({"task": task.name, "seed": seed, "steps": steps, "config": cfg.to_dict()}, indent=1)
+        )
+        with curve_path.open("w", newline="") as f:
+            csv.DictWriter(f, fieldnames=CURVE_FIELDS).writeheader()
+    start_step, episode, wall0 = int(info["step"]), int(info["episode"]), float(info["wall_s"])
+    best_eval = float(info["best_eval"])
+    recent: deque[float] = deque(info["recent"], maxlen=10)
+    algo = "MATD3" if cfg.td3 else "MADDPG"
+    eval_seed = 1_000_000 + seed
+
+    curve_f = curve_path.open("a", newline="")
+    curve = csv.DictWriter(curve_f, fieldnames=CURVE_FIELDS)
+
+    def wall() -> float:
+        return wall0 + time.monotonic() - t_call
+
+    last_eval_step = -1
+
+    def run_eval(step: int) -> float:
+        nonlocal best_eval, last_eval_step
+        last_eval_step = step
+        team = learner.team()
+        rets = _evaluate(task, team, cfg.eval_episodes, eval_seed)
+        mean = float(rets.mean())
+        curve.writerow(
+            {
+                "step": step,
+                "wall_s": f"{wall():.1f}",
+                "kind": "eval",
+                "episode": episode,
+                "return": f"{mean:.2f}",
+                "length": "",
+                "eval_std": f"{rets.std():.2f}",
+            }
+        )
+        curve_f.flush()
+        if mean > best_eval:
+            best_eval = mean
+            team.save(out / "agents", meta=_meta(step, mean))
+        return mean
+
+    def _meta(step: int, mean: float) -> dict[str, Any]:
+        return {
+            "trainer": "cmba_opt.agents.maddpg",
+            "algorithm": algo,
+            "seed": seed,
+            "steps": step,
+            "eval_return": mean,
+            "eval_episodes": cfg.eval_episodes,
+            "eval_seed": eval_seed,
+            "training_config": cfg.to_dict(),
+        }
+
+    env = task.make_env()
+    obs, _ = env.reset(seed=seed + 7919 * episode)
+    state = np.asarray(env.state(), dtype=np.float32)
+    ep_ret, ep_len = 0.0, 0
+    last_eval = float("nan")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=steps,
+            initial=start_step,
+            desc=f"{algo} {task.name}",
+            mininterval=2.0 if sys.stderr.isatty() else 30.0,
+            dynamic_ncols=True,
+            smoothing=0.05,
+        )
+    act_slices = task.act_slices
+    step = start_step
+    stopped_early = False
+    try:
+        while step < steps:
+            # ---- act
+            if step < cfg.learning_starts:
+                action = rng.uniform(-1.0, 1.0, size=task.act_dim).astype(np.float32)
+            else:
+                with torch.no_grad():
+                    action = learner.actors(torch.from_numpy(state)[None])[0].numpy()
+                action = np.clip(action + cfg.expl_noise * rng.standard_normal(task.act_dim), -1.0, 1.0)
+                action = action.astype(np.float32)
+            obs, rew, term, trunc, _ = env.step({ag: action[sl] for ag, sl in zip(task.agents, act_slices)})
+            r = float(rew[task.agents[0]])
+            terminated, truncated = any(term.values()), any(trunc.values())
+            next_state = np.asarray(env.state(), dtype=np.float32)
+            buffer.add(state, action, r, next_state, terminated)
+            state = next_state
+            ep_ret += r
+            ep_len += 1
+            step += 1
+            if terminated or truncated or ep_len >= task.max_episode_steps:
+                episode += 1
+                recent.append(ep_ret)
+                curve.writerow(
+                    {
+                        "step": step,
+                        "wall_s": f"{wall():.1f}",
+                        "kind": "train",
+                        "episode": episode,
+                        "return": f"{ep_ret:.2f}",
+                        "length": ep_len,
+                        "eval_std": "",
+                    }
+                )
+                obs, _ = env.reset(seed=seed + 7919 * episode)
+                state = np.asarray(env.state(), dtype=np.float32)
+                ep_ret, ep_len = 0.0, 0
+
+            # ---- learn
+            if step >= cfg.learning_starts and step % cfg.train_every == 0:
+                for _ in range(cfg.updates_per_train):
+                    learner.update(*buffer.sample(rng, cfg.batch_size))
+
+            # ---- evaluate / checkpoint / stop
+            if step % cfg.eval_every == 0 and step >= cfg.learning_starts:
+                last_eval = run_eval(step)
+                msg = f"step {step}: eval {last_eval:.1f} (best {best_eval:.1f}), wall {wall():.0f}s"
+                (bar.write if bar else print)(msg)
+            out_of_time = step % 100 == 0 and (
+                (time_limit_s is not None and time.monotonic() - t_call > time_limit_s) or (out / "STOP").exists()
+            )
+            if step % cfg.checkpoint_every == 0 or out_of_time:
+                info = {
+                    "step": step,
+                    "episode": episode,
+                    "wall_s": wall(),
+                    "best_eval": best_eval,
+                    "recent": list(recent),
+                }
+                curve_f.flush()
+                _save_checkpoint(ckdir, learner, buffer, info, rng)
+            if bar is not None:
+                bar.update(1)
+                if step % 1000 == 0:
+                    rec = f"{np.mean(recent):.0f}" if recent else "-"
+                    bar.set_postfix_str(f"ret10={rec} eval={last_eval:.0f} best={best_eval:.0f}", refresh=False)
+            if out_of_time:
+                stopped_early = step < steps
+                break
+    finally:
+        env.close()
+        if bar is not None:
+            bar.close()
+
+    # ---- final evaluation, last Team, final checkpoint
+    if last_eval_step != step and (step >= cfg.learning_starts or not (out / "agents.safetensors").exists()):
+        last_eval = run_eval(step)
+    learner.team().save(out / "team_last", meta=_meta(step, last_eval))
+    info = {"step": step, "episode": episode, "wall_s": wall(), "best_eval": best_eval, "recent": list(recent)}
+    _save_checkpoint(ckdir, learner, buffer, info, rng)
+    curve_f.close()
+    (out / "STOP").unlink(missing_ok=True)
+    print(
+        f"{'stopped at time limit' if stopped_early else 'finished'}: step {step}, best eval {best_eval:.1f}, "
+        f"last eval {last_eval:.1f}, wall {wall():.0f}s, updates {learner.n_updates}"
+    )
+    return out / "agents"
+
+
+# ---------------------------------------------------------------------------- CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m cmba_opt.agents.maddpg", description=__doc__.splitlines()[0])
+    p.add_argument("--task", required=True)
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--time-limit", type=float, default=None, help="seconds; stop cleanly (checkpoint) after this")
+    p.add_argument("--no-progress", action="store_true")
+    for f in dataclasses.fields(TrainConfig):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(default, bool):
+            p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"), default=default)
+        elif isinstance(default, tuple):
+            p.add_argument(flag, type=int, nargs="+", default=list(default))
+        else:
+            p.add_argument(flag, type=type(default), default=default)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    cfg = TrainConfig.from_dict({f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    path = train(
+        get_task(args.task),
+        steps=args.steps,
+        seed=args.seed,
+        out=args.out,
+        resume=args.resume,
+        config=cfg,
+        progress=not args.no_progress,
+        time_limit_s=args.time_limit,
+    )
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["TrainConfig", "Learner", "train", "main"]

@@ -1,0 +1,26 @@
+"""The shipped zoo: trained artifacts per task under ``cmba_opt/zoo/<task>/``.
+
+``agents.safetensors`` (+ ``agents.json``) holds the MADDPG team; other artifacts (dynamics
+models, adversarial policies) live beside it under their own stems.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.tasks import TaskSpec
+
+ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
+
+
+def zoo_path(task: TaskSpec, stem: str) -> Path:
+    """Path (without suffix) of artifact ``stem`` of ``task`` in the zoo; errors if it is not shipped."""
+    path = ZOO_DIR / task.name / stem
+    if not path.with_suffix(".safetensors").exists():
+        shipped = sorted(p.name for p in ZOO_DIR.glob("*") if p.is_dir()) if ZOO_DIR.exists() else []
+        raise CmbaError(
+            f"the zoo has no {stem!r} for {task.name} (tasks with artifacts: {', '.join(shipped) or 'none'}); "
+            f"use --agents random or a checkpoint path"
+        )
+    return path

@@ -1,0 +1,73 @@
+"""What the evaluator calls each step: the Attack interface and the result of one step.
+
+An attack sees a batch of the active episodes: the concatenated clean observations ``obs``
+``(B, D)`` (agent slices from ``task.obs_slices``) and the global states ``state`` ``(B, S)``, and
+returns an :class:`AttackStep` with the perturbation ``dx`` ``(B, D)`` and the victims it chose
+``(B, n)``. The evaluator adds ``dx`` to the victims' observations only and re-measures every norm
+itself. Stateful attacks (learned victim selection, adversarial policy) hold their state
+explicitly; :meth:`Attack.reset` is called at the start of each batch of episodes.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cmba_opt.formulations.sets import ConstraintSet, check_eps, parse_norm
+from cmba_opt.tasks import TaskSpec
+
+
+@dataclass
+class AttackStep:
+    """One timestep's perturbation for a batch; ``objective`` and ``stats`` are optional."""
+
+    dx: np.ndarray  # (B, D) float64
+    victims: np.ndarray  # (B, n) bool
+    objective: np.ndarray | None = None  # (B,) the attack's own objective at dx, if it has one
+    stats: dict[str, np.ndarray] = field(default_factory=dict)  # solver stats, each (B,)
+
+
+class Attack(ABC):
+    """Base class: ``name``, the budget (``eps``, ``norm``, ``budget``) and ``perturb``."""
+
+    name: str = "attack"
+
+    def __init__(self, task: TaskSpec, eps: float = 0.0, norm: object = "inf", budget: str = "shared") -> None:
+        self.task = task
+        self.eps = check_eps(eps)
+        self.norm = parse_norm(norm)
+        self.budget = budget
+        self._obs_low, self._obs_high = task.obs_bounds()
+
+    def reset(self, n_episodes: int, rng: np.random.Generator) -> None:  # noqa: B027 - optional hook
+        """Called once before a batch of ``n_episodes`` episodes starts."""
+
+    @abstractmethod
+    def perturb(
+        self, obs: np.ndarray, state: np.ndarray, rng: np.random.Generator, *, episodes: np.ndarray | None = None
+    ) -> AttackStep:
+        """Perturbation for the batch; ``episodes`` are the indices of the active episodes."""
+
+    def constraint_set(self, obs: np.ndarray, victims: np.ndarray) -> ConstraintSet:
+        """C_t^p at these observations for this victim mask ``(B, n)``."""
+        return ConstraintSet.build(
+            obs, self._obs_low, self._obs_high, self.eps, self.norm, victims, self.task.obs_dims, self.budget
+        )
+
+    def config(self) -> dict[str, Any]:
+        return {"attack": self.name, "eps": self.eps, "norm": self.norm, "budget": self.budget}
+
+
+def victim_mask(task: TaskSpec, victims: tuple[int, ...], batch: int) -> np.ndarray:
+    """``(batch, n)`` boolean mask with the given agent indices set."""
+    m = np.zeros((batch, task.n_agents), dtype=bool)
+    m[:, list(victims)] = True
+    return m
+
+
+def victim_columns(task: TaskSpec, mask: np.ndarray) -> np.ndarray:
+    """Expand an agent mask ``(B, n)`` to the observation columns ``(B, D)``."""
+    return np.repeat(mask, task.obs_dims, axis=1)

@@ -1,0 +1,73 @@
+"""No attack and the paper's model-free baselines (Section 4).
+
+- ``uniform``: every coordinate of a victim's observation gets ``U(-eps, eps)`` noise.
+- ``gaussian``: ``N(0, eps)`` with ``eps`` the standard deviation, as the paper writes it. This is
+  not budget-feasible (for any p its norm exceeds eps with positive probability); the evaluator
+  reports the norms it really has.
+- ``uniform-proj`` / ``gaussian-proj``: the same draw, then the exact Euclidean projection onto
+  C_t^p (the budget ball intersected with the observation box), so the budget always holds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from cmba_opt.attacks.base import Attack, AttackStep, victim_columns, victim_mask
+from cmba_opt.tasks import TaskSpec
+
+
+class NoAttack(Attack):
+    name = "none"
+
+    def __init__(self, task: TaskSpec) -> None:
+        super().__init__(task, eps=0.0, norm="inf")
+        self.victims: tuple[int, ...] = ()
+
+    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+        B = obs.shape[0]
+        return AttackStep(np.zeros_like(obs, dtype=np.float64), np.zeros((B, self.task.n_agents), dtype=bool))
+
+
+class NoiseAttack(Attack):
+    """Random noise on a fixed victim set; ``projected`` maps the draw onto C_t^p."""
+
+    distribution = "uniform"
+
+    def __init__(
+        self,
+        task: TaskSpec,
+        eps: float,
+        victims: tuple[int, ...],
+        norm: object = "inf",
+        projected: bool = False,
+        budget: str = "shared",
+    ) -> None:
+        super().__init__(task, eps=eps, norm=norm, budget=budget)
+        self.victims = task.check_victims(victims)
+        self.projected = bool(projected)
+        self.name = self.distribution + ("-proj" if projected else "")
+
+    def _draw(self, rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+        if self.distribution == "uniform":
+            return rng.uniform(-self.eps, self.eps, size=shape)
+        return rng.normal(0.0, self.eps, size=shape)
+
+    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+        B = obs.shape[0]
+        mask = victim_mask(self.task, self.victims, B)
+        dx = np.where(victim_columns(self.task, mask), self._draw(rng, obs.shape), 0.0)
+        if self.projected:
+            dx = self.constraint_set(obs, mask).project(torch.from_numpy(dx)).numpy()
+        return AttackStep(dx, mask)
+
+    def config(self):
+        return {**super().config(), "victims": list(self.victims), "projected": self.projected}
+
+
+class UniformNoise(NoiseAttack):
+    distribution = "uniform"
+
+
+class GaussianNoise(NoiseAttack):
+    distribution = "gaussian"

@@ -1,0 +1,74 @@
+"""``make demo``: the main job on the shipped defaults.
+
+HalfCheetah-2x3, agent 0 as the victim, linf budget eps = 0.1, 16 episodes with seed 0: no attack,
+Uniform and Gaussian noise (and their budget-projected variants), plus cMBA once its solver lands.
+Prints the table and writes ``out/demo.png``. Uses the zoo agents when shipped and random
+(untrained) actors otherwise, and says which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cmba_opt.agents import load_agents
+from cmba_opt.attacks import make_attack
+from cmba_opt.errors import CmbaError
+from cmba_opt.evaluation import evaluate
+from cmba_opt.tasks import get_task
+
+
+def available_attacks() -> list[str]:
+    from cmba_opt.attacks import ATTACKS
+
+    order = ["none", "uniform", "gaussian", "uniform-proj", "gaussian-proj", "cmba"]
+    return [a for a in order if a in ATTACKS]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="cmba-demo")
+    ap.add_argument("--task", default="HalfCheetah-2x3")
+    ap.add_argument("--eps", type=float, default=0.1)
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--out", default="out/demo.png")
+    args = ap.parse_args(argv)
+    task = get_task(args.task)
+    try:
+        team, which = load_agents("zoo", task), "zoo (trained MADDPG agents)"
+    except CmbaError:
+        team, which = load_agents("random", task), "random (untrained) actors: the zoo has no agents for this task yet"
+    print(f"task {task.name}, agents: {which}, victim agent 0, linf eps {args.eps}, {args.episodes} episodes, seed 0")
+    rows = []
+    for name in available_attacks():
+        attack = make_attack(name, task, eps=args.eps, norm="inf", victims=(0,))
+        res = evaluate(task, team, attack, episodes=args.episodes, seed=0, max_steps=args.max_steps, progress=True)
+        s = res.summary()
+        rows.append(s)
+        print(
+            f"{name:>14}  mean return {s['mean_return']:9.1f}  std {s['std_return']:8.1f}  "
+            f"length {s['mean_length']:6.1f}  max linf {s['max_linf']:.3f}",
+            flush=True,
+        )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.bar(
+        [r["attack"] for r in rows], [r["mean_return"] for r in rows], yerr=[r["std_return"] for r in rows], capsize=4
+    )
+    ax.set_ylabel("team return (mean, std)")
+    ax.set_title(f"{task.name}, victim 0, linf eps={args.eps} ({'zoo' if 'zoo' in which else 'random'} agents)")
+    fig.tight_layout()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
