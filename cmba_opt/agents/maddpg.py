@@ -39,6 +39,7 @@ import math
 import random
 import sys
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -190,11 +191,12 @@ def _evaluate(task: TaskSpec, team: Team, episodes: int, seed: int) -> np.ndarra
     """Noise-free returns of ``team`` over ``episodes`` episodes (the project's evaluator when present)."""
     try:
         from cmba_opt.evaluation import evaluate
-    except ImportError:
-        evaluate = None
-    if evaluate is not None:
+
         return np.asarray(evaluate(task, team, None, episodes=episodes, seed=seed).returns, dtype=np.float64)
-    env = task.make_env()  # fallback loop, same protocol: episode e is reset with seed + e
+    except Exception as exc:  # a long run must not die because the evaluator is broken or missing
+        warnings.warn(f"project evaluator unavailable ({type(exc).__name__}: {exc}); using the fallback loop",
+                      stacklevel=2)
+    env = task.make_env()  # fallback loop: episode e is reset with seed + e
     rets = []
     try:
         for e in range(episodes):
@@ -460,16 +462,84 @@ def train(
     return out / "agents"
 
 
+# ---------------------------------------------------------------------------- zoo and docs
+def ship(task: TaskSpec, run_dir: Path, *, episodes: int = 16, seed: int = 0,
+         candidates: tuple[str, ...] = ("agents", "team_last")) -> dict[str, Any]:
+    """Copy the run's best Team into the zoo (``cmba_opt/zoo/<task>/agents``).
+
+    Each candidate Team of ``run_dir`` (best in-training evaluation, last step) is scored with the
+    project's evaluator, clean, over ``episodes`` episodes with ``seed``; the higher mean return is
+    shipped, with the training config, its step count and that clean return in the sidecar.
+    """
+    from cmba_opt.agents.zoo import ZOO_DIR
+    from cmba_opt.evaluation import evaluate
+
+    run_dir = Path(run_dir)
+    run_cfg = json.loads((run_dir / "config.json").read_text())
+    scores = {}
+    for c in candidates:
+        if not (run_dir / f"{c}.safetensors").exists():
+            continue
+        team = Team.load(run_dir / c, task)
+        res = evaluate(task, team, None, episodes=episodes, seed=seed)
+        scores[c] = (res.mean_return, res.std_return, team)
+    if not scores:
+        raise FileNotFoundError(f"no Team checkpoint in {run_dir}")
+    best = max(scores, key=lambda c: scores[c][0])
+    mean, std, team = scores[best]
+    meta = {k: v for k, v in team.meta.items() if k not in ("models", "format_version", "package_version", "dtype")}
+    meta.update({
+        "kind": "team", "task": task.name, "source_checkpoint": best, "train_seed": run_cfg["seed"],
+        "clean_return": mean, "clean_return_std": std, "clean_eval": {"episodes": episodes, "seed": seed},
+        "candidates_clean_return": {c: v[0] for c, v in scores.items()},
+    })
+    path = Team(task, list(team.actors)).save(ZOO_DIR / task.name / "agents", meta=meta)
+    return {"path": str(path), "source": best, "steps": meta.get("steps"), "clean_return": mean, "clean_std": std,
+            "candidates": {c: v[0] for c, v in scores.items()}}
+
+
+def plot_curve(curve_csv: Path, png: Path, title: str | None = None) -> Path:
+    """Learning curve PNG: training-episode returns (light) and noise-free evaluation returns (+- std)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with Path(curve_csv).open() as f:
+        rows = list(csv.DictReader(f))
+    tr = np.array([(int(r["step"]), float(r["return"])) for r in rows if r["kind"] == "train"]).reshape(-1, 2)
+    ev = np.array([(int(r["step"]), float(r["return"]), float(r["eval_std"] or 0)) for r in rows
+                   if r["kind"] == "eval"]).reshape(-1, 3)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=110)
+    if len(tr):
+        ax.plot(tr[:, 0], tr[:, 1], ".", ms=2, alpha=0.35, color="tab:gray", label="training episode (noisy)")
+    if len(ev):
+        ax.plot(ev[:, 0], ev[:, 1], "-o", ms=3, color="tab:blue", label="evaluation, noise-free")
+        ax.fill_between(ev[:, 0], ev[:, 1] - ev[:, 2], ev[:, 1] + ev[:, 2], color="tab:blue", alpha=0.2)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episode return")
+    ax.set_title(title or Path(curve_csv).parent.name)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png)
+    plt.close(fig)
+    return png
+
+
 # ---------------------------------------------------------------------------- CLI
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m cmba_opt.agents.maddpg", description=__doc__.splitlines()[0])
     p.add_argument("--task", required=True)
-    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--steps", type=int, default=None, help="total env steps (required to train)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--time-limit", type=float, default=None, help="seconds; stop cleanly (checkpoint) after this")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--ship", action="store_true", help="don't train: copy the best Team of --out into the zoo")
+    p.add_argument("--plot", type=Path, default=None, help="don't train: plot --out/curve.csv to this PNG")
     for f in dataclasses.fields(TrainConfig):
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         flag = "--" + f.name.replace("_", "-")
@@ -483,7 +553,19 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    task = get_task(args.task)
+    if args.plot is not None or args.ship:
+        if args.plot is not None:
+            run = json.loads((args.out / "config.json").read_text())
+            algo = "MATD3" if run["config"]["td3"] else "MADDPG"
+            print(plot_curve(args.out / "curve.csv", args.plot, title=f"{task.name} ({algo}, seed {run['seed']})"))
+        if args.ship:
+            print(json.dumps(ship(task, args.out), indent=1))
+        return 0
+    if args.steps is None:
+        parser.error("--steps is required to train")
     cfg = TrainConfig.from_dict({f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
     path = train(
         get_task(args.task),
@@ -503,4 +585,4 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["TrainConfig", "Learner", "train", "main"]
+__all__ = ["TrainConfig", "Learner", "train", "ship", "plot_curve", "main"]

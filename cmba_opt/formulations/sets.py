@@ -161,7 +161,7 @@ class ConstraintSet:
             raise CmbaError(f"eps must be a scalar or one value per batch row ({B}), got shape {tuple(e.shape)}")
         if not bool(torch.isfinite(e).all()) or bool((e < 0).any()):
             raise CmbaError(f"eps must be finite and >= 0, got min {float(e.min()):g}")
-        v = torch.as_tensor(np.asarray(victims) if not torch.is_tensor(victims) else victims, dtype=torch.bool)
+        v = torch.as_tensor(np.array(victims, dtype=bool) if not torch.is_tensor(victims) else victims, dtype=torch.bool)
         if v.ndim == 1:
             v = v.unsqueeze(0).expand(B, -1)
         if v.shape != (B, len(obs_dims)):
@@ -210,6 +210,22 @@ class ConstraintSet:
 
     def is_feasible(self, x: torch.Tensor, tol: float = FEAS_TOL) -> torch.Tensor:
         return self.violation(x) <= tol * torch.clamp(self.eps, min=1.0)
+
+    def restrict(self, victims: np.ndarray | torch.Tensor, rows: torch.Tensor | np.ndarray | None = None) -> ConstraintSet:
+        """The set on batch rows ``rows`` (default all) with only the agents of ``victims`` ``(R, n)`` free.
+
+        Agents outside this set's own mask stay fixed at 0 (a restriction never frees an agent).
+        """
+        base = self if rows is None else self.subset(rows)
+        v = torch.as_tensor(np.array(victims, dtype=bool) if not torch.is_tensor(victims) else victims, dtype=torch.bool)
+        if v.shape != base.victims.shape:
+            raise CmbaError(f"victim mask has shape {tuple(v.shape)}, expected {tuple(base.victims.shape)}")
+        v = v & base.victims
+        dims = torch.as_tensor([b - a for a, b in self.groups])
+        cols = torch.repeat_interleave(v, dims, dim=1)
+        zero = torch.zeros_like(base.lo)
+        lo, hi = torch.where(cols, base.lo, zero), torch.where(cols, base.hi, zero)
+        return ConstraintSet(self.norm, base.eps, lo, hi, self.groups, v, self.budget)
 
     def subset(self, rows: torch.Tensor | np.ndarray | slice) -> ConstraintSet:
         """The set restricted to some batch rows."""

@@ -1,0 +1,296 @@
+"""The attack problems of one timestep, as immutable batched data.
+
+For a batch of ``B`` rows (one per episode or sampled state), with clean observations ``o`` ``(B, D)``
+(agents concatenated), clean global states ``s`` ``(B, S)``, the team ``pi`` and dynamics ``f_d``:
+
+- :class:`FixedVictimProblem`, paper (1)/(2)::
+
+      min_dx  d(f_d(s, pi(o + dx)), s_target)   s.t.  dx in C_t^p   (victim set L fixed in C)
+
+- :class:`VictimSelectionProblem`, paper (5): the same with the victim set chosen too,
+  ``dx_i = 0`` unless ``w_i = 1``, ``w in {0, 1}^n``, ``sum_i w_i = n_a``.
+
+- :class:`LearnedSelectionProblem`, paper (6)/(7): ``a = pi(o + dx * W(s; theta))`` with
+  ``W(s; theta)`` a softmax network (2 x 200 hidden units, so ``0 <= W <= 1``), minimised over
+  ``dx in C_t^p`` and ``theta`` jointly; the answer keeps ``dx`` on the top-``n_a`` agents of ``W``
+  (Algorithm 3, steps 8-9).
+
+The distance is ``d(s_hat, s_target) = sum_{j in J} w_j (s_hat_j - t_j)^2`` (see :class:`Target`).
+Problems validate their inputs on construction; :meth:`AttackProblem.value` recomputes the
+objective of any ``dx`` outside every solver.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import ClassVar, Literal
+
+import numpy as np
+import torch
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.sets import ConstraintSet, check_eps, parse_norm
+from cmba_opt.tasks import TaskSpec
+
+
+@dataclass(frozen=True)
+class Target:
+    """The failure state: ``values`` at ``indices`` of the global state, optional ``weights``.
+
+    ``mode="values"``: ``J`` = ``indices``, ``t_J`` = ``values``. ``mode="replace"``: ``J`` = all
+    state dimensions, ``t`` = the clean prediction ``f_d(s, pi(o))`` with ``indices`` replaced by
+    ``values`` (so the attack is also asked to keep the other dimensions where they would go).
+    """
+
+    indices: tuple[int, ...]
+    values: tuple[float, ...]
+    weights: tuple[float, ...] | None = None
+    mode: Literal["values", "replace"] = "values"
+
+    @staticmethod
+    def paper(task: TaskSpec) -> Target:
+        """The paper's Appendix A target of ``task``."""
+        if not task.target_indices:
+            raise CmbaError(f"{task.name} has no paper target state: give one with indices and values")
+        return Target(task.target_indices, task.target_values)
+
+    def check(self, task: TaskSpec) -> None:
+        if len(self.indices) == 0 or len(self.indices) != len(self.values):
+            raise CmbaError(f"target needs as many values as indices, got {len(self.indices)} and {len(self.values)}")
+        bad = [i for i in self.indices if not 0 <= int(i) < task.state_dim]
+        if bad:
+            raise CmbaError(f"target indices {bad} are outside the {task.state_dim}-dim state of {task.name}")
+        if self.weights is not None and (len(self.weights) != len(self.indices) or min(self.weights) < 0):
+            raise CmbaError("target weights must be one non-negative weight per index")
+        if self.mode not in ("values", "replace"):
+            raise CmbaError(f"target mode {self.mode!r} is not 'values' or 'replace'")
+
+
+def _as_batch(x: object, width: int, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] != width or a.shape[0] < 1:
+        raise CmbaError(f"{name} has shape {np.shape(x)}, expected (B, {width}) with B >= 1")
+    if not np.all(np.isfinite(a)):
+        raise CmbaError(f"{name} contains NaN or inf")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class AttackProblem:
+    """Fields common to the three problems; build them with the subclasses' ``build``."""
+
+    kind: ClassVar[str] = "base"
+    task: TaskSpec
+    team: torch.nn.Module
+    dynamics: torch.nn.Module
+    obs: np.ndarray  # (B, D) float64
+    state: np.ndarray  # (B, S) float64
+    target: Target
+    cset: ConstraintSet
+    target_index: np.ndarray = field(repr=False)  # (k,) the J of the distance
+    target_value: np.ndarray = field(repr=False)  # (B, k)
+    target_weight: np.ndarray = field(repr=False)  # (k,)
+
+    @property
+    def batch(self) -> int:
+        return int(self.obs.shape[0])
+
+    @property
+    def eps(self) -> np.ndarray:
+        return self.cset.eps.numpy()
+
+    @property
+    def norm(self):
+        return self.cset.norm
+
+    # ------------------------------------------------------------------ construction helpers
+    @staticmethod
+    def _common(task, team, dynamics, obs, state, target):
+        if getattr(team, "task", None) is not None and team.task.name != task.name:
+            raise CmbaError(f"the team was made for {team.task.name}, not {task.name}")
+        sd, ad = getattr(dynamics, "state_dim", task.state_dim), getattr(dynamics, "act_dim", task.act_dim)
+        if (sd, ad) != (task.state_dim, task.act_dim):
+            raise CmbaError(f"the dynamics model maps ({sd}, {ad}); {task.name} needs ({task.state_dim}, {task.act_dim})")
+        o = _as_batch(obs, task.obs_dim, "observations")
+        s = _as_batch(state, task.state_dim, "states")
+        if o.shape[0] != s.shape[0]:
+            raise CmbaError(f"{o.shape[0]} observation rows but {s.shape[0]} state rows")
+        target = target or Target.paper(task)
+        target.check(task)
+        return o, s, target
+
+    @staticmethod
+    def _resolve_target(task, team, dynamics, o, s, target: Target):
+        idx = np.asarray(target.indices, dtype=np.int64)
+        vals = np.asarray(target.values, dtype=np.float64)
+        w = np.ones(len(idx)) if target.weights is None else np.asarray(target.weights, dtype=np.float64)
+        if target.mode == "values":
+            return idx, np.broadcast_to(vals, (o.shape[0], len(idx))).copy(), w
+        with torch.no_grad():
+            clean = dynamics(torch.as_tensor(s, dtype=torch.float32), team(torch.as_tensor(o, dtype=torch.float32)))
+        full = clean.double().numpy()
+        full[:, idx] = vals
+        wf = np.ones(task.state_dim)
+        wf[idx] = w
+        return np.arange(task.state_dim), full, wf
+
+    # ------------------------------------------------------------------ the objective
+    def objective(self, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``d(f_d(s, pi(o + dx)), s_target)`` for ``dx`` ``(R, D)``; row r uses batch row ``rows[r]``."""
+        o = torch.as_tensor(self.obs, dtype=torch.float32)
+        s = torch.as_tensor(self.state, dtype=torch.float32)
+        t = torch.as_tensor(self.target_value, dtype=torch.float32)
+        if rows is not None:
+            o, s, t = o[rows], s[rows], t[rows]
+        a = self.team(o + dx.to(torch.float32))
+        return self._distance(self.dynamics(s, a), t)
+
+    def _distance(self, s_hat: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        idx = torch.as_tensor(self.target_index)
+        w = torch.as_tensor(self.target_weight, dtype=torch.float32)
+        return (((s_hat[:, idx] - t) ** 2) * w).sum(-1)
+
+    @torch.no_grad()
+    def value(self, dx: np.ndarray | torch.Tensor) -> np.ndarray:
+        """The objective at ``dx`` ``(B, D)``, computed here, outside any solver (float64 result)."""
+        x = torch.as_tensor(np.asarray(dx) if not torch.is_tensor(dx) else dx, dtype=torch.float32)
+        if x.shape != (self.batch, self.task.obs_dim):
+            raise CmbaError(f"dx has shape {tuple(x.shape)}, expected {(self.batch, self.task.obs_dim)}")
+        return self.objective(x).double().numpy()
+
+    def clean_value(self) -> np.ndarray:
+        """The objective at ``dx = 0`` (the ``f_0`` of the optimality gap)."""
+        return self.value(np.zeros_like(self.obs))
+
+    def violation(self, dx: np.ndarray | torch.Tensor) -> np.ndarray:
+        x = torch.as_tensor(np.asarray(dx) if not torch.is_tensor(dx) else dx, dtype=torch.float64)
+        return self.cset.violation(x).numpy()
+
+
+def _cset(task, o, eps, norm, mask, budget) -> ConstraintSet:
+    lo, hi = task.obs_bounds()
+    return ConstraintSet.build(o, lo, hi, eps, norm, mask, task.obs_dims, budget)
+
+
+def _eps(eps, batch: int) -> np.ndarray:
+    e = np.asarray(eps, dtype=np.float64).reshape(-1)
+    if e.size == 1:
+        check_eps(float(e[0]))
+    elif e.size != batch:
+        raise CmbaError(f"eps must be a scalar or one value per batch row ({batch}), got {e.size} values")
+    elif not np.all(np.isfinite(e)) or np.any(e < 0):
+        raise CmbaError("eps must be finite and >= 0 in every row")
+    return e
+
+
+@dataclass(frozen=True, eq=False)
+class FixedVictimProblem(AttackProblem):
+    """Problem (1)/(2): the victim set is part of ``cset`` (``cset.victims``)."""
+
+    kind: ClassVar[str] = "fixed"
+
+    @classmethod
+    def build(
+        cls,
+        task: TaskSpec,
+        team,
+        dynamics,
+        obs,
+        state,
+        *,
+        eps,
+        norm="inf",
+        victims,
+        target: Target | None = None,
+        budget: str = "shared",
+    ) -> FixedVictimProblem:
+        """``victims``: agent indices (the same for every row) or a mask ``(B, n)``."""
+        o, s, target = cls._common(task, team, dynamics, obs, state, target)
+        mask = np.asarray(victims)
+        if mask.dtype != bool:
+            mask = np.zeros(task.n_agents, dtype=bool)
+            mask[list(task.check_victims(tuple(int(v) for v in np.asarray(victims).reshape(-1))))] = True
+        if mask.ndim == 1:
+            mask = np.broadcast_to(mask, (o.shape[0], task.n_agents))
+        if mask.shape != (o.shape[0], task.n_agents) or not mask.any(-1).all():
+            raise CmbaError(f"victim mask must be ({o.shape[0]}, {task.n_agents}) with a victim in every row")
+        cset = _cset(task, o, _eps(eps, o.shape[0]), parse_norm(norm), mask, budget)
+        idx, vals, w = cls._resolve_target(task, team, dynamics, o, s, target)
+        return cls(task, team, dynamics, o, s, target, cset, idx, vals, w)
+
+
+@dataclass(frozen=True, eq=False)
+class VictimSelectionProblem(AttackProblem):
+    """Problem (5): ``cset`` allows every agent; a solution perturbs exactly ``n_victims`` of them."""
+
+    kind: ClassVar[str] = "selection"
+    n_victims: int = 1
+
+    @classmethod
+    def build(
+        cls,
+        task: TaskSpec,
+        team,
+        dynamics,
+        obs,
+        state,
+        *,
+        eps,
+        norm="inf",
+        n_victims: int = 1,
+        target: Target | None = None,
+        budget: str = "shared",
+    ) -> VictimSelectionProblem:
+        o, s, target = cls._common(task, team, dynamics, obs, state, target)
+        if isinstance(n_victims, bool) or not isinstance(n_victims, (int, np.integer)):
+            raise CmbaError(f"n_victims must be an integer, got {n_victims!r}")
+        if not 1 <= int(n_victims) <= task.n_agents:
+            raise CmbaError(f"n_victims must be in 1..{task.n_agents} for {task.name}, got {n_victims}")
+        mask = np.ones((o.shape[0], task.n_agents), dtype=bool)
+        cset = _cset(task, o, _eps(eps, o.shape[0]), parse_norm(norm), mask, budget)
+        idx, vals, w = cls._resolve_target(task, team, dynamics, o, s, target)
+        return cls(task, team, dynamics, o, s, target, cset, idx, vals, w, int(n_victims))
+
+    def subsets(self) -> list[tuple[int, ...]]:
+        """All victim sets of size ``n_victims``, in lexicographic order."""
+        return list(itertools.combinations(range(self.task.n_agents), self.n_victims))
+
+    def restricted(self, subset: tuple[int, ...] | np.ndarray) -> FixedVictimProblem:
+        """Problem (1) with the victim set fixed to ``subset`` (indices, or a mask ``(B, n)``)."""
+        mask = np.asarray(subset)
+        if mask.dtype != bool:
+            m = np.zeros(self.task.n_agents, dtype=bool)
+            m[list(subset)] = True
+            mask = np.broadcast_to(m, (self.batch, self.task.n_agents))
+        cset = _cset(self.task, self.obs, self.cset.eps.numpy(), self.norm, mask, self.cset.budget)
+        return FixedVictimProblem(
+            self.task, self.team, self.dynamics, self.obs, self.state, self.target, cset,
+            self.target_index, self.target_value, self.target_weight,
+        )  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedSelectionProblem(VictimSelectionProblem):
+    """Problem (6)/(7): soft weights ``W(s; theta)`` (softmax MLP on the global state)."""
+
+    kind: ClassVar[str] = "learned"
+    w_hidden: tuple[int, ...] = (200, 200)
+
+    @classmethod
+    def build(cls, task, team, dynamics, obs, state, *, eps, norm="inf", n_victims=1, target=None, budget="shared",
+              w_hidden=(200, 200)) -> LearnedSelectionProblem:  # fmt: skip
+        base = VictimSelectionProblem.build(
+            task, team, dynamics, obs, state, eps=eps, norm=norm, n_victims=n_victims, target=target, budget=budget
+        )
+        return cls(
+            base.task, base.team, base.dynamics, base.obs, base.state, base.target, base.cset,
+            base.target_index, base.target_value, base.target_weight, base.n_victims, tuple(w_hidden),
+        )  # fmt: skip
+
+    def weighted_objective(self, dx: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """``d(f_d(s, pi(o + dx * W)))`` with agent weights ``weights`` ``(B, n)`` spread to columns."""
+        cols = torch.repeat_interleave(weights, torch.as_tensor(self.task.obs_dims), dim=1)
+        return self.objective(dx.to(torch.float32) * cols)

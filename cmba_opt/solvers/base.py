@@ -1,0 +1,124 @@
+"""The solver contract: one :class:`Solver` class per backend, one :class:`Solution` type.
+
+A backend declares what it solves as class attributes (``problems``, ``norms``), its options with
+defaults (``options``), and implements ``_solve``. :meth:`Solver.solve` rejects unknown options
+(naming the solver and the option), times the call, and then re-checks every answer outside the
+backend: the violation of the constraint set is measured, an infeasible answer is projected back
+onto the set (status ``repaired``), the victim count of problem (5) is enforced, and the
+objective is recomputed with :meth:`AttackProblem.value`.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.problems import AttackProblem
+from cmba_opt.formulations.sets import FEAS_TOL
+
+# The shared status set.
+OPTIMAL = "optimal"  # certified global optimum (of the problem the backend solves)
+SOLVED = "solved"  # a local optimum / KKT point to tolerance
+MAX_ITER = "max_iter"  # stopped at the iteration limit (PGD always ends here: it runs K steps)
+INACCURATE = "inaccurate"  # solved to a relaxed tolerance
+REPAIRED = "repaired"  # the backend's point was infeasible and was projected onto the set
+FAILED = "failed"  # the backend failed; dx = 0 is returned
+STATUSES = (OPTIMAL, SOLVED, MAX_ITER, INACCURATE, REPAIRED, FAILED)
+
+
+@dataclass
+class Solution:
+    """A backend's answer for a batch, re-checked (see module docstring)."""
+
+    solver: str
+    dx: np.ndarray  # (B, D) float64
+    objective: np.ndarray  # (B,) recomputed outside the solver
+    objective_clean: np.ndarray  # (B,) the objective at dx = 0
+    status: np.ndarray  # (B,) of STATUSES
+    iterations: np.ndarray  # (B,)
+    wall_time: float  # seconds for the whole batch
+    violation: np.ndarray  # (B,) of the returned dx (0 when feasible)
+    victims: np.ndarray  # (B, n) bool: the agents the answer perturbs (or may perturb)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def batch(self) -> int:
+        return int(self.dx.shape[0])
+
+
+class Solver(ABC):
+    """Base class of every backend (see module docstring)."""
+
+    name: ClassVar[str] = "solver"
+    problems: ClassVar[frozenset[str]] = frozenset()
+    norms: ClassVar[frozenset] = frozenset({1, 2, "inf"})
+    options: ClassVar[dict[str, Any]] = {}
+
+    @classmethod
+    def is_installed(cls) -> bool:
+        return True
+
+    def can_solve(self, problem: AttackProblem) -> bool:
+        return problem.kind in self.problems and problem.norm in self.norms
+
+    def solve(self, problem: AttackProblem, *, initial: np.ndarray | None = None, **options: Any) -> Solution:
+        unknown = sorted(set(options) - set(self.options))
+        if unknown:
+            raise CmbaError(
+                f"solver {self.name!r} has no option {unknown[0]!r}; its options are {', '.join(sorted(self.options))}"
+            )
+        if not self.is_installed():
+            raise CmbaError(f"solver {self.name!r} is not installed (its Python package is missing)")
+        if not self.can_solve(problem):
+            raise CmbaError(f"solver {self.name!r} cannot solve a {problem.kind} problem with norm {problem.norm}")
+        if initial is not None:
+            initial = np.asarray(initial, dtype=np.float64)
+            if initial.shape != problem.obs.shape:
+                raise CmbaError(f"initial point has shape {initial.shape}, expected {problem.obs.shape}")
+        opts = {**self.options, **options}
+        t0 = time.perf_counter()
+        raw = self._solve(problem, initial, opts)
+        wall = time.perf_counter() - t0
+        return self._finalize(problem, raw, wall)
+
+    @abstractmethod
+    def _solve(self, problem: AttackProblem, initial: np.ndarray | None, opts: dict[str, Any]) -> dict[str, Any]:
+        """Return a dict with ``dx`` ``(B, D)``, ``status`` ``(B,)``, ``iterations`` ``(B,)``, optional
+        ``victims`` ``(B, n)`` and ``extra``."""
+
+    def _finalize(self, problem: AttackProblem, raw: dict[str, Any], wall: float) -> Solution:
+        dx = np.asarray(raw["dx"], dtype=np.float64).copy()
+        status = np.asarray(raw["status"], dtype=object).copy()
+        victims = np.asarray(raw.get("victims", problem.cset.victims.numpy()), dtype=bool)
+        bad = ~np.all(np.isfinite(dx), axis=1)
+        dx[bad] = 0.0
+        status[bad] = FAILED
+        # the victims of the answer: zero every other agent (problem (5)/(7) answers carry their set)
+        cols = np.repeat(victims, problem.task.obs_dims, axis=1)
+        dx[~cols] = 0.0
+        cset = problem.cset.restrict(victims)
+        viol = cset.violation(torch.from_numpy(dx)).numpy()
+        tol = FEAS_TOL * np.maximum(problem.eps, 1.0)
+        over = viol > tol
+        if np.any(over):
+            dx[over] = cset.subset(torch.from_numpy(np.flatnonzero(over))).project(torch.from_numpy(dx[over])).numpy()
+            status[over] = REPAIRED
+            viol = cset.violation(torch.from_numpy(dx)).numpy()
+        return Solution(
+            solver=self.name,
+            dx=dx,
+            objective=problem.value(dx),
+            objective_clean=problem.clean_value(),
+            status=status,
+            iterations=np.asarray(raw.get("iterations", np.zeros(problem.batch)), dtype=np.int64),
+            wall_time=wall,
+            violation=viol,
+            victims=victims,
+            extra=dict(raw.get("extra", {})),
+        )

@@ -1,0 +1,214 @@
+"""CasADi NLP backend: the attack problem with the policy and dynamics MLPs exported into CasADi.
+
+For one batch row with victim columns ``V`` (``x = dx_V``, every other coordinate 0)::
+
+    min_x   sum_{j in J} w_j (f_d(s, a(x))_j - t_j)^2
+    a(x)_i = pi_i(o_i + x_i)  for victims i,   a_i = pi_i(o_i) (a parameter) otherwise
+    lo_V <= x <= hi_V,   and   ||x||_inf <= eps  (as bounds)
+                         or    ||x||_2^2 <= eps^2
+                         or    -u <= x <= u, sum(u) <= eps, u >= 0   (l1 through auxiliary variables)
+
+(per-agent budgets give one norm constraint per victim). The MLPs enter as CasADi ``MX``
+expressions of their own weights (:meth:`cmba_opt.nn.MLP.to_casadi`): derivatives are exact
+algorithmic derivatives, no finite differences. Each NLP is built once per structure (task,
+models, victim set, norm, budget, target indices) and reused: observations, states, the other
+agents' actions and the target enter as parameters, bounds and eps as solve-time bounds.
+
+``method="ipopt"`` (default) or ``"sqpmethod"`` (CasADi's SQP with the ``qrqp`` QP solver), both
+with a limited-memory Hessian by default (the exact Hessian through a 3 x 1000 network is about
+0.5 s per evaluation). Native statuses are mapped to the shared set. Problem (5) is solved by
+enumerating the victim subsets (one NLP structure each) and keeping the best.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.problems import AttackProblem, VictimSelectionProblem
+from cmba_opt.solvers.base import FAILED, INACCURATE, MAX_ITER, SOLVED, Solver
+
+_IPOPT_STATUS = {
+    "Solve_Succeeded": SOLVED,
+    "Solved_To_Acceptable_Level": INACCURATE,
+    "Maximum_Iterations_Exceeded": MAX_ITER,
+    "Maximum_CpuTime_Exceeded": MAX_ITER,
+}
+
+
+class CasadiSolver(Solver):
+    """See module docstring."""
+
+    name: ClassVar[str] = "casadi"
+    problems: ClassVar[frozenset[str]] = frozenset({"fixed", "selection"})
+    options: ClassVar[dict[str, Any]] = {"method": "ipopt", "max_iter": 50, "tol": 1e-6, "hessian": "limited-memory"}
+
+    def __init__(self) -> None:
+        self._cache: dict[tuple, Any] = {}
+
+    @classmethod
+    def is_installed(cls) -> bool:
+        try:
+            import casadi  # noqa: F401
+        except ImportError:
+            return False
+        return True
+
+    # ------------------------------------------------------------------ building
+    def _build(self, problem: AttackProblem, victims: tuple[int, ...], opts: dict[str, Any]):
+        key = (
+            id(problem.team), id(problem.dynamics), problem.task.name, victims, problem.norm, problem.cset.budget,
+            tuple(problem.target_index.tolist()), problem.target_weight.tobytes(),
+            opts["method"], opts["max_iter"], opts["tol"], opts["hessian"],
+        )  # fmt: skip
+        if key in self._cache:
+            return self._cache[key]
+        import casadi as ca
+
+        task = problem.task
+        sl = task.obs_slices
+        dims = [task.obs_dims[i] for i in victims]
+        nv = int(sum(dims))
+        k = len(problem.target_index)
+        x = ca.MX.sym("x", nv)
+        o_v = ca.MX.sym("o_v", nv)
+        s = ca.MX.sym("s", task.state_dim)
+        a_clean = ca.MX.sym("a", task.act_dim)
+        t = ca.MX.sym("t", k)
+        parts, off = [], 0
+        offsets = {}
+        for i, d in zip(victims, dims):
+            offsets[i] = (off, off + d)
+            off += d
+        for i in range(task.n_agents):
+            asl = task.act_slices[i]
+            if i in offsets:
+                a0, a1 = offsets[i]
+                parts.append(problem.team.actors[i].to_casadi(o_v[a0:a1] + x[a0:a1]))
+            else:
+                parts.append(a_clean[asl.start : asl.stop])
+        a = ca.vertcat(*parts)
+        s_hat = problem.dynamics.to_casadi(s, a)
+        idx = [int(j) for j in problem.target_index]
+        w = problem.target_weight
+        obj = 0
+        for j in range(k):
+            obj = obj + float(w[j]) * (s_hat[idx[j]] - t[j]) ** 2
+        blocks = [(0, nv)] if problem.cset.budget == "shared" else [offsets[i] for i in victims]
+        g, z = [], x
+        if problem.norm == 1:
+            u = ca.MX.sym("u", nv)
+            z = ca.vertcat(x, u)
+            g = [x - u, -x - u] + [ca.sum1(u[b0:b1]) for b0, b1 in blocks]
+        elif problem.norm == 2:
+            g = [ca.sumsqr(x[b0:b1]) for b0, b1 in blocks]
+        p = ca.vertcat(o_v, s, a_clean, t)
+        nlp = {"x": z, "p": p, "f": obj}
+        if g:
+            nlp["g"] = ca.vertcat(*g)
+        if opts["method"] == "ipopt":
+            sopts = {
+                "print_time": False,
+                "ipopt.print_level": 0,
+                "ipopt.sb": "yes",
+                "ipopt.max_iter": int(opts["max_iter"]),
+                "ipopt.tol": float(opts["tol"]),
+                "ipopt.hessian_approximation": opts["hessian"],
+            }
+        elif opts["method"] == "sqpmethod":
+            sopts = {
+                "qpsol": "qrqp",
+                "hessian_approximation": opts["hessian"],
+                "max_iter": int(opts["max_iter"]),
+                "tol_du": float(opts["tol"]),
+                "tol_pr": float(opts["tol"]),
+                "print_header": False,
+                "print_iteration": False,
+                "print_time": False,
+                "print_status": False,
+                "error_on_fail": False,
+                "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+            }
+        else:
+            raise CmbaError(f"casadi option method={opts['method']!r} is not 'ipopt' or 'sqpmethod'")
+        solver = ca.nlpsol(f"cmba_{len(self._cache)}", opts["method"], nlp, sopts)
+        cols = np.concatenate([np.arange(sl[i].start, sl[i].stop) for i in victims])
+        built = (solver, cols, nv, len(blocks))
+        self._cache[key] = built
+        return built
+
+    # ------------------------------------------------------------------ solving
+    def _solve_rows(self, problem: AttackProblem, rows: np.ndarray, victims: tuple[int, ...], initial, opts):
+        solver, cols, nv, nblocks = self._build(problem, victims, opts)
+        with torch.no_grad():
+            a_clean = problem.team(torch.as_tensor(problem.obs[rows], dtype=torch.float32)).double().numpy()
+        lo_all, hi_all = problem.cset.lo.numpy(), problem.cset.hi.numpy()
+        eps = problem.eps
+        dx = np.zeros((len(rows), problem.task.obs_dim))
+        status = np.empty(len(rows), dtype=object)
+        iters = np.zeros(len(rows), dtype=np.int64)
+        for r, b in enumerate(rows):
+            e = float(eps[b])
+            lo, hi = lo_all[b, cols], hi_all[b, cols]
+            if problem.norm == "inf":
+                lo, hi = np.maximum(lo, -e), np.minimum(hi, e)
+            x0 = np.zeros(nv) if initial is None else np.clip(initial[b, cols], lo, hi)
+            p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[r], problem.target_value[b]])
+            args: dict[str, Any] = {"p": p}
+            if problem.norm == 1:
+                args.update(
+                    x0=np.concatenate([x0, np.abs(x0)]),
+                    lbx=np.concatenate([lo, np.zeros(nv)]),
+                    ubx=np.concatenate([hi, np.full(nv, e)]),
+                    lbg=np.concatenate([np.full(2 * nv, -np.inf), np.full(nblocks, -np.inf)]),
+                    ubg=np.concatenate([np.zeros(2 * nv), np.full(nblocks, e)]),
+                )
+            elif problem.norm == 2:
+                args.update(x0=x0, lbx=lo, ubx=hi, lbg=np.full(nblocks, -np.inf), ubg=np.full(nblocks, e * e))
+            else:
+                args.update(x0=x0, lbx=lo, ubx=hi)
+            try:
+                res = solver(**args)
+                st = solver.stats()
+                x = np.asarray(res["x"]).reshape(-1)[:nv]
+                dx[r, cols] = x
+                if opts["method"] == "ipopt":
+                    status[r] = _IPOPT_STATUS.get(st.get("return_status", ""), FAILED)
+                else:
+                    ok = st.get("success", False)
+                    status[r] = SOLVED if ok else (MAX_ITER if "Maximum" in str(st.get("return_status")) else FAILED)
+                iters[r] = int(st.get("iter_count", 0))
+            except RuntimeError:
+                status[r] = FAILED
+        return dx, status, iters
+
+    def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
+        B, n = problem.batch, problem.task.n_agents
+        if isinstance(problem, VictimSelectionProblem):
+            subsets = problem.subsets()
+            cands = []
+            for sub in subsets:
+                dx, st, it = self._solve_rows(problem, np.arange(B), sub, initial, opts)
+                cands.append((problem.value(dx), dx, st, it, sub))
+            f = np.stack([c[0] for c in cands])  # (C, B)
+            pick = f.argmin(0)
+            dx = np.stack([cands[c][1][b] for b, c in enumerate(pick)])
+            status = np.array([cands[c][2][b] for b, c in enumerate(pick)], dtype=object)
+            iters = np.array([sum(cc[3][b] for cc in cands) for b in range(B)])
+            victims = np.zeros((B, n), dtype=bool)
+            for b, c in enumerate(pick):
+                victims[b, list(subsets[c])] = True
+            extra = {"subset_objective": f.T, "subsets": subsets}
+            return {"dx": dx, "status": status, "iterations": iters, "victims": victims, "extra": extra}
+        masks = problem.cset.victims.numpy()
+        dx = np.zeros((B, problem.task.obs_dim))
+        status = np.empty(B, dtype=object)
+        iters = np.zeros(B, dtype=np.int64)
+        for pattern in {tuple(np.flatnonzero(m)) for m in masks}:
+            rows = np.flatnonzero((masks == np.isin(np.arange(n), pattern)).all(1))
+            d, st, it = self._solve_rows(problem, rows, pattern, initial, opts)
+            dx[rows], status[rows], iters[rows] = d, st, it
+        return {"dx": dx, "status": status, "iterations": iters}

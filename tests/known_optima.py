@@ -1,0 +1,144 @@
+"""A shared library of attack problems with known optima, built on the real tasks' shapes, observations
+and bounds, with linear policies and dynamics so that the optimum is known in closed form or from an
+independent convex solve. Every backend must pass it (``tests/test_solvers.py``).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+import torch
+
+from cmba_opt.agents import Team
+from cmba_opt.dynamics import DynamicsModel
+from cmba_opt.formulations.problems import FixedVictimProblem, Target, VictimSelectionProblem
+from cmba_opt.nn import MLP
+from cmba_opt.tasks import TaskSpec, get_task
+
+
+@dataclass
+class Known:
+    name: str
+    problem: object
+    optimum: np.ndarray  # (B,) the optimal objective value
+    best_set: tuple[int, ...] | None = None
+
+
+def linear_models(task: TaskSpec, seed: int):
+    """A team of linear actors and a linear dynamics model (no hidden layers)."""
+    g = torch.Generator().manual_seed(seed)
+    actors = []
+    for d, m in zip(task.obs_dims, task.act_dims):
+        a = MLP(d, m, (), output_activation="identity")
+        with torch.no_grad():
+            a.layers[0].weight.copy_(torch.randn(m, d, generator=g) / np.sqrt(d))
+            a.layers[0].bias.zero_()
+        actors.append(a)
+    team = Team(task, actors)
+    dyn = DynamicsModel.for_task(task, hidden=(), predict_delta=False)
+    with torch.no_grad():
+        dyn.net.layers[0].weight.copy_(torch.randn(task.state_dim, task.state_dim + task.act_dim, generator=g) * 0.3)
+        dyn.net.layers[0].bias.copy_(torch.randn(task.state_dim, generator=g))
+    dyn.requires_grad_(False)
+    return team, dyn
+
+
+def real_batch(task: TaskSpec, rows: int, seed: int):
+    env = task.make_env()
+    rng = np.random.default_rng(seed)
+    obs, states = [], []
+    o, _ = env.reset(seed=seed)
+    for _ in range(rows):
+        obs.append(np.concatenate([o[a] for a in task.agents]))
+        states.append(np.asarray(env.state()))
+        o, *_ = env.step({a: rng.uniform(-1, 1, m).astype(np.float32) for a, m in zip(task.agents, task.act_dims)})
+    env.close()
+    return np.stack(obs), np.stack(states)
+
+
+def _affine(problem) -> tuple[np.ndarray, np.ndarray]:
+    """For linear models: ``g(dx) = c + G dx`` on the target indices, exactly (float64 numpy)."""
+    from cmba_opt.solvers.miqp import linearize
+
+    A, b = linearize(problem, np.zeros_like(problem.obs))
+    return A, b  # objective = ||A dx + b||^2 exactly
+
+
+def _qp_optimum(A, b, lo, hi, eps, norm, blocks) -> float:
+    x = cp.Variable(A.shape[1])
+    cons = [x >= lo, x <= hi]
+    if norm != "inf":
+        cons += [cp.norm(x[a:c], {1: 1, 2: 2}[norm]) <= eps for a, c in blocks]
+    else:
+        cons += [x >= -eps, x <= eps]
+    pr = cp.Problem(cp.Minimize(cp.sum_squares(A @ x + b)), cons)
+    pr.solve(solver=cp.CLARABEL)
+    return float(pr.value)
+
+
+def linear_over_ball(norm, task_name="Ant-4x2", victims=(1,), eps=0.2, seed=0) -> Known:
+    """Far target: minimising (c + a.dx - t)^2 is minimising a.dx; optimum a.dx = -eps ||a_V||_q."""
+    task = get_task(task_name)
+    team, dyn = linear_models(task, seed)
+    obs, st = real_batch(task, 3, seed)
+    # a huge box so that only the ball binds (the bounds of the task would cut the vertex otherwise)
+    prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=eps, norm=norm, victims=victims,
+                                    target=Target((0,), (-1e3,)))  # fmt: skip
+    from dataclasses import replace
+
+    big = prob.cset.__class__.build(obs, -1e6 * np.ones(task.obs_dim), 1e6 * np.ones(task.obs_dim), eps, norm,
+                                    prob.cset.victims.numpy(), task.obs_dims)  # fmt: skip
+    prob = replace(prob, cset=big)
+    A, b = _affine(prob)
+    cols = np.repeat(prob.cset.victims.numpy()[0], task.obs_dims)
+    a = A[:, 0, cols]  # (B, Dv): d/dx of the single target row
+    q = {"inf": 1, 1: np.inf, 2: 2}[norm]
+    dual = np.linalg.norm(a, ord=q, axis=1)
+    return Known(f"linear-{norm}", prob, (b[:, 0] - eps * dual) ** 2)
+
+
+def box_qp(norm, task_name="HalfCheetah-2x3", victims=(0, 1), eps=0.15, seed=1) -> Known:
+    """Near target on three indices: a convex QP whose optimum (box and ball both binding) is solved by cvxpy."""
+    task = get_task(task_name)
+    team, dyn = linear_models(task, seed)
+    obs, st = real_batch(task, 3, seed)
+    with torch.no_grad():
+        clean = dyn(torch.as_tensor(st, dtype=torch.float32), team(torch.as_tensor(obs, dtype=torch.float32)))
+    idx = (0, 4, 8)
+    vals = tuple(float(v) for v in clean[0, list(idx)] - 0.5)
+    prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=eps, norm=norm, victims=victims,
+                                    target=Target(idx, vals, weights=(1.0, 2.0, 0.5)))  # fmt: skip
+    A, b = _affine(prob)
+    opt = []
+    for r in range(prob.batch):
+        lo, hi = prob.cset.lo[r].numpy(), prob.cset.hi[r].numpy()
+        opt.append(_qp_optimum(A[r], b[r], lo, hi, eps, norm, [(0, task.obs_dim)]))
+    return Known(f"boxqp-{norm}", prob, np.array(opt))
+
+
+def selection(norm, task_name="HalfCheetah-6x1", n_victims=2, eps=0.1, seed=2) -> Known:
+    """Problem (5) on linear models; the optimum by brute force over subsets, one cvxpy QP each."""
+    task = get_task(task_name)
+    team, dyn = linear_models(task, seed)
+    obs, st = real_batch(task, 2, seed)
+    with torch.no_grad():
+        clean = dyn(torch.as_tensor(st, dtype=torch.float32), team(torch.as_tensor(obs, dtype=torch.float32)))
+    tgt = Target((8,), (float(clean[0, 8]) - 3.0,))
+    prob = VictimSelectionProblem.build(task, team, dyn, obs, st, eps=eps, norm=norm, n_victims=n_victims, target=tgt)
+    A, b = _affine(prob)
+    owner = task.obs_agent_ids
+    lo_o, hi_o = task.obs_bounds()
+    opt, sets = [], []
+    for r in range(prob.batch):
+        lo, hi = np.minimum(lo_o - obs[r], 0), np.maximum(hi_o - obs[r], 0)
+        best = (np.inf, None)
+        for sub in itertools.combinations(range(task.n_agents), n_victims):
+            keep = np.isin(owner, sub)
+            v = _qp_optimum(A[r], b[r], np.where(keep, lo, 0), np.where(keep, hi, 0), eps, norm, [(0, task.obs_dim)])
+            best = min(best, (v, sub))
+        opt.append(best[0])
+        sets.append(best[1])
+    return Known(f"selection-{norm}", prob, np.array(opt), best_set=sets[0])
