@@ -18,11 +18,11 @@ demo: $(STAMP)
 	$(BIN)/python -m cmba_opt.demo
 
 test: $(STAMP)
-	$(BIN)/ruff check cmba_opt tests benchmarks
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -ra
 
 lint: $(STAMP)
-	$(BIN)/ruff check cmba_opt tests benchmarks
+	$(BIN)/ruff check .
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/train_speed.py

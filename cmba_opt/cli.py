@@ -72,7 +72,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     norm = parse_norm(args.norm)
     victims = task.check_victims(_victims(args.victims))
     team = load_agents(args.agents, task, seed=args.seed)
-    attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget)
+    dynamics = None
+    if args.attack == "cmba":
+        from cmba_opt.dynamics import load_dynamics
+
+        dynamics = load_dynamics(args.dynamics, task)
+    try:
+        solver_options = json.loads(args.solver_options) if args.solver_options else None
+    except json.JSONDecodeError as exc:
+        raise CmbaError(f"--solver-options is not JSON ({exc.msg})") from None
+    attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
+                         dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
+                         solver_options=solver_options)  # fmt: skip
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)
     res = evaluate(
@@ -154,6 +165,104 @@ def cmd_train_agents(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_collect(args: argparse.Namespace) -> int:
+    from cmba_opt.dynamics.data import collect
+    from cmba_opt.tasks import get_task
+
+    task = get_task(args.task)
+    out = collect(task, args.policy, args.steps, args.seed, Path(args.out), action_noise=args.action_noise,
+                  progress=not args.no_progress)  # fmt: skip
+    print(f"transitions in {out}")
+    return 0
+
+
+def cmd_train_dynamics(args: argparse.Namespace) -> int:
+    from cmba_opt.dynamics.data import load_transitions
+    from cmba_opt.dynamics.fit import FitConfig, fit
+    from cmba_opt.tasks import get_task
+
+    task = get_task(args.task)
+    dirs = [Path(d) for d in args.data]
+    data = load_transitions(dirs, task, limit=args.limit)
+    cfg = FitConfig(epochs=args.epochs, batch=args.batch, test_size=args.test_size, seed=args.seed,
+                    predict_delta=not args.absolute)  # fmt: skip
+    info = {"dirs": [str(d) for d in dirs], "samples": int(len(data["s"])), "limit_per_dir": args.limit}
+    model = fit(task, data, Path(args.out), cfg, resume=args.resume, progress=not args.no_progress, data_info=info)
+    print(json.dumps({"task": task.name, "selected": model.meta.get("selected"), **model.meta["holdout_errors"]}))
+    return 0
+
+
+def cmd_dynamics_report(args: argparse.Namespace) -> int:
+    from cmba_opt.dynamics import load_dynamics
+    from cmba_opt.dynamics.report import prediction_errors, report_test_set
+    from cmba_opt.tasks import get_task
+
+    task = get_task(args.task)
+    test = report_test_set(task, n=args.samples)
+    models = {"model": args.dynamics}
+    if args.ablation:
+        from cmba_opt.agents.zoo import ZOO_DIR
+
+        for stem in ("dynamics_first_epoch", "dynamics_200k_first_epoch"):
+            if (ZOO_DIR / task.name / f"{stem}.json").exists():
+                models[stem] = str(ZOO_DIR / task.name / stem)
+    rows = {}
+    for label, spec in models.items():
+        m = load_dynamics(spec, task)
+        rows[label] = {"selected": m.meta.get("selected"), "train_samples": m.meta.get("train_samples"),
+                       **prediction_errors(m, test, task)}  # fmt: skip
+    if args.json:
+        out = {"task": task.name, **rows["model"]}
+        if args.ablation:
+            out["ablation"] = rows
+        print(json.dumps(out))
+        return 0
+    table = [{"model": k, **v} for k, v in rows.items()]
+    _print_table(table, [("model", "model", "s"), ("train_samples", "train n", "d"), ("mse", "mse", ".4g"),
+                         ("nmse", "nmse", ".4f"), ("target_nmse", "target nmse", ".4f"),
+                         ("persistence_nmse", "persist nmse", ".4f"),
+                         ("persistence_target_nmse", "persist target nmse", ".4f")])  # fmt: skip
+    return 0
+
+
+def cmd_gap(args: argparse.Namespace) -> int:
+    from cmba_opt.agents import load_agents
+    from cmba_opt.dynamics import load_dynamics
+    from cmba_opt.experiments.gap import run_gap
+    from cmba_opt.formulations import check_eps, parse_norm
+    from cmba_opt.tasks import get_task
+
+    task = get_task(args.task)
+    eps, norm = check_eps(args.eps), parse_norm(args.norm)
+    try:
+        options = json.loads(args.options) if args.options else {}
+    except json.JSONDecodeError as exc:
+        raise CmbaError(f"--options is not JSON ({exc.msg}); e.g. '{{\"pgd\": {{\"steps\": 30}}}}'") from None
+    team = load_agents(args.agents, task)
+    dyn = load_dynamics(args.dynamics, task)
+    backends = args.backends.split(",") if args.backends else None
+    out = run_gap(task, team, dyn, states=args.states, eps=eps, norm=norm, victims=args.victims, seed=args.seed,
+                  backends=backends, options=options)  # fmt: skip
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{task.name}: {out['states']} states, {out['problem']} problem, victims {out['victims']}, "
+          f"norm {out['norm']}, eps {out['eps']:g}; median best decrease {100 * out['median_relative_decrease']:.2f}%")
+    rows = [{"backend": k, **v} for k, v in out["backends"].items()]
+    if "learned" in out:
+        rows.append({"backend": "pgd (learned, Alg. 3)", **out["learned"]})
+    _print_table(rows, [("backend", "backend", "s"), ("median_gap", "median gap", ".4f"), ("max_gap", "max gap", ".4f"),
+                        ("ms_per_solve", "ms/solve", ".1f")])  # fmt: skip
+    if "set_agreement" in out:
+        print("victim-set agreement: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in out["set_agreement"].items()))
+    if "exact" in out:
+        for r in out["exact"]["first_rows"]:
+            print(f"exact (MIQP on the linearisation): set {r['set']}, certified linearised optimum "
+                  f"{r['linearized_optimum']:.6g}, relaxation bound {r['lower_bound']:.6g}, true objective "
+                  f"{r['true_objective']:.6g} (clean {r['f0']:.6g})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cmba", description="Model-based adversarial attacks on cooperative multi-agent MuJoCo agents.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -167,7 +276,12 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="run episodes under an attack and report returns and budget use")
     e.add_argument("--task", required=True)
     e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint (default zoo)")
-    e.add_argument("--attack", default="none", help="none | uniform | gaussian | uniform-proj | gaussian-proj")
+    e.add_argument("--attack", default="none", help="none | uniform | gaussian | uniform-proj | gaussian-proj | cmba")
+    e.add_argument("--solver", default="pgd", help="cmba solver backend: pgd | casadi | miqp (default pgd)")
+    e.add_argument("--selection", default="fixed", help="cmba victim selection: fixed | random | greedy | learned | exact")
+    e.add_argument("--n-victims", type=int, default=None, help="victims per step for random/greedy/learned/exact")
+    e.add_argument("--dynamics", default="zoo", help="cmba dynamics model: zoo | PATH (default zoo)")
+    e.add_argument("--solver-options", default=None, help='solver options as JSON, e.g. {"steps": 30}')
     e.add_argument("--eps", type=float, default=0.1, help="budget eps >= 0 (default 0.1)")
     e.add_argument("--norm", default="inf", help="budget norm: inf, 1 or 2 (default inf)")
     e.add_argument(
@@ -201,6 +315,52 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--obsk", type=int, default=1)
     tr.add_argument("--no-progress", action="store_true")
     tr.set_defaults(func=cmd_train_agents)
+
+    c = sub.add_parser("collect", help="collect transitions for the dynamics model (Algorithm 2)")
+    c.add_argument("--task", required=True)
+    c.add_argument("--policy", default="zoo", help="zoo | random | PATH of a team checkpoint")
+    c.add_argument("--steps", type=int, required=True)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", required=True)
+    c.add_argument("--action-noise", type=float, default=0.1, help="Gaussian action noise std for a trained policy")
+    c.add_argument("--no-progress", action="store_true")
+    c.set_defaults(func=cmd_collect)
+
+    d = sub.add_parser("train-dynamics", help="fit the dynamics model f_d on collected transitions")
+    d.add_argument("--task", required=True)
+    d.add_argument("--data", nargs="+", required=True, help="one or more directories made by `cmba collect`")
+    d.add_argument("--out", required=True)
+    d.add_argument("--epochs", type=int, default=5)
+    d.add_argument("--batch", type=int, default=256)
+    d.add_argument("--test-size", type=int, default=20_000)
+    d.add_argument("--limit", type=int, default=None, help="use at most this many transitions of each directory")
+    d.add_argument("--absolute", action="store_true", help="predict s' itself instead of s' - s")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--resume", action="store_true")
+    d.add_argument("--no-progress", action="store_true")
+    d.set_defaults(func=cmd_train_dynamics)
+
+    r = sub.add_parser("dynamics-report", help="test error of a dynamics model next to the persistence baseline")
+    r.add_argument("--task", required=True)
+    r.add_argument("--dynamics", default="zoo", help="zoo | PATH")
+    r.add_argument("--samples", type=int, default=20_000, help="fresh held-out transitions (half zoo, half random)")
+    r.add_argument("--ablation", action="store_true", help="also the paper's ablation models (first epoch, 200K)")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=cmd_dynamics_report)
+
+    g = sub.add_parser("gap", help="optimality gaps of the solver backends on real states")
+    g.add_argument("--task", required=True)
+    g.add_argument("--states", type=int, default=200)
+    g.add_argument("--eps", type=float, default=0.1)
+    g.add_argument("--norm", default="inf")
+    g.add_argument("--victims", default="0", help="agent indices (0,2) for problem (1), or choose:K for problem (5)")
+    g.add_argument("--agents", default="zoo")
+    g.add_argument("--dynamics", default="zoo")
+    g.add_argument("--backends", default=None, help="comma-separated (default: every installed backend)")
+    g.add_argument("--options", default=None, help='per-backend options as JSON, e.g. {"pgd": {"steps": 30}}')
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--json", action="store_true")
+    g.set_defaults(func=cmd_gap)
     return p
 
 

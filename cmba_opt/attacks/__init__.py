@@ -20,7 +20,7 @@ __all__ = [
     "victim_mask",
 ]
 
-ATTACKS = ("none", "uniform", "gaussian", "uniform-proj", "gaussian-proj")
+ATTACKS = ("none", "uniform", "gaussian", "uniform-proj", "gaussian-proj", "cmba")
 
 
 def make_attack(
@@ -31,12 +31,25 @@ def make_attack(
     norm: object = "inf",
     victims: tuple[int, ...] = (0,),
     budget: str = "shared",
+    team=None,
+    dynamics=None,
+    solver: str = "pgd",
+    selection: str = "fixed",
+    n_victims: int | None = None,
+    solver_options: dict | None = None,
 ) -> Attack:
-    """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``."""
+    """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``; ``cmba`` needs ``team`` and ``dynamics``."""
     if name == "none":
         return NoAttack(task)
     if name in ("uniform", "uniform-proj"):
         return UniformNoise(task, eps, victims, norm=norm, projected=name.endswith("-proj"), budget=budget)
     if name in ("gaussian", "gaussian-proj"):
         return GaussianNoise(task, eps, victims, norm=norm, projected=name.endswith("-proj"), budget=budget)
+    if name == "cmba":
+        from cmba_opt.attacks.cmba import CMBAAttack
+
+        if team is None or dynamics is None:
+            raise CmbaError("the cmba attack needs the team and a dynamics model")
+        return CMBAAttack(task, team, dynamics, eps, norm, solver=solver, selection=selection, victims=victims,
+                          n_victims=n_victims, budget=budget, solver_options=solver_options)  # fmt: skip
     raise CmbaError(f"unknown attack {name!r}: choose one of {', '.join(ATTACKS)}")

@@ -101,6 +101,12 @@ class _RowMLP(torch.nn.Module):
         return torch.softmax(h.squeeze(1), dim=-1)
 
 
+def init_theta(rows: int, state_dim: int, n_agents: int, hidden=(200, 200), seed: int = 0) -> dict[str, torch.Tensor]:
+    """Fresh weights ``theta`` of ``rows`` victim-weight networks ``W(s; theta)`` (Algorithm 3)."""
+    net = _RowMLP(rows, state_dim, n_agents, hidden, torch.Generator().manual_seed(seed))
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+
 class PGDSolver(Solver):
     """See module docstring."""
 

@@ -1,0 +1,139 @@
+"""cMBA, the model-based attack (paper Section 3), with every victim-selection strategy of Section 4.
+
+At each timestep the attack builds the formulation of the current batch and hands it to a solver
+backend by name (``pgd``, ``casadi``, ``miqp``):
+
+- ``fixed``: Algorithm 1 on the given victim set, problem (1)/(2);
+- ``random``: a victim set of size ``n_a`` drawn uniformly each step (per episode), then (1)/(2);
+- ``greedy``: Algorithm 1 on every subset of size ``n_a``, keep the lowest objective (problem (5)
+  solved by enumeration; with ``solver="pgd"`` all subsets run in one batch);
+- ``learned``: Algorithm 3, problem (6)/(7), always with ``pgd``. ``theta`` of ``W(s; theta)``
+  persists across the timesteps of an episode and is re-initialised for each new episode
+  (``theta_persist="episode"``, the default); ``"step"`` re-initialises it every step and
+  ``"run"`` keeps one ``theta`` per episode slot across all episodes of an evaluation;
+- ``exact``: the MIQP checker's optimal set on the linearised problem (5), then problem (1) on that
+  set with the chosen solver (``pgd`` by default).
+
+(The paper's *best fixed* variant is a choice between fixed-set evaluations, made where episodes
+are run: :func:`cmba_opt.experiments.best_fixed`.)
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from cmba_opt.attacks.base import Attack, AttackStep
+from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.problems import FixedVictimProblem, LearnedSelectionProblem, Target, VictimSelectionProblem
+from cmba_opt.solvers import get_solver
+from cmba_opt.solvers.pgd import init_theta
+from cmba_opt.tasks import TaskSpec
+
+SELECTIONS = ("fixed", "random", "greedy", "learned", "exact")
+
+
+class CMBAAttack(Attack):
+    """See module docstring."""
+
+    name = "cmba"
+
+    def __init__(
+        self,
+        task: TaskSpec,
+        team,
+        dynamics,
+        eps: float,
+        norm: object = "inf",
+        *,
+        solver: str = "pgd",
+        selection: str = "fixed",
+        victims: tuple[int, ...] = (0,),
+        n_victims: int | None = None,
+        target: Target | None = None,
+        budget: str = "shared",
+        solver_options: dict[str, Any] | None = None,
+        theta_persist: str = "episode",
+    ) -> None:
+        super().__init__(task, eps=eps, norm=norm, budget=budget)
+        if selection not in SELECTIONS:
+            raise CmbaError(f"unknown victim selection {selection!r}: choose one of {', '.join(SELECTIONS)}")
+        if theta_persist not in ("episode", "step", "run"):
+            raise CmbaError(f"theta_persist {theta_persist!r} is not 'episode', 'step' or 'run'")
+        self.team, self.dynamics = team, dynamics
+        self.selection = selection
+        self.victims = task.check_victims(victims) if selection == "fixed" else ()
+        self.n_victims = int(n_victims if n_victims is not None else (len(self.victims) or 1))
+        if selection != "fixed" and not 1 <= self.n_victims <= task.n_agents:
+            raise CmbaError(f"n_victims must be in 1..{task.n_agents}, got {self.n_victims}")
+        if selection == "learned" and solver != "pgd":
+            raise CmbaError("learned victim selection (Algorithm 3) runs on the pgd solver only")
+        self.solver = get_solver(solver)
+        self.solver_name = solver
+        self.solver_options = dict(solver_options or {})
+        self.target = target or Target.paper(task)
+        self.target.check(task)
+        self.theta_persist = theta_persist
+        self._theta: dict[str, torch.Tensor] | None = None
+        if selection == "exact":
+            self._checker = get_solver("miqp")
+        self.name = "cmba" if selection == "fixed" else f"cmba-{selection}"
+
+    def reset(self, n_episodes: int, rng: np.random.Generator) -> None:
+        if self.selection == "learned" and (self.theta_persist != "run" or self._theta is None):
+            self._theta = self._fresh_theta(n_episodes, rng)
+        self._n_episodes = n_episodes
+
+    def _fresh_theta(self, rows: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        return init_theta(rows, self.task.state_dim, self.task.n_agents, (200, 200), int(rng.integers(2**31)))
+
+    def _kw(self) -> dict[str, Any]:
+        return {"eps": self.eps, "norm": self.norm, "target": self.target, "budget": self.budget}
+
+    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+        B, n = obs.shape[0], self.task.n_agents
+        episodes = np.arange(B) if episodes is None else np.asarray(episodes)
+        t0 = time.perf_counter()
+        args = (self.task, self.team, self.dynamics, obs, state)
+        if self.selection in ("fixed", "random"):
+            if self.selection == "fixed":
+                mask = self.victims
+            else:
+                mask = np.zeros((B, n), dtype=bool)
+                for b in range(B):
+                    mask[b, rng.choice(n, size=self.n_victims, replace=False)] = True
+            sol = self.solver.solve(FixedVictimProblem.build(*args, victims=mask, **self._kw()), **self.solver_options)
+        elif self.selection == "greedy":
+            problem = VictimSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
+            sol = self.solver.solve(problem, **self.solver_options)
+        elif self.selection == "exact":
+            problem = VictimSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
+            chosen = self._checker.solve(problem).victims
+            sol = self.solver.solve(problem.restricted(chosen), **self.solver_options)
+        else:  # learned
+            problem = LearnedSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
+            if self.theta_persist == "step" or self._theta is None:
+                theta = self._fresh_theta(B, rng)
+            else:
+                theta = {k: v[episodes] for k, v in self._theta.items()}
+            sol = self.solver.solve(problem, theta=theta, **self.solver_options)
+            if self.theta_persist != "step" and self._theta is not None:
+                for k, v in sol.extra["theta"].items():
+                    self._theta[k][episodes] = v
+        wall = time.perf_counter() - t0
+        stats = {"solver_ms": np.full(B, 1000.0 * wall / B), "iterations": sol.iterations.astype(np.float64),
+                 "objective_clean": sol.objective_clean}  # fmt: skip
+        return AttackStep(sol.dx, sol.victims, sol.objective, stats)
+
+    def config(self) -> dict[str, Any]:
+        return {
+            **super().config(),
+            "solver": self.solver_name,
+            "selection": self.selection,
+            "victims": list(self.victims),
+            "n_victims": self.n_victims,
+            "target": {str(i): v for i, v in zip(self.target.indices, self.target.values)},
+        }
