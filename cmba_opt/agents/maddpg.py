@@ -498,8 +498,12 @@ def ship(task: TaskSpec, run_dir: Path, *, episodes: int = 16, seed: int = 0,
             "candidates": {c: v[0] for c, v in scores.items()}}
 
 
-def plot_curve(curve_csv: Path, png: Path, title: str | None = None) -> Path:
-    """Learning curve PNG: training-episode returns (light) and noise-free evaluation returns (+- std)."""
+def plot_curve(curve_csv: Path, png: Path, title: str | None = None, label: str = "evaluation, noise-free",
+               others: dict[str, Path] | None = None) -> Path:
+    """Learning curve PNG: training-episode returns (light) and noise-free evaluation returns (+- std).
+
+    ``others`` maps a label to another run's ``curve.csv`` whose evaluation curve is drawn for comparison.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -514,8 +518,13 @@ def plot_curve(curve_csv: Path, png: Path, title: str | None = None) -> Path:
     if len(tr):
         ax.plot(tr[:, 0], tr[:, 1], ".", ms=2, alpha=0.35, color="tab:gray", label="training episode (noisy)")
     if len(ev):
-        ax.plot(ev[:, 0], ev[:, 1], "-o", ms=3, color="tab:blue", label="evaluation, noise-free")
+        ax.plot(ev[:, 0], ev[:, 1], "-o", ms=3, color="tab:blue", label=label)
         ax.fill_between(ev[:, 0], ev[:, 1] - ev[:, 2], ev[:, 1] + ev[:, 2], color="tab:blue", alpha=0.2)
+    for (name, path), color in zip((others or {}).items(), ("tab:orange", "tab:green", "tab:red")):
+        with Path(path).open() as f:
+            ev2 = np.array([(int(r["step"]), float(r["return"])) for r in csv.DictReader(f) if r["kind"] == "eval"])
+        if len(ev2):
+            ax.plot(ev2[:, 0], ev2[:, 1], "-s", ms=3, color=color, label=name)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("episode return")
     ax.set_title(title or Path(curve_csv).parent.name)

@@ -1,0 +1,122 @@
+"""cMBA in the evaluator with every victim-selection strategy and backend, and the gap command."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cmba_opt.agents import Team
+from cmba_opt.attacks import make_attack
+from cmba_opt.cli import main
+from cmba_opt.dynamics import DynamicsModel
+from cmba_opt.errors import CmbaError
+from cmba_opt.evaluation import evaluate
+from cmba_opt.experiments.gap import run_gap
+from cmba_opt.tasks import get_task
+
+
+def small_models(task, seed=0):
+    team = Team.random(task, seed=seed)
+    torch.manual_seed(seed)
+    dyn = DynamicsModel.for_task(task, hidden=(64, 64))
+    dyn.requires_grad_(False)
+    return team, dyn
+
+
+@pytest.mark.parametrize("selection", ["fixed", "random", "greedy", "learned", "exact"])
+@pytest.mark.parametrize("norm,eps", [("inf", 0.1), (1, 0.5)])
+def test_every_selection_is_feasible_and_lowers_the_objective(selection, norm, eps):
+    task = get_task("HalfCheetah-6x1")
+    team, dyn = small_models(task)
+    attack = make_attack("cmba", task, eps=eps, norm=norm, victims=(2,), team=team, dynamics=dyn, selection=selection,
+                         n_victims=2 if selection != "fixed" else None, solver_options={"steps": 10})  # fmt: skip
+    res = evaluate(task, team, attack, episodes=2, seed=0, max_steps=8)
+    assert np.nanmax(res.budget_violation) <= 1e-9 and np.nanmax(res.box_violation) <= 1e-9
+    assert np.nanmax(res.norms[{"inf": "linf", 1: "l1"}[norm]]) <= eps * (1 + 1e-9)
+    perturbed = np.nan_to_num(res.agent_norms["linf"]) > 0  # (E, T, n)
+    if selection == "fixed":
+        assert not perturbed[..., [0, 1, 3, 4, 5]].any() and perturbed[..., 2].any()
+    else:
+        assert perturbed.sum(-1).max() <= 2  # never more than n_a victims in a step
+    obj, clean = res.objective, res.solver_stats["objective_clean"]
+    ok = np.isfinite(obj)
+    assert np.all(obj[ok] <= clean[ok] + 1e-5 * np.abs(clean[ok]))  # the best iterate is never worse than dx = 0
+    assert np.nanmean(obj) < np.nanmean(clean)
+
+
+def test_cmba_is_deterministic_and_runs_on_casadi():
+    task = get_task("Walker2d-2x3")
+    team, dyn = small_models(task, seed=1)
+
+    def run(solver):
+        a = make_attack("cmba", task, eps=0.1, victims=(0,), team=team, dynamics=dyn, solver=solver)
+        return evaluate(task, team, a, episodes=2, seed=3, max_steps=6)
+
+    r1, r2 = run("pgd"), run("pgd")
+    s1, s2 = r1.summary(), r2.summary()
+    s1.pop("mean_solver_ms"), s2.pop("mean_solver_ms")  # wall time is the one thing that may differ
+    assert s1 == s2
+    np.testing.assert_array_equal(r1.objective, r2.objective)
+    rc = run("casadi")
+    assert np.nanmax(rc.budget_violation) <= 1e-9 and np.nanmean(rc.objective) < np.nanmean(rc.solver_stats["objective_clean"])
+
+
+def test_learned_selection_keeps_theta_within_an_episode_only():
+    task = get_task("Ant-4x2")
+    team, dyn = small_models(task)
+    a = make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, selection="learned", n_victims=1,
+                    solver_options={"steps": 3})  # fmt: skip
+    rng = np.random.default_rng(0)
+    a.reset(2, rng)
+    first = {k: v.clone() for k, v in a._theta.items()}
+    env = task.make_env()
+    o, _ = env.reset(seed=0)
+    obs = np.stack([np.concatenate([o[x] for x in task.agents])] * 2)
+    st = np.stack([env.state()] * 2)
+    a.perturb(obs, st, rng, episodes=np.array([0, 1]))
+    assert any(not torch.equal(first[k], a._theta[k]) for k in first)  # theta moved and was kept
+    a.reset(2, rng)
+    assert any(not torch.equal(first[k], a._theta[k]) for k in first)  # a new episode gets a fresh theta
+
+
+def test_bad_cmba_input():
+    task = get_task("Ant-4x2")
+    team, dyn = small_models(task)
+    with pytest.raises(CmbaError, match="selection"):
+        make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, selection="smart")
+    with pytest.raises(CmbaError, match="pgd solver only"):
+        make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, selection="learned", solver="casadi")
+    with pytest.raises(CmbaError, match="n_victims"):
+        make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, selection="greedy", n_victims=5)
+    with pytest.raises(CmbaError, match="dynamics"):
+        make_attack("cmba", task, eps=0.1)
+
+
+def test_gap_reports_every_backend_and_the_exact_set():
+    task = get_task("Ant-4x2")
+    team, dyn = small_models(task)
+    out = run_gap(task, team, dyn, states=4, eps=0.1, norm="inf", victims="choose:1",
+                  options={"pgd": {"steps": 10}, "casadi": {"max_iter": 15}})  # fmt: skip
+    assert set(out["backends"]) == {"pgd", "casadi", "miqp"}
+    for b in out["backends"].values():
+        assert b["max_gap"] >= 0 and b["max_violation"] <= 1e-9
+    assert min(b["median_gap"] for b in out["backends"].values()) == 0.0
+    assert len(out["exact"]["first_rows"][0]["set"]) == 1 and "greedy=exact" in out["set_agreement"]
+
+
+def test_evaluate_cli_with_a_dynamics_checkpoint(tmp_path, capsys):
+    task = get_task("HalfCheetah-2x3")
+    team, dyn = small_models(task)
+    team.save(tmp_path / "team")
+    dyn.save(tmp_path / "dyn")
+    args = ["evaluate", "--task", "HalfCheetah-2x3", "--agents", str(tmp_path / "team"), "--attack", "cmba",
+            "--dynamics", str(tmp_path / "dyn"), "--eps", "0.05", "--episodes", "1", "--max-steps", "5", "--json",
+            "--no-progress", "--solver-options", '{"steps": 5}']  # fmt: skip
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["attack"] == "cmba" and out["max_linf"] <= 0.05 and out["solver"] == "pgd"
+    assert main([*args[:-2], "--solver-options", '{"stepz": 5}']) == 2
+    assert "has no option 'stepz'" in capsys.readouterr().err
