@@ -263,8 +263,38 @@ def cmd_gap(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from cmba_opt.experiments.store import ResultStore
+    from cmba_opt.experiments.sweep import load_spec, run_sweep
+
+    spec = load_spec(args.spec)
+    store = ResultStore(args.db)
+    try:
+        counts = run_sweep(spec, store, executor=args.executor, workers=args.workers, progress=not args.no_progress)
+        print(json.dumps({"db": str(args.db), **counts, "episodes_in_store": store.count()}))
+        if args.csv:
+            store.export_csv(args.csv)
+    finally:
+        store.close()
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from cmba_opt.experiments.store import ResultStore
+
+    if not Path(args.db).exists():
+        raise CmbaError(f"results store {args.db} does not exist")
+    store = ResultStore(args.db)
+    try:
+        print(f"wrote {store.export_csv(args.csv)} ({store.count()} episodes)")
+    finally:
+        store.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cmba", description="Model-based adversarial attacks on cooperative multi-agent MuJoCo agents.")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: small batches, two jobs side by side)")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     t = sub.add_parser("tasks", help="list tasks with agents, observation/action sizes and target")
@@ -361,6 +391,20 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=cmd_gap)
+
+    sw = sub.add_parser("sweep", help="run a TOML sweep spec into a SQLite results store (resumable)")
+    sw.add_argument("spec")
+    sw.add_argument("--db", default="results.sqlite")
+    sw.add_argument("--executor", default="local", choices=("local", "ray"))
+    sw.add_argument("--workers", type=int, default=2)
+    sw.add_argument("--csv", default=None, help="also export the store to this CSV")
+    sw.add_argument("--no-progress", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
+
+    ex = sub.add_parser("export", help="export a results store to CSV")
+    ex.add_argument("--db", required=True)
+    ex.add_argument("--csv", required=True)
+    ex.set_defaults(func=cmd_export)
     return p
 
 
@@ -368,6 +412,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        if args.threads < 1:
+            raise CmbaError(f"--threads must be >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
         return int(args.func(args) or 0)
     except CmbaError as exc:
         print(f"cmba: error: {exc}", file=sys.stderr)

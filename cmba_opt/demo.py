@@ -34,6 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--out", default="out/demo.png")
     args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
     task = get_task(args.task)
     try:
         team, which = load_agents("zoo", task), "zoo (trained MADDPG agents)"

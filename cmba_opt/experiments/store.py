@@ -1,0 +1,92 @@
+"""The results store: one SQLite row per evaluated episode.
+
+A cell of a sweep (one task, attack, solver, selection, eps, norm, victim set, seed, models) is
+identified by ``config_hash``, the SHA-256 of its canonical JSON. Rows are keyed by
+``(config_hash, episode)`` and a cell's episodes are written in one transaction after the cell
+finishes, so a killed sweep never leaves half a cell, and a rerun computes only the cells that are
+missing: nothing is lost and nothing is doubled.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import sqlite3
+import time
+from pathlib import Path
+from typing import Any
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS episodes (
+    config_hash TEXT NOT NULL,
+    episode INTEGER NOT NULL,
+    config TEXT NOT NULL,
+    task TEXT, attack TEXT, solver TEXT, selection TEXT, eps REAL, norm TEXT, victims TEXT, n_victims INTEGER,
+    seed INTEGER, agents TEXT, dynamics TEXT,
+    return REAL NOT NULL, length INTEGER NOT NULL,
+    max_l1 REAL, max_l2 REAL, max_linf REAL, max_budget_violation REAL, steps_over_budget INTEGER,
+    mean_objective REAL, mean_solver_ms REAL, mean_iterations REAL,
+    created REAL,
+    PRIMARY KEY (config_hash, episode)
+)
+"""
+
+COLUMNS = (
+    "config_hash", "episode", "config", "task", "attack", "solver", "selection", "eps", "norm", "victims",
+    "n_victims", "seed", "agents", "dynamics", "return", "length", "max_l1", "max_l2", "max_linf",
+    "max_budget_violation", "steps_over_budget", "mean_objective", "mean_solver_ms", "mean_iterations", "created",
+)  # fmt: skip
+
+
+def config_hash(config: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:20]
+
+
+class ResultStore:
+    """A SQLite file of episode rows (see module docstring)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.conn = sqlite3.connect(self.path)
+        self.conn.execute(SCHEMA)
+        self.conn.commit()
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def done(self, chash: str, episodes: int) -> bool:
+        (n,) = self.conn.execute("SELECT COUNT(*) FROM episodes WHERE config_hash = ?", (chash,)).fetchone()
+        return n >= episodes
+
+    def add_cell(self, config: dict[str, Any], rows: list[dict[str, Any]]) -> int:
+        """Insert a finished cell's episode rows atomically; rows already present are left as they are."""
+        chash = config_hash(config)
+        now = time.time()
+        with self.conn:
+            for r in rows:
+                rec = {**r, "config_hash": chash, "config": json.dumps(config, sort_keys=True), "created": now}
+                rec["victims"] = json.dumps(rec.get("victims"))
+                self.conn.execute(
+                    f"INSERT OR IGNORE INTO episodes ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})",
+                    [rec.get(c) for c in COLUMNS],
+                )
+        return len(rows)
+
+    def rows(self, where: str = "", params: tuple = ()) -> list[dict[str, Any]]:
+        cur = self.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes {where} ORDER BY config_hash, episode", params)
+        return [dict(zip(COLUMNS, r)) for r in cur.fetchall()]
+
+    def count(self) -> int:
+        return int(self.conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0])
+
+    def export_csv(self, out: str | Path) -> Path:
+        out = Path(out)
+        rows = self.rows()
+        with out.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=[c for c in COLUMNS if c != "config"])
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: v for k, v in r.items() if k != "config"})
+        return out

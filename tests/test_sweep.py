@@ -1,0 +1,99 @@
+"""Sweeps and the results store: a killed sweep resumes without losing or doubling episodes; Ray == local."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.experiments.store import ResultStore
+from cmba_opt.experiments.sweep import cells, load_spec, run_sweep
+
+SPEC = """
+[sweep]
+episodes = 2
+max_steps = 150
+agents = "random"
+
+[[grid]]
+tasks = ["HalfCheetah-2x3"]
+attacks = ["none", "uniform", "gaussian-proj"]
+eps = [0.05, 0.2]
+norms = ["inf"]
+victims = [[0], [1]]
+seeds = [0]
+"""
+
+
+def _key(rows):
+    return sorted((r["config_hash"], r["episode"], r["return"], r["length"]) for r in rows)
+
+
+def test_spec_expansion_dedupes_and_validates(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text(SPEC)
+    cs = cells(load_spec(p))
+    assert len(cs) == 1 + 2 * 2 * 2  # "none" collapses to one cell
+    p.write_text(SPEC.replace("seeds", "sedes"))
+    with pytest.raises(CmbaError, match="unknown \\[\\[grid\\]\\] key 'sedes'"):
+        load_spec(p)
+    p.write_text("[[grid\n")
+    with pytest.raises(CmbaError, match="not valid TOML"):
+        load_spec(p)
+
+
+def test_killed_sweep_resumes_without_loss_or_doubles(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC)
+    db = tmp_path / "r.sqlite"
+    cmd = [sys.executable, "-m", "cmba_opt.cli", "sweep", str(spec), "--db", str(db), "--workers", "1", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    n = 0
+    while time.time() < deadline and n < 4:
+        time.sleep(0.2)
+        if db.exists():
+            try:
+                n = sqlite3.connect(db).execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
+            except sqlite3.OperationalError:
+                n = 0
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    store = ResultStore(db)
+    part = store.count()
+    total_cells = len(cells(load_spec(spec)))
+    assert 0 < part < 2 * total_cells and part % 2 == 0  # whole cells only
+    counts = run_sweep(load_spec(spec), store, workers=1, progress=False)
+    assert counts["skipped"] == part // 2 and counts["run"] == total_cells - part // 2
+    resumed = store.rows()
+    assert len(resumed) == 2 * total_cells == len({(r["config_hash"], r["episode"]) for r in resumed})
+    fresh = ResultStore(tmp_path / "fresh.sqlite")
+    run_sweep(load_spec(spec), fresh, workers=2, progress=False)
+    assert _key(fresh.rows()) == _key(resumed)  # same numbers as an uninterrupted run
+    assert run_sweep(load_spec(spec), store, workers=1, progress=False) == {"run": 0, "skipped": total_cells}
+    out = store.export_csv(tmp_path / "r.csv")
+    assert out.read_text().count("\n") == 1 + 2 * total_cells
+
+
+def test_ray_executor_gives_the_same_rows_as_local(tmp_path):
+    ray = pytest.importorskip("ray")
+    spec = load_spec_text(tmp_path, SPEC.replace('attacks = ["none", "uniform", "gaussian-proj"]', 'attacks = ["uniform"]'))
+    local, remote = ResultStore(tmp_path / "l.sqlite"), ResultStore(tmp_path / "r.sqlite")
+    run_sweep(spec, local, workers=1, progress=False)
+    try:
+        run_sweep(spec, remote, executor="ray", workers=2, progress=False)
+    finally:
+        ray.shutdown()
+    assert _key(local.rows()) == _key(remote.rows()) and len(local.rows()) == 8
+
+
+def load_spec_text(tmp_path, text):
+    p = tmp_path / "spec.toml"
+    p.write_text(text)
+    return load_spec(p)
