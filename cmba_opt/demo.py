@@ -1,7 +1,7 @@
 """``make demo``: the main job on the shipped defaults.
 
 HalfCheetah-2x3, agent 0 as the victim, linf budget eps = 0.1, 16 episodes with seed 0: no attack,
-Uniform and Gaussian noise (and their budget-projected variants), plus cMBA once its solver lands.
+Uniform and Gaussian noise, and cMBA (PGD, K = 30) with the shipped dynamics model.
 Prints the table and writes ``out/demo.png``. Uses the zoo agents when shipped and random
 (untrained) actors otherwise, and says which.
 """
@@ -19,11 +19,14 @@ from cmba_opt.evaluation import evaluate
 from cmba_opt.tasks import get_task
 
 
-def available_attacks() -> list[str]:
-    from cmba_opt.attacks import ATTACKS
+def available_attacks(task) -> list[str]:
+    """Clean, the two baselines, and cMBA when the zoo ships a dynamics model for the task."""
+    from cmba_opt.agents.zoo import ZOO_DIR
 
-    order = ["none", "uniform", "gaussian", "uniform-proj", "gaussian-proj", "cmba"]
-    return [a for a in order if a in ATTACKS]
+    names = ["none", "uniform", "gaussian"]
+    if (ZOO_DIR / task.name / "dynamics.safetensors").exists():
+        names.append("cmba")
+    return names
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,8 +47,16 @@ def main(argv: list[str] | None = None) -> int:
         team, which = load_agents("random", task), "random (untrained) actors: the zoo has no agents for this task yet"
     print(f"task {task.name}, agents: {which}, victim agent 0, linf eps {args.eps}, {args.episodes} episodes, seed 0")
     rows = []
-    for name in available_attacks():
-        attack = make_attack(name, task, eps=args.eps, norm="inf", victims=(0,))
+    names = available_attacks(task)
+    dyn = None
+    if "cmba" in names:
+        from cmba_opt.dynamics import load_dynamics
+
+        dyn = load_dynamics("zoo", task)
+    else:
+        print("cMBA skipped: the zoo has no dynamics model for this task yet")
+    for name in names:
+        attack = make_attack(name, task, eps=args.eps, norm="inf", victims=(0,), team=team, dynamics=dyn)
         res = evaluate(task, team, attack, episodes=args.episodes, seed=0, max_steps=args.max_steps, progress=True)
         s = res.summary()
         rows.append(s)
