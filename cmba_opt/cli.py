@@ -247,11 +247,13 @@ def cmd_gap(args: argparse.Namespace) -> int:
         print(json.dumps(out))
         return 0
     print(f"{task.name}: {out['states']} states, {out['problem']} problem, victims {out['victims']}, "
-          f"norm {out['norm']}, eps {out['eps']:g}; median best decrease {100 * out['median_relative_decrease']:.2f}%")
+          f"norm {out['norm']}, eps {out['eps']:g}; median best decrease {100 * out['median_relative_decrease']:.3g}% of the clean objective")
     rows = [{"backend": k, **v} for k, v in out["backends"].items()]
     if "learned" in out:
         rows.append({"backend": "pgd (learned, Alg. 3)", **out["learned"]})
+    print(f"rows where some backend decreased the objective: {out['rows_with_decrease']} of {out['states']}")
     _print_table(rows, [("backend", "backend", "s"), ("median_gap", "median gap", ".4f"), ("max_gap", "max gap", ".4f"),
+                        ("median_gap_where_decrease", "median gap (rows with decrease)", ".4f"),
                         ("ms_per_solve", "ms/solve", ".1f")])  # fmt: skip
     if "set_agreement" in out:
         print("victim-set agreement: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in out["set_agreement"].items()))

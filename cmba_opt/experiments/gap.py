@@ -9,7 +9,10 @@ the share of the best achievable decrease that ``b`` missed:
 with ``f_0`` the objective at ``dx = 0`` and ``f_best`` the lowest objective any backend found. The
 optimum is often close to ``f_0`` (a small budget moves the next state little), so a gap relative
 to ``f_best`` alone would be meaningless; the floor keeps float32 rounding of the models from
-reading as a gap when no backend can decrease the objective at all.
+reading as a gap when no backend can decrease the objective at all. That happens often: trained
+tanh actors saturate (most actions at +-1), and then no perturbation within a small budget changes
+the victim's action; ``rows_with_decrease`` counts the rows where some backend found a decrease and
+``median_gap_where_decrease`` is the median over those rows only.
 
 For problem (5) (``victims="choose:K"``) it also reports how often the victim sets of the greedy
 strategy (PGD on every subset), learned selection (Algorithm 3) and the exact checker (MIQP on the
@@ -107,6 +110,9 @@ def run_gap(
         "median_relative_decrease": float(np.median((f0 - f_best) / np.maximum(np.abs(f0), 1e-12))),
         "backends": {},
     }
+    # rows where some backend decreased the objective at all (saturated tanh policies often leave none)
+    active = (f0 - f_best) > 1e-6 * np.abs(f0) + 1e-12
+    out["rows_with_decrease"] = int(active.sum())
     for name, sol in sols.items():
         gap = (sol.objective - f_best) / denom
         statuses, counts = np.unique(sol.status.astype(str), return_counts=True)
@@ -115,6 +121,7 @@ def run_gap(
             "max_gap": float(np.max(gap)),
             "mean_gap": float(np.mean(gap)),
             "ms_per_solve": 1000.0 * times[name] / problem.batch,
+            "median_gap_where_decrease": float(np.median(gap[active])) if active.any() else None,
             "max_violation": float(np.max(sol.violation)),
             "status": dict(zip(statuses.tolist(), counts.tolist())),
         }

@@ -13,7 +13,8 @@ Step sizes are relative to the budget, ``alpha = step * eps`` (foolbox conventio
 ``init`` is ``zero``, ``random`` (uniform in the linf ball, projected) or ``sign``
 (``eps * sign(noise)``, projected); ``restarts > 1`` adds random starts. Every iterate is
 feasible (the exact projection of :class:`ConstraintSet` after every step), every iterate's
-objective is measured, and the best iterate is returned, not the last.
+objective is measured, and the best iterate is returned, not the last; ``dx = 0`` is always a
+candidate, so the answer is never worse than no attack.
 
 Problem (5) is solved the way the paper's *greedy* variant does: Algorithm 1 on every victim subset
 of size ``n_a``, all subsets in one batch, keeping the subset with the lowest objective.
@@ -162,6 +163,11 @@ class PGDSolver(Solver):
             else:
                 y0[block] = _init("random", sub, gen)
         best, best_f = self._descend(problem.objective, rows, cset, y0, K, opts)
+        # dx = 0 is always feasible: never return a point worse than no attack (random or sign starts can be)
+        with torch.no_grad():
+            f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim)).double()[rows]
+        worse = f_zero < best_f
+        best[worse], best_f[worse] = 0.0, f_zero[worse]
         # choose, per batch row, the best over subsets and restarts
         f = best_f.reshape(C * restarts, B)
         pick = f.argmin(0)
