@@ -120,3 +120,13 @@ def test_evaluate_cli_with_a_dynamics_checkpoint(tmp_path, capsys):
     assert out["attack"] == "cmba" and out["max_linf"] <= 0.05 and out["solver"] == "pgd"
     assert main([*args[:-2], "--solver-options", '{"stepz": 5}']) == 2
     assert "has no option 'stepz'" in capsys.readouterr().err
+
+
+def test_best_fixed_picks_the_set_with_the_lowest_mean_return():
+    from cmba_opt.experiments.variants import best_fixed
+
+    task = get_task("HalfCheetah-2x3")
+    team, dyn = small_models(task)
+    best, results = best_fixed(task, team, dyn, eps=0.2, episodes=2, max_steps=10, solver_options={"steps": 3})
+    assert set(results) == {(0,), (1,)}
+    assert results[best].mean_return == min(r.mean_return for r in results.values())

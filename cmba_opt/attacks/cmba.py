@@ -15,7 +15,7 @@ backend by name (``pgd``, ``casadi``, ``miqp``):
   set with the chosen solver (``pgd`` by default).
 
 (The paper's *best fixed* variant is a choice between fixed-set evaluations, made where episodes
-are run: :func:`cmba_opt.experiments.best_fixed`.)
+are run: :func:`cmba_opt.experiments.variants.best_fixed`.)
 """
 
 from __future__ import annotations
