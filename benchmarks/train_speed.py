@@ -103,14 +103,14 @@ def time_updates(learner, buffer: ReplayBuffer, batch: int, n: int) -> float:
     return (time.perf_counter() - t0) / n * 1e3
 
 
-def loop_speed(task: TaskSpec, steps: int) -> float:
+def loop_speed(task: TaskSpec, steps: int, hidden: tuple[int, ...]) -> float:
     """Env steps/s of the real training loop (default config) over ``steps`` steps after learning starts."""
     import tempfile
     from pathlib import Path
 
     from cmba_opt.agents.maddpg import train
 
-    cfg = TrainConfig(learning_starts=1000, eval_every=10**9, checkpoint_every=10**9)
+    cfg = TrainConfig(learning_starts=1000, eval_every=10**9, checkpoint_every=10**9, hidden=hidden)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         train(task, steps=1000, seed=0, out=Path(tmp), config=cfg, progress=False)
@@ -128,9 +128,10 @@ def main() -> None:
     p.add_argument("--updates", type=int, default=100)
     p.add_argument("--loop-steps", type=int, default=4000, help="0 to skip the training-loop measurement")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="actor hidden widths")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {args.threads} thread(s)")
+    print(f"torch {torch.__version__}, {args.threads} thread(s), actors {args.hidden}, critics (256, 256)")
     for name in args.tasks:
         task = get_task(name)
         rng = np.random.default_rng(0)
@@ -140,14 +141,14 @@ def main() -> None:
                     rng.standard_normal(task.state_dim), False)
         print(f"{name}: env {env_speed(task):.0f} steps/s")
         for batch in args.batch:
-            cfg = TrainConfig(batch_size=batch)
+            cfg = TrainConfig(batch_size=batch, hidden=tuple(args.hidden))
             torch.manual_seed(0)
             tb = time_updates(Learner(task, cfg), buf, batch, args.updates)
             tp = time_updates(PlainMATD3(task, cfg), buf, batch, args.updates)
             print(f"  batch {batch}: batched {tb:.2f} ms/update ({1e3 / tb:.0f} updates/s), "
                   f"plain {tp:.2f} ms/update ({1e3 / tp:.0f} updates/s), speed-up x{tp / tb:.2f}")
         if args.loop_steps:
-            print(f"  training loop (default config): {loop_speed(task, args.loop_steps):.0f} env steps/s")
+            print(f"  training loop (default config, these actors): {loop_speed(task, args.loop_steps, tuple(args.hidden)):.0f} env steps/s")
 
 
 if __name__ == "__main__":

@@ -22,11 +22,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from cmba_opt.attacks.base import Attack, victim_columns
 from cmba_opt.attacks.noise import NoAttack
 from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.sets import lp_norm
 from cmba_opt.tasks import TaskSpec
 
 NORMS = ("l1", "l2", "linf")
@@ -105,13 +107,7 @@ def _stack_obs(task: TaskSpec, obs: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def _norm_np(x: np.ndarray, p: object) -> np.ndarray:
-    if x.shape[-1] == 0:
-        return np.zeros(x.shape[:-1])
-    if p == 1:
-        return np.abs(x).sum(-1)
-    if p == 2:
-        return np.sqrt((x * x).sum(-1))
-    return np.abs(x).max(-1)
+    return lp_norm(torch.from_numpy(np.ascontiguousarray(x)), p).numpy()
 
 
 def evaluate(
