@@ -117,6 +117,7 @@ class CasadiSolver(Solver):
                 "ipopt.max_iter": int(opts["max_iter"]),
                 "ipopt.tol": float(opts["tol"]),
                 "ipopt.hessian_approximation": opts["hessian"],
+                "ipopt.bound_relax_factor": 0.0,  # IPOPT relaxes bounds by 1e-8 by default: keep dx in the box
             }
         elif opts["method"] == "sqpmethod":
             sopts = {
