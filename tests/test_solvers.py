@@ -63,3 +63,33 @@ def test_solver_contract():
         get_solver("gurobi")
     with pytest.raises(CmbaError, match="initial point"):
         get_solver("pgd").solve(known.problem, initial=np.zeros((1, 3)))
+
+
+def test_finalize_rechecks_every_answer():
+    """A backend's bad answers are caught outside it: non-finite, wrong victim count, infeasible."""
+    from typing import ClassVar
+
+    from cmba_opt.solvers.base import FAILED, REPAIRED, Solver
+    from tests.known_optima import selection
+
+    class Sloppy(Solver):
+        name: ClassVar[str] = "sloppy"
+        problems: ClassVar[frozenset[str]] = frozenset({"selection"})
+
+        def _solve(self, problem, initial, opts):
+            B, n = problem.batch, problem.task.n_agents
+            dx = np.full((B, problem.task.obs_dim), 5.0)  # far outside the budget
+            dx[0] = np.nan
+            victims = np.zeros((B, n), dtype=bool)
+            victims[:, :2] = True  # n_a = 2: right count ...
+            victims[1, 2] = True  # ... except row 1, which takes three
+            return {"dx": dx, "status": np.array(["solved"] * B, dtype=object), "victims": victims}
+
+    known = selection("inf")
+    sol = Sloppy().solve(known.problem)
+    assert sol.status[0] == FAILED and sol.status[1] == FAILED
+    assert np.all(sol.dx[:2] == 0.0)
+    # rows 2.. (if any) are projected back into the budget, never used as given
+    assert np.all(sol.violation <= 1e-9 * max(1.0, float(known.problem.eps.max())))
+    if sol.batch > 2:
+        assert set(sol.status[2:]) == {REPAIRED}

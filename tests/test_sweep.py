@@ -43,6 +43,14 @@ def test_spec_expansion_dedupes_and_validates(tmp_path):
     p.write_text(SPEC.replace("seeds", "sedes"))
     with pytest.raises(CmbaError, match="unknown \\[\\[grid\\]\\] key 'sedes'"):
         load_spec(p)
+    p.write_text(SPEC.replace("victims = [[0], [1]]", "victims = [0, 1]"))
+    with pytest.raises(CmbaError, match="list of lists"):
+        cells(load_spec(p))
+    p.write_text(SPEC.replace('"uniform"', '"unifrom"'))
+    with pytest.raises(CmbaError, match="unknown attack 'unifrom'"):
+        cells(load_spec(p))
+    p.write_text(SPEC.replace("eps = [0.05, 0.2]", "eps = [0.05, 0.05, 0.2]").replace('norms = ["inf"]', 'norms = ["inf", "linf"]'))
+    assert len(cells(load_spec(p))) == 1 + 2 * 2 * 2  # the same cell spelled twice runs once
     p.write_text("[[grid\n")
     with pytest.raises(CmbaError, match="not valid TOML"):
         load_spec(p)
@@ -70,13 +78,13 @@ def test_killed_sweep_resumes_without_loss_or_doubles(tmp_path):
     total_cells = len(cells(load_spec(spec)))
     assert 0 < part < 2 * total_cells and part % 2 == 0  # whole cells only
     counts = run_sweep(load_spec(spec), store, workers=1, progress=False)
-    assert counts["skipped"] == part // 2 and counts["run"] == total_cells - part // 2
+    assert counts["skipped"] == part // 2 and counts["run"] == total_cells - part // 2 and counts["failed"] == 0
     resumed = store.rows()
     assert len(resumed) == 2 * total_cells == len({(r["config_hash"], r["episode"]) for r in resumed})
     fresh = ResultStore(tmp_path / "fresh.sqlite")
     run_sweep(load_spec(spec), fresh, workers=2, progress=False)
     assert _key(fresh.rows()) == _key(resumed)  # same numbers as an uninterrupted run
-    assert run_sweep(load_spec(spec), store, workers=1, progress=False) == {"run": 0, "skipped": total_cells}
+    assert run_sweep(load_spec(spec), store, workers=1, progress=False) == {"run": 0, "skipped": total_cells, "failed": 0}
     out = store.export_csv(tmp_path / "r.csv")
     assert out.read_text().count("\n") == 1 + 2 * total_cells
 

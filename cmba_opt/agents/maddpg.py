@@ -493,6 +493,8 @@ def ship(task: TaskSpec, run_dir: Path, *, episodes: int = 16, seed: int = 0,
         "clean_return": mean, "clean_return_std": std, "clean_eval": {"episodes": episodes, "seed": seed},
         "candidates_clean_return": {c: v[0] for c, v in scores.items()},
     })
+    if run_cfg.get("history"):  # config changes made by hand between resumes
+        meta["run_history"] = run_cfg["history"]
     path = Team(task, list(team.actors)).save(ZOO_DIR / task.name / "agents", meta=meta)
     return {"path": str(path), "source": best, "steps": meta.get("steps"), "clean_return": mean, "clean_std": std,
             "candidates": {c: v[0] for c, v in scores.items()}}

@@ -83,12 +83,17 @@ class CMBAAttack(Attack):
         self.name = "cmba" if selection == "fixed" else f"cmba-{selection}"
 
     def reset(self, n_episodes: int, rng: np.random.Generator) -> None:
-        if self.selection == "learned" and (self.theta_persist != "run" or self._theta is None):
-            self._theta = self._fresh_theta(n_episodes, rng)
+        if self.selection == "learned" and self.theta_persist != "step":
+            stale = self._theta is None or next(iter(self._theta.values())).shape[0] != n_episodes
+            if self.theta_persist == "episode" or stale:
+                self._theta = self._fresh_theta(n_episodes, rng)
         self._n_episodes = n_episodes
 
     def _fresh_theta(self, rows: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         return init_theta(rows, self.task.state_dim, self.task.n_agents, (200, 200), int(rng.integers(2**31)))
+
+    def _pgd_options(self) -> dict[str, Any]:
+        return self.solver_options if self.solver_name == "pgd" else {}
 
     def _kw(self) -> dict[str, Any]:
         return {"eps": self.eps, "norm": self.norm, "target": self.target, "budget": self.budget}
@@ -111,7 +116,10 @@ class CMBAAttack(Attack):
             sol = self.solver.solve(problem, **self.solver_options)
         elif self.selection == "exact":
             problem = VictimSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
-            chosen = self._checker.solve(problem).victims
+            chosen = self._checker.solve(problem, bound=False).victims
+            lost = chosen.sum(1) != self.n_victims
+            if lost.any():  # the checker failed on these rows: fall back to the greedy set
+                chosen[lost] = get_solver("pgd").solve(problem, **self._pgd_options()).victims[lost]
             sol = self.solver.solve(problem.restricted(chosen), **self.solver_options)
         else:  # learned
             problem = LearnedSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())

@@ -29,7 +29,7 @@ import numpy as np
 from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
 from cmba_opt.formulations.problems import FixedVictimProblem, LearnedSelectionProblem, VictimSelectionProblem
-from cmba_opt.solvers import get_solver, solver_names
+from cmba_opt.solvers import SOLVERS, get_solver, solver_names
 from cmba_opt.tasks import TaskSpec
 
 
@@ -87,7 +87,10 @@ def run_gap(
     names = backends or solver_names()
     options = options or {}
     sols, times = {}, {}
+    installed = {cls.name for cls in SOLVERS if cls.is_installed()}
     for name in names:
+        if backends is None and name not in installed:
+            continue  # the default list skips what is not installed; a named backend must be there
         solver = get_solver(name)
         if not solver.can_solve(problem):
             continue
@@ -96,9 +99,15 @@ def run_gap(
         times[name] = time.perf_counter() - t0
     if not sols:
         raise CmbaError(f"no backend among {names} can solve this problem")
+    learned = None
+    if kind == "selection":
+        learned_problem = LearnedSelectionProblem.build(task, team, dynamics, obs, st, n_victims=spec, **common)
+        t0 = time.perf_counter()
+        learned = get_solver("pgd").solve(learned_problem, **options.get("pgd", {}))
+        t_learned = time.perf_counter() - t0
     f0 = next(iter(sols.values())).objective_clean
-    fs = np.stack([s.objective for s in sols.values()])
-    f_best = fs.min(0)
+    fs = np.stack([s.objective for s in sols.values()] + ([learned.objective] if learned is not None else []))
+    f_best = fs.min(0)  # the best any method found, Algorithm 3 included
     denom = np.maximum(f0 - f_best, 1e-6 * np.abs(f0) + 1e-12)
     out: dict[str, Any] = {
         "task": task.name,
@@ -127,10 +136,6 @@ def run_gap(
         }
     if kind == "selection":
         sets = {name: sol.victims for name, sol in sols.items()}
-        learned_problem = LearnedSelectionProblem.build(task, team, dynamics, obs, st, n_victims=spec, **common)
-        t0 = time.perf_counter()
-        learned = get_solver("pgd").solve(learned_problem, **options.get("pgd", {}))
-        t_learned = time.perf_counter() - t0
         sets["learned"] = learned.victims
         gl = (learned.objective - f_best) / denom
         out["learned"] = {"median_gap": float(np.median(gl)), "max_gap": float(np.max(gl)),

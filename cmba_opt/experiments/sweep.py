@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore, config_hash
+from cmba_opt.formulations.sets import check_eps, parse_norm
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "seeds"}
 SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget"}
@@ -52,7 +53,7 @@ def _file_sha(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
-def model_id(kind: str, spec: str, task_name: str) -> str:
+def model_id(kind: str, spec: str, task_name: str, fresh: bool = False) -> str:
     """``spec@sha`` of the weights file an agents/dynamics spec resolves to (``random`` stays as is)."""
     from cmba_opt.agents.zoo import ZOO_DIR
 
@@ -62,7 +63,8 @@ def model_id(kind: str, spec: str, task_name: str) -> str:
     f = stem.with_suffix(".safetensors")
     if not f.exists():
         raise CmbaError(f"{kind} {spec!r} for {task_name}: {f} does not exist")
-    return f"{spec}@{_file_sha(str(f))}"
+    sha = hashlib.sha256(f.read_bytes()).hexdigest()[:16] if fresh else _file_sha(str(f))
+    return f"{spec}@{sha}"
 
 
 def load_spec(path: str | Path) -> dict[str, Any]:
@@ -101,9 +103,11 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             "solver": g.get("solver", ["pgd"]),
             "seed": g.get("seeds", [0]),
         }
+        _check_grid(lists)
         for values in itertools.product(*lists.values()):
             c = dict(zip(lists, values))
-            c["norm"] = str(c["norm"])
+            c["norm"] = str(parse_norm(c["norm"]))
+            c["eps"] = float(check_eps(c["eps"]))
             c["victims"] = sorted(int(v) for v in c["victims"])
             if c["attack"] != "cmba":
                 c["solver"] = c["selection"] = None
@@ -119,6 +123,32 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
                 seen.add(key)
                 out.append(cell)
     return out
+
+
+def _check_grid(lists: dict[str, list]) -> None:
+    """Reject bad names and shapes before anything runs (a worker would fail much later)."""
+    from cmba_opt.attacks import ATTACKS
+    from cmba_opt.attacks.cmba import SELECTIONS
+    from cmba_opt.solvers import solver_names
+    from cmba_opt.tasks import get_task
+
+    for key, value in lists.items():
+        if not isinstance(value, list):
+            raise CmbaError(f"[[grid]] {key} must be a list, got {value!r}")
+    for v in lists["victims"]:
+        if not isinstance(v, list):
+            raise CmbaError(f"[[grid]] victims must be a list of lists of agent indices, e.g. [[0], [1, 2]]; got {v!r}")
+    for t in lists["task"]:
+        get_task(t)
+    for a in lists["attack"]:
+        if a not in ATTACKS:
+            raise CmbaError(f"unknown attack {a!r} in the sweep spec: choose from {', '.join(ATTACKS)}")
+    for sel in lists["selection"]:
+        if sel not in SELECTIONS:
+            raise CmbaError(f"unknown selection {sel!r} in the sweep spec: choose from {', '.join(SELECTIONS)}")
+    for sol in lists["solver"]:
+        if sol not in solver_names():
+            raise CmbaError(f"unknown solver {sol!r} in the sweep spec: choose from {', '.join(solver_names())}")
 
 
 def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
@@ -141,8 +171,11 @@ def run_cell(cell: dict[str, Any]) -> list[dict[str, Any]]:
 
     torch.set_num_threads(1)
     task = get_task(cell["task"])
-    team = load_agents(cell["agents"].split("@")[0], task)
-    dyn = load_dynamics(cell["dynamics"].split("@")[0], task) if cell["attack"] == "cmba" else None
+    for kind in ("agents", "dynamics"):  # the files must still be the ones the cell was planned with
+        if cell[kind] and "@" in cell[kind] and model_id(kind, cell[kind].rsplit("@", 1)[0], cell["task"], fresh=True) != cell[kind]:
+            raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")
+    team = load_agents(cell["agents"].rsplit("@", 1)[0], task)
+    dyn = load_dynamics(cell["dynamics"].rsplit("@", 1)[0], task) if cell["attack"] == "cmba" else None
     victims = tuple(cell["victims"]) or (0,)
     attack = make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"], victims=victims,
                          budget=cell["budget"], team=team, dynamics=dyn, solver=cell["solver"] or "pgd",
@@ -156,17 +189,18 @@ def run_cell(cell: dict[str, Any]) -> list[dict[str, Any]]:
     eps_tol = 1e-9 * max(1.0, cell["eps"])
     rows = []
     stats = {k: per_ep(v, np.mean) for k, v in res.solver_stats.items()}
+    mx = {k: per_ep(v, np.max) for k, v in res.norms.items()}
+    viol, obj = per_ep(res.budget_violation, np.max), per_ep(res.objective, np.mean)
     for k in range(cell["episodes"]):
         rows.append({
             "episode": k, "task": cell["task"], "attack": cell["attack"], "solver": cell["solver"],
             "selection": cell["selection"], "eps": cell["eps"], "norm": cell["norm"], "victims": cell["victims"],
             "n_victims": cell["n_victims"], "seed": cell["seed"], "agents": cell["agents"], "dynamics": cell["dynamics"],
             "return": float(res.returns[k]), "length": int(res.lengths[k]),
-            "max_l1": per_ep(res.norms["l1"], np.max)[k], "max_l2": per_ep(res.norms["l2"], np.max)[k],
-            "max_linf": per_ep(res.norms["linf"], np.max)[k],
-            "max_budget_violation": per_ep(res.budget_violation, np.max)[k],
+            "max_l1": mx["l1"][k], "max_l2": mx["l2"][k], "max_linf": mx["linf"][k],
+            "max_budget_violation": viol[k],
             "steps_over_budget": int(np.nansum(res.budget_violation[k] > eps_tol)),
-            "mean_objective": per_ep(res.objective, np.mean)[k],
+            "mean_objective": obj[k],
             "mean_solver_ms": stats.get("solver_ms", [None] * cell["episodes"])[k],
             "mean_iterations": stats.get("iterations", [None] * cell["episodes"])[k],
         })  # fmt: skip
@@ -197,10 +231,14 @@ def run_sweep(
         else:
             todo.append(full)
     bar = tqdm(total=len(todo), desc="sweep cells", disable=not progress)
+    failures: list[tuple[dict[str, Any], str]] = []
     if executor == "local":
         if workers <= 1:
             for cell in todo:
-                store.add_cell(cell, runner(cell))
+                try:
+                    store.add_cell(cell, runner(cell))
+                except Exception as exc:
+                    failures.append((cell, f"{type(exc).__name__}: {exc}"))
                 bar.update(1)
         else:
             import multiprocessing as mp
@@ -208,7 +246,10 @@ def run_sweep(
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
                 futures = {pool.submit(runner, cell): cell for cell in todo}
                 for fut in as_completed(futures):
-                    store.add_cell(futures[fut], fut.result())
+                    try:
+                        store.add_cell(futures[fut], fut.result())
+                    except Exception as exc:  # one bad cell must not cost the others their results
+                        failures.append((futures[fut], f"{type(exc).__name__}: {exc}"))
                     bar.update(1)
     elif executor == "ray":
         try:
@@ -222,9 +263,15 @@ def run_sweep(
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                store.add_cell(pending.pop(ref), ray.get(ref))
+                cell = pending.pop(ref)
+                try:
+                    store.add_cell(cell, ray.get(ref))
+                except Exception as exc:
+                    failures.append((cell, f"{type(exc).__name__}: {exc}"))
                 bar.update(1)
     else:
         raise CmbaError(f"unknown executor {executor!r}: use 'local' or 'ray'")
     bar.close()
-    return {"run": len(todo), "skipped": skipped}
+    for cell, msg in failures:
+        print(f"cell failed ({cell['task']} {cell['attack']} eps={cell['eps']} victims={cell['victims']}): {msg}")
+    return {"run": len(todo) - len(failures), "skipped": skipped, "failed": len(failures)}

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import ClassVar, Literal
 
 import numpy as np
@@ -138,11 +139,15 @@ class AttackProblem:
         return np.arange(task.state_dim), full, wf
 
     # ------------------------------------------------------------------ the objective
+    @cached_property
+    def _tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """float32 copies of ``obs``, ``state`` and the target, made once (PGD evaluates K + 1 times)."""
+        return (torch.as_tensor(self.obs, dtype=torch.float32), torch.as_tensor(self.state, dtype=torch.float32),
+                torch.as_tensor(self.target_value, dtype=torch.float32))  # fmt: skip
+
     def objective(self, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``d(f_d(s, pi(o + dx)), s_target)`` for ``dx`` ``(R, D)``; row r uses batch row ``rows[r]``."""
-        o = torch.as_tensor(self.obs, dtype=torch.float32)
-        s = torch.as_tensor(self.state, dtype=torch.float32)
-        t = torch.as_tensor(self.target_value, dtype=torch.float32)
+        o, s, t = self._tensors
         if rows is not None:
             o, s, t = o[rows], s[rows], t[rows]
         a = self.team(o + dx.to(torch.float32))
@@ -210,6 +215,8 @@ class FixedVictimProblem(AttackProblem):
         """``victims``: agent indices (the same for every row) or a mask ``(B, n)``."""
         o, s, target = cls._common(task, team, dynamics, obs, state, target)
         mask = np.asarray(victims)
+        if mask.dtype != bool and mask.ndim > 1:
+            raise CmbaError("victims must be agent indices (one set for every row) or a boolean mask (B, n)")
         if mask.dtype != bool:
             mask = np.zeros(task.n_agents, dtype=bool)
             mask[list(task.check_victims(tuple(int(v) for v in np.asarray(victims).reshape(-1))))] = True
@@ -265,6 +272,8 @@ class VictimSelectionProblem(AttackProblem):
             m = np.zeros(self.task.n_agents, dtype=bool)
             m[list(subset)] = True
             mask = np.broadcast_to(m, (self.batch, self.task.n_agents))
+        if mask.shape != (self.batch, self.task.n_agents) or not mask.any(-1).all():
+            raise CmbaError(f"victim mask must be ({self.batch}, {self.task.n_agents}) with a victim in every row")
         cset = _cset(self.task, self.obs, self.cset.eps.numpy(), self.norm, mask, self.cset.budget)
         return FixedVictimProblem(
             self.task, self.team, self.dynamics, self.obs, self.state, self.target, cset,

@@ -3,9 +3,10 @@
 A backend declares what it solves as class attributes (``problems``, ``norms``), its options with
 defaults (``options``), and implements ``_solve``. :meth:`Solver.solve` rejects unknown options
 (naming the solver and the option), times the call, and then re-checks every answer outside the
-backend: the violation of the constraint set is measured, an infeasible answer is projected back
-onto the set (status ``repaired``), the victim count of problem (5) is enforced, and the
-objective is recomputed with :meth:`AttackProblem.value`.
+backend: a row whose answer is not finite, or (problems (5)/(7)) does not perturb exactly ``n_a``
+agents, is ``failed`` and gets ``dx = 0``; the violation of the constraint set is measured and an
+infeasible answer is projected back onto the set (status ``repaired``, and ``extra["repaired"]``);
+the objective is recomputed with :meth:`AttackProblem.value`.
 """
 
 from __future__ import annotations
@@ -95,21 +96,27 @@ class Solver(ABC):
     def _finalize(self, problem: AttackProblem, raw: dict[str, Any], wall: float) -> Solution:
         dx = np.asarray(raw["dx"], dtype=np.float64).copy()
         status = np.asarray(raw["status"], dtype=object).copy()
-        victims = np.asarray(raw.get("victims", problem.cset.victims.numpy()), dtype=bool)
-        bad = ~np.all(np.isfinite(dx), axis=1)
-        dx[bad] = 0.0
-        status[bad] = FAILED
-        # the victims of the answer: zero every other agent (problem (5)/(7) answers carry their set)
+        # the answer's victims, never outside the problem's own mask
+        victims = np.asarray(raw.get("victims", problem.cset.victims.numpy()), dtype=bool) & problem.cset.victims.numpy()
+        n_victims = getattr(problem, "n_victims", None)
+        if problem.kind != "fixed" and n_victims is not None:
+            status[victims.sum(1) != n_victims] = FAILED  # problem (5)/(7) answers perturb exactly n_a agents
+        status[~np.all(np.isfinite(dx), axis=1)] = FAILED
+        failed = status == FAILED
+        dx[failed] = 0.0  # a failed answer is no attack
         cols = np.repeat(victims, problem.task.obs_dims, axis=1)
         dx[~cols] = 0.0
         cset = problem.cset.restrict(victims)
         viol = cset.violation(torch.from_numpy(dx)).numpy()
         tol = FEAS_TOL * np.maximum(problem.eps, 1.0)
-        over = viol > tol
-        if np.any(over):
-            dx[over] = cset.subset(torch.from_numpy(np.flatnonzero(over))).project(torch.from_numpy(dx[over])).numpy()
-            status[over] = REPAIRED
+        repaired = viol > tol
+        if np.any(repaired):
+            rows = torch.from_numpy(np.flatnonzero(repaired))
+            dx[repaired] = cset.subset(rows).project(torch.from_numpy(dx[repaired])).numpy()
+            status[repaired & ~failed] = REPAIRED
             viol = cset.violation(torch.from_numpy(dx)).numpy()
+        extra = dict(raw.get("extra", {}))
+        extra["repaired"] = repaired
         return Solution(
             solver=self.name,
             dx=dx,
@@ -120,5 +127,5 @@ class Solver(ABC):
             wall_time=wall,
             violation=viol,
             victims=victims,
-            extra=dict(raw.get("extra", {})),
+            extra=extra,
         )

@@ -60,12 +60,13 @@ class CasadiSolver(Solver):
     # ------------------------------------------------------------------ building
     def _build(self, problem: AttackProblem, victims: tuple[int, ...], opts: dict[str, Any]):
         key = (
-            id(problem.team), id(problem.dynamics), problem.task.name, victims, problem.norm, problem.cset.budget,
+            id(problem.team), id(problem.dynamics), problem.task.name, problem.task.agent_obsk, victims, problem.norm, problem.cset.budget,
             tuple(problem.target_index.tolist()), problem.target_weight.tobytes(),
             opts["method"], opts["max_iter"], opts["tol"], opts["hessian"],
         )  # fmt: skip
-        if key in self._cache:
-            return self._cache[key]
+        hit = self._cache.get(key)
+        if hit is not None and hit[-1][0] is problem.team and hit[-1][1] is problem.dynamics:
+            return hit[:-1]  # the entry keeps the models alive, so their ids cannot be reused by other objects
         import casadi as ca
 
         task = problem.task
@@ -135,10 +136,12 @@ class CasadiSolver(Solver):
             }
         else:
             raise CmbaError(f"casadi option method={opts['method']!r} is not 'ipopt' or 'sqpmethod'")
+        if opts["hessian"] not in ("limited-memory", "exact"):
+            raise CmbaError(f"casadi option hessian={opts['hessian']!r} is not 'limited-memory' or 'exact'")
         solver = ca.nlpsol(f"cmba_{len(self._cache)}", opts["method"], nlp, sopts)
         cols = np.concatenate([np.arange(sl[i].start, sl[i].stop) for i in victims])
         built = (solver, cols, nv, len(blocks))
-        self._cache[key] = built
+        self._cache[key] = (*built, (problem.team, problem.dynamics))
         return built
 
     # ------------------------------------------------------------------ solving
@@ -193,7 +196,14 @@ class CasadiSolver(Solver):
             cands = []
             for sub in subsets:
                 dx, st, it = self._solve_rows(problem, np.arange(B), sub, initial, opts)
-                cands.append((problem.value(dx), dx, st, it, sub))
+                mask = np.zeros((B, n), dtype=bool)
+                mask[:, list(sub)] = True
+                ok = np.all(np.isfinite(dx), axis=1) & (st != FAILED)
+                dx = np.where(ok[:, None], dx, 0.0)
+                # compare the subsets on feasible points: IPOPT may stop slightly outside the norm ball
+                dx = problem.cset.restrict(mask).project(torch.from_numpy(dx)).numpy()
+                f = problem.value(dx)
+                cands.append((np.where(ok & np.isfinite(f), f, np.inf), dx, st, it, sub))
             f = np.stack([c[0] for c in cands])  # (C, B)
             pick = f.argmin(0)
             dx = np.stack([cands[c][1][b] for b, c in enumerate(pick)])

@@ -126,16 +126,16 @@ class MIQPSolver(Solver):
         if opts["linearize_at"] == "initial" and initial is None:
             raise CmbaError("miqp with linearize_at='initial' needs an initial point (the incumbent)")
         task, B, n = problem.task, problem.batch, problem.task.n_agents
-        at = initial if opts["linearize_at"] == "initial" else np.zeros_like(problem.obs)
-        A, bvec = linearize(problem, at)
-        k = A.shape[1]
-        qp = self._qp(problem, k)
-        colowner = task.obs_agent_ids
         method = opts["method"]
         if method == "auto":
             method = "enumerate" if n <= ENUMERATE_MAX_AGENTS else "miqp"
         if method not in ("enumerate", "miqp"):
             raise CmbaError(f"miqp option method={opts['method']!r} is not 'auto', 'enumerate' or 'miqp'")
+        at = initial if opts["linearize_at"] == "initial" else np.zeros_like(problem.obs)
+        A, bvec = linearize(problem, at)
+        k = A.shape[1]
+        qp = self._qp(problem, k)
+        colowner = task.obs_agent_ids
         if isinstance(problem, VictimSelectionProblem):
             subsets = list(itertools.combinations(range(n), problem.n_victims))
         else:
@@ -159,13 +159,17 @@ class MIQPSolver(Solver):
                 continue
             if method == "enumerate":
                 best = (np.inf, None, FAILED, None)
+                all_ok = True
                 for c, sub in enumerate(subsets):
                     keep = np.isin(colowner, sub)
                     x, val, st = qp.solve(A[b], bvec[b], np.where(keep, lo, 0.0), np.where(keep, hi, 0.0), e)
                     per_subset[b, c] = val
+                    all_ok &= st == OPTIMAL
                     if val < best[0]:
                         best = (val, x, st, sub)
                 val, x, st, sub = best
+                if st == OPTIMAL and not all_ok:  # a subset failed: the exhaustion certifies nothing
+                    st = INACCURATE
             else:
                 x, val, st, sub = self._miqp_row(problem, A[b], bvec[b], lo, hi, e)
             if x is not None:
@@ -182,7 +186,8 @@ class MIQPSolver(Solver):
 
     # ------------------------------------------------------------------ MIQP and its relaxation
     def _mixed(self, problem: AttackProblem, k: int, boolean: bool):
-        key = (problem.task.obs_dim, k, problem.norm, tuple(self._blocks(problem)), problem.n_victims, boolean)
+        key = (problem.task.name, problem.task.agent_obsk, k, problem.norm, tuple(self._blocks(problem)),
+               problem.n_victims, boolean)  # fmt: skip
         if key in self._miqps:
             return self._miqps[key]
         import cvxpy as cp
@@ -208,6 +213,8 @@ class MIQPSolver(Solver):
     def _miqp_row(self, problem, A, b, lo, hi, e):
         import cvxpy as cp
 
+        if "SCIP" not in cp.installed_solvers():
+            raise CmbaError("miqp method='miqp' needs SCIP: pip install pyscipopt (or use method='enumerate')")
         prob, pA, pb, plo, phi, peps, x, w = self._mixed(problem, A.shape[0], True)
         pA.value, pb.value, plo.value, phi.value, peps.value = A, b, lo, hi, e
         try:
@@ -228,4 +235,4 @@ class MIQPSolver(Solver):
             prob.solve(solver=cp.CLARABEL)
         except cp.SolverError:
             return np.nan
-        return float(prob.value) if prob.status in ("optimal", "optimal_inaccurate") else np.nan
+        return float(prob.value) if prob.status == "optimal" else np.nan  # an inaccurate solve bounds nothing

@@ -135,6 +135,8 @@ class PGDSolver(Solver):
             raise CmbaError(f"pgd needs steps >= 0 and restarts >= 1, got steps={K}, restarts={restarts}")
         gen = torch.Generator().manual_seed(int(opts["seed"]))
         if isinstance(problem, LearnedSelectionProblem):
+            if restarts != 1:
+                raise CmbaError("pgd on the learned-selection problem (7) takes no restarts (theta carries the state)")
             return self._learned(problem, initial, opts, gen)
         B, n = problem.batch, problem.task.n_agents
         if isinstance(problem, VictimSelectionProblem):
@@ -242,6 +244,10 @@ class PGDSolver(Solver):
             g = torch.where(free, yt.grad.double(), 0.0)
             theta_opt.step()
             y = cset.project(y - alpha * direction(g))
+        with torch.no_grad():  # dx = 0 on the top-n_a agents of the initial W is a candidate too
+            f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim)).double()
+        zero = (f_zero < best_f).numpy()
+        best[zero] = 0.0
         return {
             "dx": best.numpy(),
             "status": np.full(B, MAX_ITER, dtype=object),
