@@ -5,10 +5,10 @@
 
 ``g`` is the shared :class:`cmba_opt.nn.MLP` (paper: 3 hidden layers of 1000 ReLU units) with the
 input normalisation (per-dimension mean/std of ``[s, a]``) and output normalisation (mean/std of
-the target, ``s' - s`` or ``s'``) inside the model. Predicting the difference is the better choice
-on these tasks: the state moves little per step (dt = 0.05 s for HalfCheetah, 0.008 s x 5 for
-Walker2d), so the delta target has a far smaller range and the network spends no capacity copying
-``s`` (measured in ``docs/dynamics.md``).
+the target, ``s' - s`` or ``s'``) inside the model. Predicting the difference is the default because
+it is better on the target indices the attack uses: on HalfCheetah-2x3 after one epoch on the same
+data, target nmse 0.0028 (delta) against 0.0047 (absolute), with all-dimension nmse 0.0242 against
+0.0228 (``docs/dynamics.md``).
 """
 
 from __future__ import annotations
