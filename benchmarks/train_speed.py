@@ -137,18 +137,27 @@ def main() -> None:
         rng = np.random.default_rng(0)
         buf = ReplayBuffer(20_000, task.state_dim, task.act_dim)
         for _ in range(20_000):
-            buf.add(rng.standard_normal(task.state_dim), rng.uniform(-1, 1, task.act_dim), 1.0,
-                    rng.standard_normal(task.state_dim), False)
+            buf.add(
+                rng.standard_normal(task.state_dim),
+                rng.uniform(-1, 1, task.act_dim),
+                1.0,
+                rng.standard_normal(task.state_dim),
+                False,
+            )
         print(f"{name}: env {env_speed(task):.0f} steps/s")
         for batch in args.batch:
             cfg = TrainConfig(batch_size=batch, hidden=tuple(args.hidden))
             torch.manual_seed(0)
             tb = time_updates(Learner(task, cfg), buf, batch, args.updates)
             tp = time_updates(PlainMATD3(task, cfg), buf, batch, args.updates)
-            print(f"  batch {batch}: batched {tb:.2f} ms/update ({1e3 / tb:.0f} updates/s), "
-                  f"plain {tp:.2f} ms/update ({1e3 / tp:.0f} updates/s), speed-up x{tp / tb:.2f}")
+            print(
+                f"  batch {batch}: batched {tb:.2f} ms/update ({1e3 / tb:.0f} updates/s), "
+                f"plain {tp:.2f} ms/update ({1e3 / tp:.0f} updates/s), speed-up x{tp / tb:.2f}"
+            )
         if args.loop_steps:
-            print(f"  training loop (default config, these actors): {loop_speed(task, args.loop_steps, tuple(args.hidden)):.0f} env steps/s")
+            print(
+                f"  training loop (default config, these actors): {loop_speed(task, args.loop_steps, tuple(args.hidden)):.0f} env steps/s"
+            )
 
 
 if __name__ == "__main__":

@@ -14,8 +14,15 @@ from cmba_opt.agents.maddpg import Learner, TrainConfig, train
 from cmba_opt.agents.team import Team
 from cmba_opt.tasks import get_task
 
-SMALL = dict(hidden=(32, 32), critic_hidden=(32, 32), batch_size=32, learning_starts=300, eval_every=500,
-             checkpoint_every=500, eval_episodes=1)
+SMALL = dict(
+    hidden=(32, 32),
+    critic_hidden=(32, 32),
+    batch_size=32,
+    learning_starts=300,
+    eval_every=500,
+    checkpoint_every=500,
+    eval_episodes=1,
+)
 
 
 def _states(task, n=64, seed=0):
@@ -94,11 +101,17 @@ def test_same_seed_same_run(tmp_path):
 def test_plain_maddpg_and_maddpg_gradient_update():
     task = get_task("Walker2d-2x3")
     rng = np.random.default_rng(0)
-    batch = (rng.standard_normal((16, task.state_dim)).astype(np.float32),
-             rng.uniform(-1, 1, (16, task.act_dim)).astype(np.float32), np.ones(16, np.float32),
-             rng.standard_normal((16, task.state_dim)).astype(np.float32), np.zeros(16, np.float32))
-    for cfg in (TrainConfig(td3=False, hidden=(16,), critic_hidden=(16,)),
-                TrainConfig(actor_grad="maddpg", policy_delay=1, hidden=(16,), critic_hidden=(16,))):
+    batch = (
+        rng.standard_normal((16, task.state_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (16, task.act_dim)).astype(np.float32),
+        np.ones(16, np.float32),
+        rng.standard_normal((16, task.state_dim)).astype(np.float32),
+        np.zeros(16, np.float32),
+    )
+    for cfg in (
+        TrainConfig(td3=False, hidden=(16,), critic_hidden=(16,)),
+        TrainConfig(actor_grad="maddpg", policy_delay=1, hidden=(16,), critic_hidden=(16,)),
+    ):
         learner = Learner(task, cfg)
         before = [p.clone() for p in learner.actors.parameters()]
         out = learner.update(*batch)

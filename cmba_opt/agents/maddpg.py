@@ -194,8 +194,9 @@ def _evaluate(task: TaskSpec, team: Team, episodes: int, seed: int) -> np.ndarra
 
         return np.asarray(evaluate(task, team, None, episodes=episodes, seed=seed).returns, dtype=np.float64)
     except Exception as exc:  # a long run must not die because the evaluator is broken or missing
-        warnings.warn(f"project evaluator unavailable ({type(exc).__name__}: {exc}); using the fallback loop",
-                      stacklevel=2)
+        warnings.warn(
+            f"project evaluator unavailable ({type(exc).__name__}: {exc}); using the fallback loop", stacklevel=2
+        )
     env = task.make_env()  # fallback loop: episode e is reset with seed + e
     rets = []
     try:
@@ -463,8 +464,14 @@ def train(
 
 
 # ---------------------------------------------------------------------------- zoo and docs
-def ship(task: TaskSpec, run_dir: Path, *, episodes: int = 16, seed: int = 0,
-         candidates: tuple[str, ...] = ("agents", "team_last")) -> dict[str, Any]:
+def ship(
+    task: TaskSpec,
+    run_dir: Path,
+    *,
+    episodes: int = 16,
+    seed: int = 0,
+    candidates: tuple[str, ...] = ("agents", "team_last"),
+) -> dict[str, Any]:
     """Copy the run's best Team into the zoo (``cmba_opt/zoo/<task>/agents``).
 
     Each candidate Team of ``run_dir`` (best in-training evaluation, last step) is scored with the
@@ -488,20 +495,38 @@ def ship(task: TaskSpec, run_dir: Path, *, episodes: int = 16, seed: int = 0,
     best = max(scores, key=lambda c: scores[c][0])
     mean, std, team = scores[best]
     meta = {k: v for k, v in team.meta.items() if k not in ("models", "format_version", "package_version", "dtype")}
-    meta.update({
-        "kind": "team", "task": task.name, "source_checkpoint": best, "train_seed": run_cfg["seed"],
-        "clean_return": mean, "clean_return_std": std, "clean_eval": {"episodes": episodes, "seed": seed},
-        "candidates_clean_return": {c: v[0] for c, v in scores.items()},
-    })
+    meta.update(
+        {
+            "kind": "team",
+            "task": task.name,
+            "source_checkpoint": best,
+            "train_seed": run_cfg["seed"],
+            "clean_return": mean,
+            "clean_return_std": std,
+            "clean_eval": {"episodes": episodes, "seed": seed},
+            "candidates_clean_return": {c: v[0] for c, v in scores.items()},
+        }
+    )
     if run_cfg.get("history"):  # config changes made by hand between resumes
         meta["run_history"] = run_cfg["history"]
     path = Team(task, list(team.actors)).save(ZOO_DIR / task.name / "agents", meta=meta)
-    return {"path": str(path), "source": best, "steps": meta.get("steps"), "clean_return": mean, "clean_std": std,
-            "candidates": {c: v[0] for c, v in scores.items()}}
+    return {
+        "path": str(path),
+        "source": best,
+        "steps": meta.get("steps"),
+        "clean_return": mean,
+        "clean_std": std,
+        "candidates": {c: v[0] for c, v in scores.items()},
+    }
 
 
-def plot_curve(curve_csv: Path, png: Path, title: str | None = None, label: str = "evaluation, noise-free",
-               others: dict[str, Path] | None = None) -> Path:
+def plot_curve(
+    curve_csv: Path,
+    png: Path,
+    title: str | None = None,
+    label: str = "evaluation, noise-free",
+    others: dict[str, Path] | None = None,
+) -> Path:
     """Learning curve PNG: training-episode returns (light) and noise-free evaluation returns (+- std).
 
     ``others`` maps a label to another run's ``curve.csv`` whose evaluation curve is drawn for comparison.
@@ -514,8 +539,9 @@ def plot_curve(curve_csv: Path, png: Path, title: str | None = None, label: str 
     with Path(curve_csv).open() as f:
         rows = list(csv.DictReader(f))
     tr = np.array([(int(r["step"]), float(r["return"])) for r in rows if r["kind"] == "train"]).reshape(-1, 2)
-    ev = np.array([(int(r["step"]), float(r["return"]), float(r["eval_std"] or 0)) for r in rows
-                   if r["kind"] == "eval"]).reshape(-1, 3)
+    ev = np.array(
+        [(int(r["step"]), float(r["return"]), float(r["eval_std"] or 0)) for r in rows if r["kind"] == "eval"]
+    ).reshape(-1, 3)
     fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=110)
     if len(tr):
         ax.plot(tr[:, 0], tr[:, 1], ".", ms=2, alpha=0.35, color="tab:gray", label="training episode (noisy)")
