@@ -185,7 +185,7 @@ def cmd_train_dynamics(args: argparse.Namespace) -> int:
     dirs = [Path(d) for d in args.data]
     data = load_transitions(dirs, task, limit=args.limit)
     cfg = FitConfig(epochs=args.epochs, batch=args.batch, test_size=args.test_size, seed=args.seed,
-                    predict_delta=not args.absolute)  # fmt: skip
+                    predict_delta=not args.absolute, target_weight=args.target_weight)  # fmt: skip
     info = {"dirs": [str(d) for d in dirs], "samples": int(len(data["s"])), "limit_per_dir": args.limit}
     model = fit(task, data, Path(args.out), cfg, resume=args.resume, progress=not args.no_progress, data_info=info)
     print(json.dumps({"task": task.name, "selected": model.meta.get("selected"), **model.meta["holdout_errors"]}))
@@ -367,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--test-size", type=int, default=20_000)
     d.add_argument("--limit", type=int, default=None, help="use at most this many transitions of each directory")
     d.add_argument("--absolute", action="store_true", help="predict s' itself instead of s' - s")
+    d.add_argument("--target-weight", type=float, default=1.0, help="loss weight of the target indices (default 1)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--resume", action="store_true")
     d.add_argument("--no-progress", action="store_true")

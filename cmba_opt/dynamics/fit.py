@@ -1,7 +1,9 @@
 """Fit f_d (paper eq. (4)): min_w sum_i ||f_d(s_i, a_i; w) - s'_i||^2 with AdamW.
 
 The loss is taken in the model's normalised output space (each output dimension scaled by the
-training-set std of its target), so every state dimension counts alike. Procedure:
+training-set std of its target), so every state dimension counts alike; ``target_weight > 1``
+weights the task's target indices more (the attack's objective reads only those), which Ant-4x2's
+shipped model uses because its 78 contact-force dimensions otherwise take the capacity. Procedure:
 
 1. shuffle the pooled data (D_train ∪ D_random) with ``seed`` and hold out ``test_size`` samples;
 2. choose the learning rate from ``{1, 5} x {1e-5, 1e-4, 1e-3}`` (the paper's grid) by held-out
@@ -44,6 +46,7 @@ class FitConfig:
     predict_delta: bool = True
     hidden: tuple[int, ...] = PAPER_HIDDEN
     seed: int = 0
+    target_weight: float = 1.0  # weight of the task's target indices in the loss (1 = the paper's plain MSE)
 
 
 def _targets(model: DynamicsModel, s: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
@@ -56,17 +59,18 @@ def _normalise(model: DynamicsModel, s: np.ndarray, a: np.ndarray, s2: np.ndarra
     model.net.set_normalization(x.mean(0), x.std(0), y.mean(0), y.std(0))
 
 
-def _loss(model: DynamicsModel, s, a, s2) -> torch.Tensor:
+def _loss(model: DynamicsModel, s, a, s2, weight: torch.Tensor | None = None) -> torch.Tensor:
     pred = model.net(torch.cat([s, a], -1))
-    return (((pred - _targets(model, s, s2)) / model.net.out_std) ** 2).mean()
+    err = ((pred - _targets(model, s, s2)) / model.net.out_std) ** 2
+    return (err * weight).mean() if weight is not None else err.mean()
 
 
-def _run_epoch(model, opt, data, idx, batch, bar=None) -> float:
+def _run_epoch(model, opt, data, idx, batch, bar=None, weight=None) -> float:
     model.train()
     total, n = 0.0, 0
     for k in range(0, len(idx), batch):
         b = idx[k : k + batch]
-        loss = _loss(model, data["s"][b], data["a"][b], data["s2"][b])
+        loss = _loss(model, data["s"][b], data["a"][b], data["s2"][b], weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -79,11 +83,11 @@ def _run_epoch(model, opt, data, idx, batch, bar=None) -> float:
 
 
 @torch.no_grad()
-def _test_loss(model, data, idx, batch=4096) -> float:
+def _test_loss(model, data, idx, batch=4096, weight=None) -> float:
     tot = 0.0
     for k in range(0, len(idx), batch):
         b = idx[k : k + batch]
-        tot += float(_loss(model, data["s"][b], data["a"][b], data["s2"][b])) * len(b)
+        tot += float(_loss(model, data["s"][b], data["a"][b], data["s2"][b], weight)) * len(b)
     return tot / len(idx)
 
 
@@ -108,6 +112,10 @@ def fit(
     test_idx, train_idx = perm[:test_size], perm[test_size:]
     t = {k: torch.as_tensor(data[k], dtype=torch.float32) for k in ("s", "a", "s2")}
 
+    weight = None
+    if cfg.target_weight != 1.0:
+        weight = torch.ones(task.state_dim)
+        weight[list(task.target_indices)] = float(cfg.target_weight)
     base = DynamicsModel.for_task(task, cfg.hidden, cfg.predict_delta)
     _normalise(base, data["s"][train_idx], data["a"][train_idx], data["s2"][train_idx])
     state_path = out / "fit_state.pt"
@@ -119,8 +127,8 @@ def fit(
         for lr in cfg.lrs:
             m = copy.deepcopy(base)
             opt = torch.optim.AdamW(m.parameters(), lr=lr, weight_decay=cfg.weight_decay)
-            _run_epoch(m, opt, t, sel, cfg.batch)
-            sweep[lr] = _test_loss(m, t, test_idx)
+            _run_epoch(m, opt, t, sel, cfg.batch, weight=weight)
+            sweep[lr] = _test_loss(m, t, test_idx, weight=weight)
             if progress:
                 print(f"  lr {lr:g}: held-out normalised MSE {sweep[lr]:.4f} after {len(sel)} samples", flush=True)
         lr = min(sweep, key=sweep.get)
@@ -154,9 +162,9 @@ def fit(
         t0 = time.time()
         order = train_idx[rng.permutation(len(train_idx))]
         bar = tqdm(total=len(order), desc=f"fit {task.name} epoch {epoch + 1}/{cfg.epochs}", disable=not progress)
-        train_loss = _run_epoch(model, opt, t, order, cfg.batch, bar)
+        train_loss = _run_epoch(model, opt, t, order, cfg.batch, bar, weight=weight)
         bar.close()
-        test_loss = _test_loss(model, t, test_idx)
+        test_loss = _test_loss(model, t, test_idx, weight=weight)
         history.append({"epoch": epoch + 1, "train": train_loss, "test": test_loss, "seconds": time.time() - t0})
         if progress:
             print(f"  epoch {epoch + 1}: train {train_loss:.4f}  held-out {test_loss:.4f}", flush=True)
