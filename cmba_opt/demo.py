@@ -42,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     task = get_task(args.task)
     try:
-        team, which = load_agents("zoo", task), "zoo (trained MADDPG agents)"
+        team = load_agents("zoo", task)
+        which = f"zoo ({team.meta.get('algorithm', 'trained')} agents, clean return {team.meta.get('clean_return', float('nan')):.0f})"
     except CmbaError:
         team, which = load_agents("random", task), "random (untrained) actors: the zoo has no agents for this task yet"
     print(f"task {task.name}, agents: {which}, victim agent 0, linf eps {args.eps}, {args.episodes} episodes, seed 0")
