@@ -259,10 +259,6 @@ def _get_task(name: str, agent_obsk: int) -> TaskSpec:
     )
 
 
-def list_tasks() -> list[TaskSpec]:
-    return [get_task(n) for n in PAPER_TASKS]
-
-
 def collect_state_range(task: TaskSpec, steps: int, seed: int, policy=None) -> tuple[np.ndarray, np.ndarray]:
     """Min and max of the global state over ``steps`` environment steps.
 

@@ -170,10 +170,6 @@ class AttackProblem:
         """The objective at ``dx = 0`` (the ``f_0`` of the optimality gap)."""
         return self.value(np.zeros_like(self.obs))
 
-    def violation(self, dx: np.ndarray | torch.Tensor) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(dx) if not torch.is_tensor(dx) else dx, dtype=torch.float64)
-        return self.cset.violation(x).numpy()
-
 
 def _cset(task, o, eps, norm, mask, budget) -> ConstraintSet:
     lo, hi = task.obs_bounds()
@@ -274,7 +270,7 @@ class VictimSelectionProblem(AttackProblem):
             mask = np.broadcast_to(m, (self.batch, self.task.n_agents))
         if mask.shape != (self.batch, self.task.n_agents) or not mask.any(-1).all():
             raise CmbaError(f"victim mask must be ({self.batch}, {self.task.n_agents}) with a victim in every row")
-        cset = _cset(self.task, self.obs, self.cset.eps.numpy(), self.norm, mask, self.cset.budget)
+        cset = self.cset.restrict(mask)  # this problem's set allows every agent; keep only the subset
         return FixedVictimProblem(
             self.task, self.team, self.dynamics, self.obs, self.state, self.target, cset,
             self.target_index, self.target_value, self.target_weight,
