@@ -83,7 +83,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise CmbaError(f"--solver-options is not JSON ({exc.msg})") from None
     attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
                          dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
-                         solver_options=solver_options)  # fmt: skip
+                         solver_options=solver_options, adversary=args.adversary)  # fmt: skip
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)
     res = evaluate(
@@ -165,6 +165,20 @@ def cmd_train_agents(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_adversary(args: argparse.Namespace) -> int:
+    from cmba_opt.agents.adversary import ship, train
+    from cmba_opt.tasks import get_task
+
+    task = get_task(args.task, agent_obsk=args.obsk)
+    if not args.ship_only:
+        path = train(task, agent=args.agent, steps=args.steps, seed=args.seed, out=Path(args.out), resume=args.resume,
+                     team=args.team, progress=not args.no_progress, time_limit_s=args.time_limit)  # fmt: skip
+        print(f"best adversary: {path}")
+    if args.ship or args.ship_only:
+        print(json.dumps(ship(task, Path(args.out)), indent=1))
+    return 0
+
+
 def cmd_collect(args: argparse.Namespace) -> int:
     from cmba_opt.dynamics.data import collect
     from cmba_opt.tasks import get_task
@@ -185,7 +199,8 @@ def cmd_train_dynamics(args: argparse.Namespace) -> int:
     dirs = [Path(d) for d in args.data]
     data = load_transitions(dirs, task, limit=args.limit)
     cfg = FitConfig(epochs=args.epochs, batch=args.batch, test_size=args.test_size, seed=args.seed,
-                    predict_delta=not args.absolute, target_weight=args.target_weight)  # fmt: skip
+                    predict_delta=not args.absolute, target_weight=args.target_weight,
+                    lr_decay=args.lr_decay)  # fmt: skip
     info = {"dirs": [str(d) for d in dirs], "samples": int(len(data["s"])), "limit_per_dir": args.limit}
     model = fit(task, data, Path(args.out), cfg, resume=args.resume, progress=not args.no_progress, data_info=info)
     print(json.dumps({"task": task.name, "selected": model.meta.get("selected"), **model.meta["holdout_errors"]}))
@@ -272,7 +287,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     spec = load_spec(args.spec)
     store = ResultStore(args.db)
     try:
-        counts = run_sweep(spec, store, executor=args.executor, workers=args.workers, progress=not args.no_progress)
+        counts = run_sweep(spec, store, executor=args.executor, workers=args.workers, progress=not args.no_progress,
+                           batch_rows=args.batch_rows)  # fmt: skip
         print(json.dumps({"db": str(args.db), **counts, "episodes_in_store": store.count()}))
         if args.csv:
             store.export_csv(args.csv)
@@ -308,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="run episodes under an attack and report returns and budget use")
     e.add_argument("--task", required=True)
     e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint (default zoo)")
-    e.add_argument("--attack", default="none", help="none | uniform | gaussian | uniform-proj | gaussian-proj | cmba")
+    e.add_argument("--attack", default="none", help="none | uniform | gaussian | uniform-raw | gaussian-raw | cmba")
     e.add_argument("--solver", default="pgd", help="cmba solver backend: pgd | casadi | miqp (default pgd)")
     e.add_argument("--selection", default="fixed", help="cmba victim selection: fixed | random | greedy | learned | exact")
     e.add_argument("--n-victims", type=int, default=None, help="victims per step for random/greedy/learned/exact")
@@ -326,6 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--obsk", type=int, default=1)
     e.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--adversary", default="zoo", help="adversarial-policy attack: zoo | PATH of an adversary")
     e.set_defaults(func=cmd_evaluate)
 
     b = sub.add_parser("bounds", help="derive a task's observation box from rollouts")
@@ -348,6 +365,21 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-progress", action="store_true")
     tr.set_defaults(func=cmd_train_agents)
 
+    ta = sub.add_parser("train-adversary", help="train an adversarial policy for one agent's seat (Lin et al. 2020)")
+    ta.add_argument("--task", required=True)
+    ta.add_argument("--agent", type=int, default=0, help="the seat the adversary takes (default 0)")
+    ta.add_argument("--steps", type=int, default=1_000_000)
+    ta.add_argument("--seed", type=int, default=0)
+    ta.add_argument("--out", required=True)
+    ta.add_argument("--resume", action="store_true")
+    ta.add_argument("--team", default="zoo", help="the frozen team: zoo | PATH (default zoo)")
+    ta.add_argument("--time-limit", type=float, default=None, help="stop cleanly (checkpoint) after this many seconds")
+    ta.add_argument("--ship", action="store_true", help="after training, copy the best adversary into the zoo")
+    ta.add_argument("--ship-only", action="store_true", help="don't train: ship the best adversary of --out")
+    ta.add_argument("--obsk", type=int, default=1)
+    ta.add_argument("--no-progress", action="store_true")
+    ta.set_defaults(func=cmd_train_adversary)
+
     c = sub.add_parser("collect", help="collect transitions for the dynamics model (Algorithm 2)")
     c.add_argument("--task", required=True)
     c.add_argument("--policy", default="zoo", help="zoo | random | PATH of a team checkpoint")
@@ -368,6 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--limit", type=int, default=None, help="use at most this many transitions of each directory")
     d.add_argument("--absolute", action="store_true", help="predict s' itself instead of s' - s")
     d.add_argument("--target-weight", type=float, default=1.0, help="loss weight of the target indices (default 1)")
+    d.add_argument("--lr-decay", choices=("none", "cosine"), default="none", help="anneal the rate to 0 over the run")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--resume", action="store_true")
     d.add_argument("--no-progress", action="store_true")
@@ -401,6 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--executor", default="local", choices=("local", "ray"))
     sw.add_argument("--workers", type=int, default=2)
     sw.add_argument("--csv", default=None, help="also export the store to this CSV")
+    sw.add_argument("--batch-rows", type=int, default=None,
+                    help="episode rows batched in one job (default: the spec's batch_rows or 1024)")
     sw.add_argument("--no-progress", action="store_true")
     sw.set_defaults(func=cmd_sweep)
 

@@ -130,3 +130,37 @@ def test_best_fixed_picks_the_set_with_the_lowest_mean_return():
     best, results = best_fixed(task, team, dyn, eps=0.2, episodes=2, max_steps=10, solver_options={"steps": 3})
     assert set(results) == {(0,), (1,)}
     assert results[best].mean_return == min(r.mean_return for r in results.values())
+
+
+def test_cmba_cells_share_one_solve_per_step_and_keep_their_own_budgets(monkeypatch):
+    """Cross-cell batching: one PGD solve per timestep for all cells, each with its eps and victims."""
+    from cmba_opt.attacks.cmba import CMBAAttack
+    from cmba_opt.evaluation import evaluate_many
+
+    task = get_task("HalfCheetah-6x1")
+    team, dyn = small_models(task)
+    cfg = [(0.05, (0,)), (0.2, (3,)), (0.1, (0, 5))]
+    calls = []
+    original = CMBAAttack.perturb_group.__func__
+
+    def counting(cls, items):
+        calls.append(sum(it[1].shape[0] for it in items))
+        return original(cls, items)
+
+    monkeypatch.setattr(CMBAAttack, "perturb_group", classmethod(counting))
+
+    def attacks():
+        return [make_attack("cmba", task, eps=e, victims=v, team=team, dynamics=dyn) for e, v in cfg]
+
+    many = evaluate_many(task, team, attacks(), episodes=2, seeds=0, max_steps=6)
+    assert calls == [6] * 6  # 3 cells x 2 episodes in one batch, every step
+    for (e, v), res in zip(cfg, many):
+        assert np.nanmax(res.norms["linf"]) <= e * (1 + 1e-9) and np.nanmax(res.budget_violation) <= 1e-9
+        others = [i for i in range(task.n_agents) if i not in v]
+        assert np.nanmax(res.agent_norms["linf"][..., others]) == 0.0
+        assert np.nanmax(res.norms["linf"]) > 0.5 * e
+    # at the first step every cell sees exactly its solo states: the batched answer is the solo answer
+    for (e, v), res in zip(cfg, many):
+        alone = evaluate(task, team, make_attack("cmba", task, eps=e, victims=v, team=team, dynamics=dyn),
+                         episodes=2, seed=0, max_steps=1)  # fmt: skip
+        np.testing.assert_allclose(alone.objective[:, 0], res.objective[:, 0], rtol=1e-4, atol=1e-6)

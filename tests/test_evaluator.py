@@ -8,7 +8,7 @@ import pytest
 from cmba_opt.agents import Team
 from cmba_opt.attacks import make_attack
 from cmba_opt.errors import CmbaError
-from cmba_opt.evaluation import AttackContractError, evaluate
+from cmba_opt.evaluation import AttackContractError, evaluate, evaluate_many
 from cmba_opt.tasks import get_task
 
 
@@ -51,7 +51,7 @@ def test_projected_baselines_never_exceed_eps(paper_task, norm):
     eps = {"inf": 0.1, 1: 0.5, 2: 0.3}[norm]
     team = Team.random(paper_task, seed=1)
     victims = tuple(range(min(2, paper_task.n_agents)))
-    for name in ("uniform-proj", "gaussian-proj"):
+    for name in ("uniform", "gaussian"):
         res = evaluate(
             paper_task,
             team,
@@ -69,12 +69,12 @@ def test_projected_baselines_never_exceed_eps(paper_task, norm):
 def test_unprojected_gaussian_reports_its_real_norms():
     task = get_task("HalfCheetah-2x3")
     res = evaluate(
-        task, Team.random(task), make_attack("gaussian", task, eps=0.1, victims=(0,)), episodes=2, max_steps=30
+        task, Team.random(task), make_attack("gaussian-raw", task, eps=0.1, victims=(0,)), episodes=2, max_steps=30
     )
     s = res.summary()
     assert s["max_linf"] > 0.1 and s["steps_over_budget"] > 0 and s["max_budget_violation"] > 0
     uni = evaluate(
-        task, Team.random(task), make_attack("uniform", task, eps=0.1, victims=(0,)), episodes=2, max_steps=30
+        task, Team.random(task), make_attack("uniform-raw", task, eps=0.1, victims=(0,)), episodes=2, max_steps=30
     )
     assert uni.summary()["max_linf"] <= 0.1  # U(-eps, eps) is linf-feasible by construction
 
@@ -133,3 +133,21 @@ def test_an_attack_that_touches_a_non_victim_is_caught():
 
     with pytest.raises(AttackContractError, match="non-victim"):
         evaluate(task, Team.random(task), Leaky(task, 0.1, (0,)), episodes=1, max_steps=5)
+
+
+def test_cells_run_together_give_each_cell_its_own_result():
+    """evaluate_many: every cell is seeded as if alone, so noise cells match evaluate exactly."""
+    task = get_task("HalfCheetah-2x3")
+    team = Team.random(task, seed=2)
+    specs = [("uniform", 0.1, (0,), 2, 0), ("gaussian", 0.2, (1,), 3, 5), ("none", 0.0, (0,), 1, 0)]
+    many = evaluate_many(task, team, [make_attack(a, task, eps=e, victims=v) for a, e, v, _, _ in specs],
+                         episodes=[s[3] for s in specs], seeds=[s[4] for s in specs], max_steps=40)  # fmt: skip
+    for (a, e, v, n, sd), got in zip(specs, many):
+        alone = evaluate(task, team, make_attack(a, task, eps=e, victims=v), episodes=n, seed=sd, max_steps=40)
+        assert np.array_equal(alone.returns, got.returns) and np.array_equal(alone.lengths, got.lengths)
+        assert np.array_equal(alone.norms["linf"], got.norms["linf"], equal_nan=True)
+    shared = make_attack("uniform", task, eps=0.1)
+    with pytest.raises(CmbaError, match="its own attack object"):
+        evaluate_many(task, team, [shared, shared], episodes=1, max_steps=5)
+    with pytest.raises(CmbaError, match="2 attacks need 2 episode counts"):
+        evaluate_many(task, team, [None, None], episodes=[1], max_steps=5)

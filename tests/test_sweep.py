@@ -23,7 +23,7 @@ agents = "random"
 
 [[grid]]
 tasks = ["HalfCheetah-2x3"]
-attacks = ["none", "uniform", "gaussian-proj"]
+attacks = ["none", "uniform", "gaussian"]
 eps = [0.05, 0.2]
 norms = ["inf"]
 victims = [[0], [1]]
@@ -60,7 +60,7 @@ def test_killed_sweep_resumes_without_loss_or_doubles(tmp_path):
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC)
     db = tmp_path / "r.sqlite"
-    cmd = [sys.executable, "-m", "cmba_opt.cli", "sweep", str(spec), "--db", str(db), "--workers", "1", "--no-progress"]
+    cmd = [sys.executable, "-m", "cmba_opt.cli", "sweep", str(spec), "--db", str(db), "--workers", "1", "--batch-rows", "2", "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
     n = 0
@@ -91,7 +91,7 @@ def test_killed_sweep_resumes_without_loss_or_doubles(tmp_path):
 
 def test_ray_executor_gives_the_same_rows_as_local(tmp_path):
     ray = pytest.importorskip("ray")
-    spec = load_spec_text(tmp_path, SPEC.replace('attacks = ["none", "uniform", "gaussian-proj"]', 'attacks = ["uniform"]'))
+    spec = load_spec_text(tmp_path, SPEC.replace('attacks = ["none", "uniform", "gaussian"]', 'attacks = ["uniform"]'))
     local, remote = ResultStore(tmp_path / "l.sqlite"), ResultStore(tmp_path / "r.sqlite")
     run_sweep(spec, local, workers=1, progress=False)
     try:
@@ -105,3 +105,23 @@ def load_spec_text(tmp_path, text):
     p = tmp_path / "spec.toml"
     p.write_text(text)
     return load_spec(p)
+
+
+def test_jobs_hold_whole_cells_of_one_task_and_feed_every_worker(tmp_path):
+    from cmba_opt.experiments.sweep import plan_jobs, with_model_ids
+
+    text = SPEC.replace('tasks = ["HalfCheetah-2x3"]', 'tasks = ["HalfCheetah-2x3", "Walker2d-2x3"]')
+    spec = load_spec_text(tmp_path, text)
+    todo = [with_model_ids(c) for c in cells(spec)]
+    for workers, batch_rows in ((1, 1024), (2, 1024), (1, 4), (3, 2)):
+        jobs = plan_jobs(todo, workers, batch_rows)
+        flat = [c for j in jobs for c in j]
+        assert sorted(map(str, flat)) == sorted(map(str, todo))  # every cell exactly once
+        for job in jobs:
+            assert len({(c["task"], c["episodes"], c["max_steps"]) for c in job}) == 1
+            assert len(job) * 2 <= max(batch_rows, 2)
+        per_task = {t: sum(1 for j in jobs if j[0]["task"] == t) for t in ("HalfCheetah-2x3", "Walker2d-2x3")}
+        assert min(per_task.values()) >= min(workers, 9)
+    assert cells(spec) == cells(load_spec_text(tmp_path, text.replace("[sweep]\n", "[sweep]\nbatch_rows = 8\n")))
+    with pytest.raises(CmbaError, match="batch_rows must be >= 1"):
+        plan_jobs(todo, 1, 0)

@@ -20,7 +20,7 @@ __all__ = [
     "victim_mask",
 ]
 
-ATTACKS = ("none", "uniform", "gaussian", "uniform-proj", "gaussian-proj", "cmba")
+ATTACKS = ("none", "uniform", "gaussian", "uniform-raw", "gaussian-raw", "cmba", "adversarial-policy")
 
 
 def make_attack(
@@ -37,14 +37,21 @@ def make_attack(
     selection: str = "fixed",
     n_victims: int | None = None,
     solver_options: dict | None = None,
+    adversary: str = "zoo",
+    attack_options: dict | None = None,
 ) -> Attack:
-    """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``; ``cmba`` needs ``team`` and ``dynamics``."""
+    """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``; ``cmba`` needs ``team`` and ``dynamics``.
+
+    ``adversarial-policy`` needs ``team`` and loads ``adversary`` (``zoo``: ``cmba_opt/zoo/<task>/adversary``,
+    or a checkpoint path) for the seat of its one victim; its inner-loop options (``steps``, ``update``,
+    ``step``, ``init``, ``seed``) come from ``attack_options``, never from the cmba ``solver_options``.
+    """
     if name == "none":
         return NoAttack(task)
-    if name in ("uniform", "uniform-proj"):
-        return UniformNoise(task, eps, victims, norm=norm, projected=name.endswith("-proj"), budget=budget)
-    if name in ("gaussian", "gaussian-proj"):
-        return GaussianNoise(task, eps, victims, norm=norm, projected=name.endswith("-proj"), budget=budget)
+    if name in ("uniform", "uniform-raw"):
+        return UniformNoise(task, eps, victims, norm=norm, projected=not name.endswith("-raw"), budget=budget)
+    if name in ("gaussian", "gaussian-raw"):
+        return GaussianNoise(task, eps, victims, norm=norm, projected=not name.endswith("-raw"), budget=budget)
     if name == "cmba":
         from cmba_opt.attacks.cmba import CMBAAttack
 
@@ -52,4 +59,16 @@ def make_attack(
             raise CmbaError("the cmba attack needs the team and a dynamics model")
         return CMBAAttack(task, team, dynamics, eps, norm, solver=solver, selection=selection, victims=victims,
                           n_victims=n_victims, budget=budget, solver_options=solver_options)  # fmt: skip
+    if name == "adversarial-policy":
+        from cmba_opt.agents.adversary import load_adversary
+        from cmba_opt.attacks.adversarial_policy import AdversarialPolicyAttack
+
+        if team is None:
+            raise CmbaError("the adversarial-policy attack needs the team (the victim's policy)")
+        victims = task.check_victims(victims)
+        if len(victims) != 1:
+            raise CmbaError(f"the adversarial-policy attack perturbs exactly one victim, got victims {list(victims)}")
+        adv = load_adversary(adversary, task, agent=victims[0])
+        return AdversarialPolicyAttack(task, team, adv, eps, norm, victims=victims, budget=budget,
+                                       **(attack_options or {}))  # fmt: skip
     raise CmbaError(f"unknown attack {name!r}: choose one of {', '.join(ATTACKS)}")

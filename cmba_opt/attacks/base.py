@@ -5,7 +5,9 @@ An attack sees a batch of the active episodes: the concatenated clean observatio
 returns an :class:`AttackStep` with the perturbation ``dx`` ``(B, D)`` and the victims it chose
 ``(B, n)``. The evaluator adds ``dx`` to the victims' observations only and re-measures every norm
 itself. Stateful attacks (learned victim selection, adversarial policy) hold their state
-explicitly; :meth:`Attack.reset` is called at the start of each batch of episodes.
+explicitly; :meth:`Attack.reset` is called at the start of each batch of episodes. Attacks of
+several cells that run in lockstep (:func:`cmba_opt.evaluation.evaluate_many`) may answer together
+through :meth:`Attack.perturb_group` when their :meth:`Attack.batch_key` agree.
 """
 
 from __future__ import annotations
@@ -50,6 +52,21 @@ class Attack(ABC):
         self, obs: np.ndarray, state: np.ndarray, rng: np.random.Generator, *, episodes: np.ndarray | None = None
     ) -> AttackStep:
         """Perturbation for the batch; ``episodes`` are the indices of the active episodes."""
+
+    def batch_key(self) -> Any:
+        """Attacks with equal, non-None keys can answer one timestep together (:meth:`perturb_group`)."""
+        return None
+
+    @classmethod
+    def perturb_group(
+        cls, items: list[tuple[Attack, np.ndarray, np.ndarray, np.random.Generator, np.ndarray]]
+    ) -> list[AttackStep]:
+        """One step of several cells, ``items`` = ``(attack, obs, state, rng, episodes)`` each.
+
+        The evaluator calls it for attacks of this class that share a :meth:`batch_key`; this default
+        answers each cell alone, subclasses batch the work.
+        """
+        return [a.perturb(o, s, rng, episodes=ep) for a, o, s, rng, ep in items]
 
     def constraint_set(self, obs: np.ndarray, victims: np.ndarray) -> ConstraintSet:
         """C_t^p at these observations for this victim mask ``(B, n)``."""

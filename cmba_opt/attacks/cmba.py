@@ -20,6 +20,7 @@ are run: :func:`cmba_opt.experiments.variants.best_fixed`.)
 
 from __future__ import annotations
 
+import json
 import time
 from typing import Any
 
@@ -34,6 +35,20 @@ from cmba_opt.solvers.pgd import init_theta
 from cmba_opt.tasks import TaskSpec
 
 SELECTIONS = ("fixed", "random", "greedy", "learned", "exact")
+
+# The authors' PGD settings (their run scripts: pgd_solver=adam, pgd_lr=0.5, pgd_step=30,
+# init_type=epsilon): Adam with the absolute rate 0.5 from a random vertex eps * sign(u). With the
+# saturated tanh actors of trained teams a start at dx = 0 often has a zero gradient; the vertex
+# start and the large rate search the corners of the budget box. Options given by the user win.
+PAPER_PGD_OPTIONS: dict[str, Any] = {"update": "adam", "steps": 30, "step_abs": 0.5, "init": "sign"}
+
+
+def _step(sol, rows: slice, seconds_per_row: float) -> AttackStep:
+    """The evaluator's view of rows ``rows`` of a solution, with per-row solver statistics."""
+    B = rows.stop - rows.start
+    stats = {"solver_ms": np.full(B, 1000.0 * seconds_per_row), "iterations": sol.iterations[rows].astype(np.float64),
+             "objective_clean": sol.objective_clean[rows]}  # fmt: skip
+    return AttackStep(sol.dx[rows], sol.victims[rows], sol.objective[rows], stats)
 
 
 class CMBAAttack(Attack):
@@ -73,7 +88,8 @@ class CMBAAttack(Attack):
             raise CmbaError("learned victim selection (Algorithm 3) runs on the pgd solver only")
         self.solver = get_solver(solver)
         self.solver_name = solver
-        self.solver_options = dict(solver_options or {})
+        base = PAPER_PGD_OPTIONS if solver == "pgd" else {}
+        self.solver_options = {**base, **(solver_options or {})}
         self.target = target or Target.paper(task)
         self.target.check(task)
         self.theta_persist = theta_persist
@@ -98,19 +114,68 @@ class CMBAAttack(Attack):
     def _kw(self) -> dict[str, Any]:
         return {"eps": self.eps, "norm": self.norm, "target": self.target, "budget": self.budget}
 
+    def _masks(self, B: int, rng: np.random.Generator) -> np.ndarray:
+        """The victim mask ``(B, n)`` of a fixed or random selection (random draws from ``rng``)."""
+        n = self.task.n_agents
+        mask = np.zeros((B, n), dtype=bool)
+        if self.selection == "fixed":
+            mask[:, list(self.victims)] = True
+        else:
+            for b in range(B):
+                mask[b, rng.choice(n, size=self.n_victims, replace=False)] = True
+        return mask
+
+    def _solve_options(self, B: int, rng: np.random.Generator) -> tuple[np.ndarray | None, dict[str, Any]]:
+        """``(initial, options)``: PGD's random starts (``init`` = ``random`` / ``sign``) are drawn here
+        from the cell's generator, per row, so a row's answer does not depend on which other rows
+        share its batch (:meth:`perturb_group`)."""
+        opts = dict(self.solver_options)
+        if self.solver_name != "pgd" or opts.get("init", "zero") == "zero":
+            return None, opts
+        kind = opts.pop("init")
+        u = rng.uniform(-1.0, 1.0, size=(B, self.task.obs_dim))
+        return (np.sign(u) if kind == "sign" else u) * self.eps, opts
+
+    def batch_key(self) -> Any:
+        if self.selection not in ("fixed", "random"):
+            return None
+        opts = json.dumps(self.solver_options, sort_keys=True, default=str)
+        return ("cmba", id(self.team), id(self.dynamics), self.solver_name, self.norm, self.budget, self.target, opts)
+
+    @classmethod
+    def perturb_group(cls, items) -> list[AttackStep]:
+        """Problem (1)/(2) of several cells as one batch: per-row eps and victim masks, one solve."""
+        first = items[0][0]
+        t0 = time.perf_counter()
+        masks, inits, opts = [], [], {}
+        for attack, obs, _, rng, _ in items:
+            masks.append(attack._masks(obs.shape[0], rng))
+            init, opts = attack._solve_options(obs.shape[0], rng)
+            inits.append(init)
+        obs = np.concatenate([it[1] for it in items])
+        state = np.concatenate([it[2] for it in items])
+        eps = np.concatenate([np.full(it[1].shape[0], it[0].eps) for it in items])
+        problem = FixedVictimProblem.build(first.task, first.team, first.dynamics, obs, state, victims=np.concatenate(masks),
+                                           eps=eps, norm=first.norm, target=first.target, budget=first.budget)  # fmt: skip
+        initial = None if inits[0] is None else np.concatenate(inits)
+        sol = first.solver.solve(problem, initial=initial, **opts)
+        wall = time.perf_counter() - t0
+        out, start = [], 0
+        for it in items:
+            rows = slice(start, start + it[1].shape[0])
+            start = rows.stop
+            out.append(_step(sol, rows, wall / obs.shape[0]))
+        return out
+
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
-        B, n = obs.shape[0], self.task.n_agents
+        B = obs.shape[0]
         episodes = np.arange(B) if episodes is None else np.asarray(episodes)
         t0 = time.perf_counter()
         args = (self.task, self.team, self.dynamics, obs, state)
         if self.selection in ("fixed", "random"):
-            if self.selection == "fixed":
-                mask = self.victims
-            else:
-                mask = np.zeros((B, n), dtype=bool)
-                for b in range(B):
-                    mask[b, rng.choice(n, size=self.n_victims, replace=False)] = True
-            sol = self.solver.solve(FixedVictimProblem.build(*args, victims=mask, **self._kw()), **self.solver_options)
+            mask = self._masks(B, rng)
+            initial, opts = self._solve_options(B, rng)
+            sol = self.solver.solve(FixedVictimProblem.build(*args, victims=mask, **self._kw()), initial=initial, **opts)
         elif self.selection == "greedy":
             problem = VictimSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
             sol = self.solver.solve(problem, **self.solver_options)
@@ -131,10 +196,7 @@ class CMBAAttack(Attack):
             if self.theta_persist != "step" and self._theta is not None:
                 for k, v in sol.extra["theta"].items():
                     self._theta[k][episodes] = v
-        wall = time.perf_counter() - t0
-        stats = {"solver_ms": np.full(B, 1000.0 * wall / B), "iterations": sol.iterations.astype(np.float64),
-                 "objective_clean": sol.objective_clean}  # fmt: skip
-        return AttackStep(sol.dx, sol.victims, sol.objective, stats)
+        return _step(sol, slice(0, B), (time.perf_counter() - t0) / B)
 
     def config(self) -> dict[str, Any]:
         return {
@@ -143,5 +205,6 @@ class CMBAAttack(Attack):
             "selection": self.selection,
             "victims": list(self.victims),
             "n_victims": self.n_victims,
+            "solver_options": {k: v for k, v in self.solver_options.items() if k != "theta"},
             "target": {str(i): v for i, v in zip(self.target.indices, self.target.values)},
         }

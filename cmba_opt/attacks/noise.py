@@ -1,11 +1,15 @@
 """No attack and the paper's model-free baselines (Section 4).
 
-- ``uniform``: every coordinate of a victim's observation gets ``U(-eps, eps)`` noise.
-- ``gaussian``: ``N(0, eps)`` with ``eps`` the standard deviation, as the paper writes it. This is
-  not budget-feasible (for any p its norm exceeds eps with positive probability); the evaluator
-  reports the norms it really has.
-- ``uniform-proj`` / ``gaussian-proj``: the same draw, then the exact Euclidean projection onto
-  C_t^p (the budget ball intersected with the observation box), so the budget always holds.
+- ``uniform``: every coordinate of a victim's observation draws ``U(-eps, eps)``, then the draw is
+  projected exactly onto C_t^p (the budget ball intersected with the observation box);
+- ``gaussian``: ``N(0, eps^2)`` per coordinate (``eps`` the standard deviation, as the paper
+  writes it), then the same projection.
+
+The projection is what the authors' code does (``noise.clamp(-eps, eps)`` for linf, an l1/l2-ball
+projection otherwise), so both baselines are compared with cMBA on the same budget. The raw draws,
+which break the budget (a Gaussian's linf exceeds eps with positive probability, a uniform draw's
+l1 norm exceeds it almost surely), are ``uniform-raw`` and ``gaussian-raw``; the evaluator reports
+the norms they really have.
 """
 
 from __future__ import annotations
@@ -40,13 +44,13 @@ class NoiseAttack(Attack):
         eps: float,
         victims: tuple[int, ...],
         norm: object = "inf",
-        projected: bool = False,
+        projected: bool = True,
         budget: str = "shared",
     ) -> None:
         super().__init__(task, eps=eps, norm=norm, budget=budget)
         self.victims = task.check_victims(victims)
         self.projected = bool(projected)
-        self.name = self.distribution + ("-proj" if projected else "")
+        self.name = self.distribution + ("" if projected else "-raw")
 
     def _draw(self, rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
         if self.distribution == "uniform":

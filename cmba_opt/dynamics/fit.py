@@ -8,8 +8,9 @@ shipped model uses because its 78 contact-force dimensions otherwise take the ca
 1. shuffle the pooled data (D_train ∪ D_random) with ``seed`` and hold out ``test_size`` samples;
 2. choose the learning rate from ``{1, 5} x {1e-5, 1e-4, 1e-3}`` (the paper's grid) by held-out
    error after a short run on ``select_samples`` samples, the same initial weights for each rate;
-3. train ``epochs`` epochs at that rate, evaluate after each, keep the best epoch; the state after
-   the first epoch is kept too (the paper's "first epoch" ablation).
+3. train ``epochs`` epochs at that rate (``lr_decay="cosine"`` anneals it to 0 over the whole run),
+   evaluate after each, keep the best epoch; the state after the first epoch is kept too (the
+   paper's "first epoch" ablation).
 
 A checkpoint after every epoch (``fit_state.pt``, tensors only, loaded with ``weights_only=True``)
 lets ``--resume`` continue a killed fit.
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -47,6 +49,7 @@ class FitConfig:
     hidden: tuple[int, ...] = PAPER_HIDDEN
     seed: int = 0
     target_weight: float = 1.0  # weight of the task's target indices in the loss (1 = the paper's plain MSE)
+    lr_decay: str = "none"  # "cosine": lr_k = lr * (1 + cos(pi * k / K)) / 2 over the K batches of all epochs
 
 
 def _targets(model: DynamicsModel, s: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
@@ -65,11 +68,14 @@ def _loss(model: DynamicsModel, s, a, s2, weight: torch.Tensor | None = None) ->
     return (err * weight).mean() if weight is not None else err.mean()
 
 
-def _run_epoch(model, opt, data, idx, batch, bar=None, weight=None) -> float:
+def _run_epoch(model, opt, data, idx, batch, bar=None, weight=None, lr_at=None, step0: int = 0) -> float:
     model.train()
     total, n = 0.0, 0
-    for k in range(0, len(idx), batch):
+    for j, k in enumerate(range(0, len(idx), batch)):
         b = idx[k : k + batch]
+        if lr_at is not None:
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step0 + j)
         loss = _loss(model, data["s"][b], data["a"][b], data["s2"][b], weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -158,11 +164,20 @@ def fit(
         "test_samples": int(len(test_idx)),
         "fit": {**asdict(cfg), "lr": lr, "lr_sweep": {str(k): v for k, v in sweep.items()}},
     }
+    if cfg.lr_decay not in ("none", "cosine"):
+        raise ValueError(f"lr_decay {cfg.lr_decay!r} is not 'none' or 'cosine'")
+    per_epoch = -(-len(train_idx) // cfg.batch)
+    total_steps = per_epoch * cfg.epochs
+
+    def cosine(k: int) -> float:
+        return lr * 0.5 * (1.0 + math.cos(math.pi * min(k, total_steps) / total_steps))
+
+    lr_at = cosine if cfg.lr_decay == "cosine" else None
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.time()
         order = train_idx[rng.permutation(len(train_idx))]
         bar = tqdm(total=len(order), desc=f"fit {task.name} epoch {epoch + 1}/{cfg.epochs}", disable=not progress)
-        train_loss = _run_epoch(model, opt, t, order, cfg.batch, bar, weight=weight)
+        train_loss = _run_epoch(model, opt, t, order, cfg.batch, bar, weight=weight, lr_at=lr_at, step0=epoch * per_epoch)
         bar.close()
         test_loss = _test_loss(model, t, test_idx, weight=weight)
         history.append({"epoch": epoch + 1, "train": train_loss, "test": test_loss, "seconds": time.time() - t0})

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from cmba_opt.attacks.base import Attack, victim_columns
+from cmba_opt.attacks.base import Attack, AttackStep, victim_columns
 from cmba_opt.attacks.noise import NoAttack
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.sets import lp_norm
@@ -110,6 +110,147 @@ def _norm_np(x: np.ndarray, p: object) -> np.ndarray:
     return lp_norm(torch.from_numpy(np.ascontiguousarray(x)), p).numpy()
 
 
+def _check_common(task: TaskSpec, agents, episodes, seed) -> None:
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise CmbaError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise CmbaError(f"seed must be an integer >= 0, got {seed!r}")
+    agent_task = getattr(agents, "task", None)
+    if agent_task is not None and (agent_task.name, agent_task.agent_obsk) != (task.name, task.agent_obsk):
+        raise CmbaError(f"the agents were made for {agent_task.name} (obsk {agent_task.agent_obsk}), not {task.name}")
+
+
+class _Cell:
+    """The state of one cell (one attack, ``E`` episodes, one seed) while the cells run in lockstep."""
+
+    def __init__(self, task: TaskSpec, attack: Attack, E: int, seed: int, T: int, record: bool) -> None:
+        n, nan = task.n_agents, math.nan
+        self.task, self.attack, self.E, self.seed, self.record = task, attack, E, int(seed), record
+        self.env_seeds = np.random.SeedSequence(seed).generate_state(E).tolist()
+        self.rng = np.random.default_rng([seed, 1])
+        self.eps, self.p = attack.eps, {1: 1, 2: 2, "inf": "inf"}[attack.norm]
+        self.per_agent = attack.budget == "per_agent" and self.p != "inf"
+        self.returns = np.zeros(E)
+        self.lengths = np.zeros(E, dtype=np.int64)
+        self.norms = {k: np.full((E, T), nan) for k in NORMS}
+        self.agent_norms = {k: np.full((E, T, n), nan) for k in NORMS}
+        self.budget_violation = np.full((E, T), nan)
+        self.box_violation = np.full((E, T), nan)
+        self.objective = np.full((E, T), nan)
+        self.solver_stats: dict[str, np.ndarray] = {}
+        self.tr: dict[str, list[list[np.ndarray]]] = {
+            k: [[] for _ in range(E)] for k in ("state", "obs", "dx", "action", "reward")
+        }
+        self.envs: list = []
+        self.obs = np.zeros((E, task.obs_dim))
+        self.state = np.zeros((E, task.state_dim))
+        self.active = np.ones(E, dtype=bool)
+
+    def start(self) -> None:
+        self.envs = [self.task.make_env() for _ in range(self.E)]
+        for k, env in enumerate(self.envs):
+            o, _ = env.reset(seed=int(self.env_seeds[k]))
+            self.obs[k] = _stack_obs(self.task, o)
+            self.state[k] = env.state()
+        self.attack.reset(self.E, self.rng)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def check(self, step: AttackStep, t: int, obs_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Validate the attack's answer; returns ``(dx, obs_in)`` with ``obs_in`` what the agents see."""
+        task, attack, n = self.task, self.attack, self.task.n_agents
+        dx = np.asarray(step.dx, dtype=np.float64)
+        vic = np.asarray(step.victims, dtype=bool)
+        if dx.shape != obs_b.shape or vic.shape != (obs_b.shape[0], n):
+            raise AttackContractError(
+                f"attack {attack.name} returned dx {dx.shape} and victims {vic.shape}; expected "
+                f"{obs_b.shape} and {(obs_b.shape[0], n)}"
+            )
+        if not np.all(np.isfinite(dx)):
+            raise AttackContractError(f"attack {attack.name} returned a non-finite perturbation at step {t}")
+        cols = victim_columns(task, vic)
+        if np.any(dx[~cols] != 0):
+            raise AttackContractError(f"attack {attack.name} perturbed a non-victim agent at step {t}")
+        obs_in = obs_b.copy()
+        obs_in[cols] = obs_b[cols] + dx[cols]
+        return dx, obs_in
+
+    def measure(self, idx, t, dx, obs_b, obs_in, step: AttackStep, obs_low, obs_high) -> None:
+        """Every norm, the budget excess and the box excess, measured here (never by the attack)."""
+        for key, q in (("l1", 1), ("l2", 2), ("linf", "inf")):
+            self.norms[key][idx, t] = _norm_np(dx, q)
+            for i, sl in enumerate(self.task.obs_slices):
+                self.agent_norms[key][idx, t, i] = _norm_np(dx[:, sl], q)
+        if self.per_agent:
+            used = self.agent_norms[{1: "l1", 2: "l2"}[self.p]][idx, t].max(-1)
+        else:
+            used = self.norms[{1: "l1", 2: "l2", "inf": "linf"}[self.p]][idx, t]
+        self.budget_violation[idx, t] = np.maximum(used - self.eps, 0.0)
+        lo_eff, hi_eff = np.minimum(obs_low, obs_b), np.maximum(obs_high, obs_b)
+        self.box_violation[idx, t] = np.maximum(np.maximum(lo_eff - obs_in, obs_in - hi_eff), 0.0).max(-1)
+        if step.objective is not None:
+            self.objective[idx, t] = np.asarray(step.objective, dtype=np.float64).reshape(-1)
+        for key, val in step.stats.items():
+            if key not in self.solver_stats:
+                self.solver_stats[key] = np.full_like(self.objective, math.nan)
+            self.solver_stats[key][idx, t] = np.asarray(val, dtype=np.float64).reshape(-1)
+
+    def advance(self, idx, obs_b, dx, actions) -> None:
+        task, tr = self.task, self.tr
+        for j, k in enumerate(idx):
+            acts = {a: actions[j, sl].astype(np.float32) for a, sl in zip(task.agents, task.act_slices)}
+            o, r, term, trunc, _ = self.envs[k].step(acts)
+            reward = float(r[task.agents[0]])
+            self.returns[k] += reward
+            self.lengths[k] += 1
+            if self.record:
+                tr["state"][k].append(self.state[k].copy())
+                tr["obs"][k].append(obs_b[j])
+                tr["dx"][k].append(dx[j])
+                tr["action"][k].append(actions[j])
+                tr["reward"][k].append(np.asarray(reward))
+            self.obs[k] = _stack_obs(task, o)
+            self.state[k] = self.envs[k].state()
+            if any(term.values()) or any(trunc.values()):
+                self.active[k] = False
+                if self.record:
+                    tr["state"][k].append(self.state[k].copy())
+
+    def result(self, T: int) -> EvalResult:
+        E, nan = self.E, math.nan
+        traces = None
+        if self.record:
+            for k in range(E):
+                if self.active[k]:  # ran to max_steps: close the state trace
+                    self.tr["state"][k].append(self.state[k].copy())
+            traces = {}
+            for key, rows in self.tr.items():
+                width = T + 1 if key == "state" else T
+                sample = next((r[0] for r in rows if r), np.zeros(0))
+                arr = np.full((E, width, *np.shape(sample)), nan)
+                for k, r in enumerate(rows):
+                    if r:
+                        arr[k, : len(r)] = np.stack(r)
+                traces[key] = arr
+        last = int(self.lengths.max())
+        return EvalResult(
+            task=self.task.name,
+            attack=self.attack.config(),
+            seed=self.seed,
+            returns=self.returns,
+            lengths=self.lengths,
+            norms={k: v[:, :last] for k, v in self.norms.items()},
+            agent_norms={k: v[:, :last] for k, v in self.agent_norms.items()},
+            budget_violation=self.budget_violation[:, :last],
+            box_violation=self.box_violation[:, :last],
+            objective=self.objective[:, :last],
+            solver_stats={k: v[:, :last] for k, v in self.solver_stats.items()},
+            traces=None if traces is None else {k: v[:, : last + (1 if k == "state" else 0)] for k, v in traces.items()},
+        )
+
+
 def evaluate(
     task: TaskSpec,
     agents,
@@ -126,142 +267,83 @@ def evaluate(
     ``agents`` is a :class:`cmba_opt.agents.Team` (anything with ``act_numpy(obs (B, D)) -> (B, A)``
     and ``task``). Returns an :class:`EvalResult`.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
-        raise CmbaError(f"episodes must be a positive integer, got {episodes!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise CmbaError(f"seed must be an integer >= 0, got {seed!r}")
-    agent_task = getattr(agents, "task", None)
-    if agent_task is not None and (agent_task.name, agent_task.agent_obsk) != (task.name, task.agent_obsk):
-        raise CmbaError(f"the agents were made for {agent_task.name} (obsk {agent_task.agent_obsk}), not {task.name}")
-    attack = attack if attack is not None else NoAttack(task)
-    if attack.task.name != task.name:
-        raise CmbaError(f"the attack was built for {attack.task.name}, not {task.name}")
+    return evaluate_many(task, agents, [attack], episodes=episodes, seeds=seed, max_steps=max_steps,
+                         record=record, progress=progress)[0]  # fmt: skip
+
+
+def evaluate_many(
+    task: TaskSpec,
+    agents,
+    attacks: list[Attack | None],
+    *,
+    episodes: int | list[int] = 16,
+    seeds: int | list[int] = 0,
+    max_steps: int | None = None,
+    record: bool = False,
+    progress: bool = False,
+) -> list[EvalResult]:
+    """Several cells (one attack each, with its own episodes and seed) in lockstep; one result per cell.
+
+    Every cell is seeded exactly as :func:`evaluate` seeds it alone (its own environments, its own
+    attack generator), and all cells' active episodes are stepped together: the agents act on one
+    batch of all cells' observations, and attacks that share :meth:`Attack.batch_key` solve their
+    problems in one batch (:meth:`Attack.perturb_group`), so the matrix work of many small cells is
+    done in large batches. A cell's returns equal those of :func:`evaluate` on that cell alone up to
+    floating-point differences of batched matrix products (cMBA's solver rows are independent).
+    """
+    if not attacks:
+        raise CmbaError("evaluate_many needs at least one attack")
+    C = len(attacks)
+    eps_list = list(episodes) if isinstance(episodes, (list, tuple)) else [episodes] * C
+    seed_list = list(seeds) if isinstance(seeds, (list, tuple)) else [seeds] * C
+    if len(eps_list) != C or len(seed_list) != C:
+        raise CmbaError(f"{C} attacks need {C} episode counts and seeds, got {len(eps_list)} and {len(seed_list)}")
+    attacks = [a if a is not None else NoAttack(task) for a in attacks]
+    for a, e, sd in zip(attacks, eps_list, seed_list):
+        _check_common(task, agents, e, sd)
+        if a.task.name != task.name:
+            raise CmbaError(f"the attack was built for {a.task.name}, not {task.name}")
+    if len({id(a) for a in attacks}) != C:
+        raise CmbaError("each cell needs its own attack object (attacks hold per-cell state)")
     T = int(max_steps if max_steps is not None else task.max_episode_steps)
     if T < 1:
         raise CmbaError(f"max_steps must be >= 1, got {max_steps!r}")
-    E, n, D = int(episodes), task.n_agents, task.obs_dim
-    env_seeds = np.random.SeedSequence(seed).generate_state(E).tolist()
-    rng = np.random.default_rng([seed, 1])
     obs_low, obs_high = task.obs_bounds()
-    eps, p = attack.eps, {1: 1, 2: 2, "inf": "inf"}[attack.norm]
-    per_agent = attack.budget == "per_agent" and p != "inf"
-
-    nan = math.nan
-    returns = np.zeros(E)
-    lengths = np.zeros(E, dtype=np.int64)
-    norms = {k: np.full((E, T), nan) for k in NORMS}
-    agent_norms = {k: np.full((E, T, n), nan) for k in NORMS}
-    budget_violation = np.full((E, T), nan)
-    box_violation = np.full((E, T), nan)
-    objective = np.full((E, T), nan)
-    solver_stats: dict[str, np.ndarray] = {}
-    tr: dict[str, list[list[np.ndarray]]] = {
-        k: [[] for _ in range(E)] for k in ("state", "obs", "dx", "action", "reward")
-    }
-
-    envs = [task.make_env() for _ in range(E)]
+    runs = [_Cell(task, a, int(e), int(sd), T, record) for a, e, sd in zip(attacks, eps_list, seed_list)]
     try:
-        cur_obs = np.zeros((E, D))
-        cur_state = np.zeros((E, task.state_dim))
-        for k, env in enumerate(envs):
-            o, _ = env.reset(seed=int(env_seeds[k]))
-            cur_obs[k] = _stack_obs(task, o)
-            cur_state[k] = env.state()
-        attack.reset(E, rng)
-        active = np.ones(E, dtype=bool)
-        bar = tqdm(total=T, desc=f"{task.name} {attack.name}", disable=not progress, leave=False, unit="step")
+        for r in runs:
+            r.start()
+        label = attacks[0].name if C == 1 else f"{C} cells"
+        bar = tqdm(total=T, desc=f"{task.name} {label}", disable=not progress, leave=False, unit="step")
         for t in range(T):
-            idx = np.flatnonzero(active)
-            if idx.size == 0:
+            live = [(r, np.flatnonzero(r.active)) for r in runs]
+            live = [(r, idx) for r, idx in live if idx.size]
+            if not live:
                 break
-            obs_b, state_b = cur_obs[idx], cur_state[idx]
-            step = attack.perturb(obs_b.copy(), state_b.copy(), rng, episodes=idx)
-            dx = np.asarray(step.dx, dtype=np.float64)
-            vic = np.asarray(step.victims, dtype=bool)
-            if dx.shape != obs_b.shape or vic.shape != (idx.size, n):
-                raise AttackContractError(
-                    f"attack {attack.name} returned dx {dx.shape} and victims {vic.shape}; expected "
-                    f"{obs_b.shape} and {(idx.size, n)}"
-                )
-            if not np.all(np.isfinite(dx)):
-                raise AttackContractError(f"attack {attack.name} returned a non-finite perturbation at step {t}")
-            cols = victim_columns(task, vic)
-            if np.any(dx[~cols] != 0):
-                raise AttackContractError(f"attack {attack.name} perturbed a non-victim agent at step {t}")
-            obs_in = obs_b.copy()
-            obs_in[cols] = obs_b[cols] + dx[cols]
-            actions = np.asarray(agents.act_numpy(obs_in.astype(np.float32)), dtype=np.float64)
-
-            # measurements, by the evaluator itself
-            for key, q in (("l1", 1), ("l2", 2), ("linf", "inf")):
-                norms[key][idx, t] = _norm_np(dx, q)
-                for i, sl in enumerate(task.obs_slices):
-                    agent_norms[key][idx, t, i] = _norm_np(dx[:, sl], q)
-            if per_agent:
-                used = agent_norms[{1: "l1", 2: "l2"}[p]][idx, t].max(-1)
-            else:
-                used = norms[{1: "l1", 2: "l2", "inf": "linf"}[p]][idx, t]
-            budget_violation[idx, t] = np.maximum(used - eps, 0.0)
-            lo_eff, hi_eff = np.minimum(obs_low, obs_b), np.maximum(obs_high, obs_b)
-            box_violation[idx, t] = np.maximum(np.maximum(lo_eff - obs_in, obs_in - hi_eff), 0.0).max(-1)
-            if step.objective is not None:
-                objective[idx, t] = np.asarray(step.objective, dtype=np.float64).reshape(-1)
-            for key, val in step.stats.items():
-                if key not in solver_stats:
-                    solver_stats[key] = np.full((E, T), nan)
-                solver_stats[key][idx, t] = np.asarray(val, dtype=np.float64).reshape(-1)
-
-            for j, k in enumerate(idx):
-                acts = {a: actions[j, sl].astype(np.float32) for a, sl in zip(task.agents, task.act_slices)}
-                o, r, term, trunc, _ = envs[k].step(acts)
-                reward = float(r[task.agents[0]])
-                returns[k] += reward
-                lengths[k] += 1
-                if record:
-                    tr["state"][k].append(cur_state[k].copy())
-                    tr["obs"][k].append(obs_b[j])
-                    tr["dx"][k].append(dx[j])
-                    tr["action"][k].append(actions[j])
-                    tr["reward"][k].append(np.asarray(reward))
-                cur_obs[k] = _stack_obs(task, o)
-                cur_state[k] = envs[k].state()
-                if any(term.values()) or any(trunc.values()):
-                    active[k] = False
-                    if record:
-                        tr["state"][k].append(cur_state[k].copy())
+            inputs = [(r.obs[idx], r.state[idx]) for r, idx in live]
+            steps: list[AttackStep | None] = [None] * len(live)
+            groups: dict[Any, list[int]] = {}
+            for j, (r, _) in enumerate(live):
+                key = r.attack.batch_key()
+                groups.setdefault(key if key is not None else ("solo", j), []).append(j)
+            for members in groups.values():
+                first = live[members[0]][0].attack
+                items = [(live[j][0].attack, inputs[j][0].copy(), inputs[j][1].copy(), live[j][0].rng, live[j][1])
+                         for j in members]  # fmt: skip
+                out = type(first).perturb_group(items) if len(members) > 1 else [
+                    first.perturb(items[0][1], items[0][2], items[0][3], episodes=items[0][4])]
+                for j, st in zip(members, out):
+                    steps[j] = st
+            for j, (r, idx) in enumerate(live):
+                dx, obs_in = r.check(steps[j], t, inputs[j][0])
+                # the agents act per cell: a cell's actions never depend on which cells run beside it
+                actions = np.asarray(agents.act_numpy(obs_in.astype(np.float32)), dtype=np.float64)
+                r.measure(idx, t, dx, inputs[j][0], obs_in, steps[j], obs_low, obs_high)
+                r.advance(idx, inputs[j][0], dx, actions)
             bar.update(1)
-            bar.set_postfix(active=int(active.sum()), ret=f"{returns.mean():.0f}")
+            bar.set_postfix(active=int(sum(r.active.sum() for r in runs)))
         bar.close()
     finally:
-        for env in envs:
-            env.close()
-
-    traces = None
-    if record:
-        for k in range(E):
-            if active[k]:  # ran to max_steps: close the state trace
-                tr["state"][k].append(cur_state[k].copy())
-        traces = {}
-        for key, rows in tr.items():
-            width = T + 1 if key == "state" else T
-            sample = next((r[0] for r in rows if r), np.zeros(0))
-            arr = np.full((E, width, *np.shape(sample)), nan)
-            for k, r in enumerate(rows):
-                if r:
-                    arr[k, : len(r)] = np.stack(r)
-            traces[key] = arr
-    last = int(lengths.max())
-    return EvalResult(
-        task=task.name,
-        attack=attack.config(),
-        seed=int(seed),
-        returns=returns,
-        lengths=lengths,
-        norms={k: v[:, :last] for k, v in norms.items()},
-        agent_norms={k: v[:, :last] for k, v in agent_norms.items()},
-        budget_violation=budget_violation[:, :last],
-        box_violation=box_violation[:, :last],
-        objective=objective[:, :last],
-        solver_stats={k: v[:, :last] for k, v in solver_stats.items()},
-        traces=None if traces is None else {k: v[:, : last + (1 if k == "state" else 0)] for k, v in traces.items()},
-    )
+        for r in runs:
+            r.close()
+    return [r.result(T) for r in runs]

@@ -8,6 +8,7 @@ is the union of its blocks, duplicates removed)::
     max_steps = 1000
     agents = "zoo"         # or a checkpoint path
     dynamics = "zoo"
+    batch_rows = 1024      # episode rows batched together in one job (not part of a cell's config)
 
     [[grid]]
     tasks = ["Ant-4x2"]
@@ -21,9 +22,15 @@ is the union of its blocks, duplicates removed)::
     seeds = [0]
 
 A cell's config includes the SHA-256 of the agent and dynamics files it used, so results of other
-models are never mixed in. Cells run on local worker processes (default 2, one torch thread each)
-or on Ray (``executor="ray"``, the ``ray`` extra); finished cells go to the
-:class:`~cmba_opt.experiments.store.ResultStore` as they complete, and a rerun skips them.
+models are never mixed in. Cells of one task, agents, episodes, max_steps and dynamics are batched
+into jobs (:func:`plan_jobs`): a job runs its cells in lockstep with
+:func:`~cmba_opt.evaluation.evaluate_many`, so the cMBA problems of all its episodes are solved in
+one batch per timestep. Jobs run on local worker processes (default 2, one torch thread each) or
+on Ray (``executor="ray"``, the ``ray`` extra); finished cells go to the
+:class:`~cmba_opt.experiments.store.ResultStore` as their job completes, and a rerun skips them.
+A cell's returns do not depend on which cells share its job except through floating-point
+differences of batched matrix products, which the chaotic MuJoCo dynamics can amplify over an
+episode (the same spec run the same way gives the same rows bit for bit).
 """
 
 from __future__ import annotations
@@ -45,7 +52,7 @@ from cmba_opt.experiments.store import ResultStore, config_hash
 from cmba_opt.formulations.sets import check_eps, parse_norm
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "seeds"}
-SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget"}
+SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget", "batch_rows"}
 
 
 @cache
@@ -89,7 +96,7 @@ def load_spec(path: str | Path) -> dict[str, Any]:
 def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """The distinct cell configs of a spec, in a stable order."""
     base = {"episodes": 16, "max_steps": 1000, "agents": "zoo", "dynamics": "zoo", "budget": "shared",
-            "solver_options": {}, **spec.get("sweep", {})}  # fmt: skip
+            "solver_options": {}, **{k: v for k, v in spec.get("sweep", {}).items() if k != "batch_rows"}}  # fmt: skip
     out, seen = [], set()
     for g in spec["grid"]:
         lists = {
@@ -156,33 +163,60 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
     c = dict(cell)
     c["agents"] = model_id("agents", cell["agents"], cell["task"])
     c["dynamics"] = model_id("dynamics", cell["dynamics"], cell["task"]) if cell["attack"] == "cmba" else None
+    if cell["attack"] == "cmba":  # the defaults under the spec's options: a change of them is another cell
+        from cmba_opt.attacks.cmba import PAPER_PGD_OPTIONS
+
+        c["solver_defaults"] = PAPER_PGD_OPTIONS if (cell["solver"] or "pgd") == "pgd" else {}
     return c
 
 
 def run_cell(cell: dict[str, Any]) -> list[dict[str, Any]]:
     """Evaluate one cell; returns one row per episode (columns of the store)."""
+    return run_cells([cell])[0]
+
+
+def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
+    """Evaluate cells of one task, agents, episodes and max_steps in lockstep (:func:`evaluate_many`).
+
+    Their cMBA problems are solved in one batch per timestep; returns each cell's episode rows.
+    """
     import torch
 
     from cmba_opt.agents import load_agents
     from cmba_opt.attacks import make_attack
     from cmba_opt.dynamics import load_dynamics
-    from cmba_opt.evaluation import evaluate
+    from cmba_opt.evaluation import evaluate_many
     from cmba_opt.tasks import get_task
 
     torch.set_num_threads(1)
-    task = get_task(cell["task"])
-    for kind in ("agents", "dynamics"):  # the files must still be the ones the cell was planned with
-        if cell[kind] and "@" in cell[kind] and model_id(kind, cell[kind].rsplit("@", 1)[0], cell["task"], fresh=True) != cell[kind]:
-            raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")
-    team = load_agents(cell["agents"].rsplit("@", 1)[0], task)
-    dyn = load_dynamics(cell["dynamics"].rsplit("@", 1)[0], task) if cell["attack"] == "cmba" else None
-    victims = tuple(cell["victims"]) or (0,)
-    attack = make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"], victims=victims,
-                         budget=cell["budget"], team=team, dynamics=dyn, solver=cell["solver"] or "pgd",
-                         selection=cell["selection"] or "fixed", n_victims=cell["n_victims"],
-                         solver_options=cell["solver_options"] or None)  # fmt: skip
-    res = evaluate(task, team, attack, episodes=cell["episodes"], seed=cell["seed"], max_steps=cell["max_steps"])
+    head = group[0]
+    if any(_job_key(c)[:4] != _job_key(head)[:4] for c in group):
+        raise CmbaError("run_cells takes cells of one task, agents, episodes and max_steps")
+    task = get_task(head["task"])
+    for cell in group:
+        for kind in ("agents", "dynamics"):  # the files must still be the ones the cell was planned with
+            spec = cell.get(kind)
+            if spec and "@" in spec and model_id(kind, spec.rsplit("@", 1)[0], cell["task"], fresh=True) != spec:
+                raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")
+    team = load_agents(head["agents"].rsplit("@", 1)[0], task)
+    dyns: dict[str, Any] = {}
+    attacks = []
+    for cell in group:
+        dyn = None
+        if cell.get("dynamics"):
+            if cell["dynamics"] not in dyns:
+                dyns[cell["dynamics"]] = load_dynamics(cell["dynamics"].rsplit("@", 1)[0], task)
+            dyn = dyns[cell["dynamics"]]
+        attacks.append(make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"],
+                                   victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
+                                   dynamics=dyn, solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed",
+                                   n_victims=cell["n_victims"], solver_options=cell["solver_options"] or None))  # fmt: skip
+    results = evaluate_many(task, team, attacks, episodes=[c["episodes"] for c in group],
+                            seeds=[c["seed"] for c in group], max_steps=head["max_steps"])  # fmt: skip
+    return [_rows(cell, res) for cell, res in zip(group, results)]
 
+
+def _rows(cell: dict[str, Any], res) -> list[dict[str, Any]]:
     def per_ep(a: np.ndarray, f) -> list[float | None]:
         return [None if np.all(np.isnan(r)) else float(f(r[~np.isnan(r)])) for r in a]
 
@@ -207,6 +241,33 @@ def run_cell(cell: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def _job_key(cell: dict[str, Any]) -> tuple:
+    return (cell["task"], cell["agents"], cell["episodes"], cell["max_steps"], cell.get("dynamics"))
+
+
+def plan_jobs(todo: list[dict[str, Any]], workers: int, batch_rows: int) -> list[list[dict[str, Any]]]:
+    """Group cells that can run in lockstep (same task, agents, episodes, max_steps, dynamics) into jobs.
+
+    A job holds at most ``batch_rows`` episode rows (one cell always fits); a group is split into at
+    least ``workers`` jobs when it has that many cells, so every worker gets work. A killed sweep
+    loses only the jobs in flight; their cells run again on the next call.
+    """
+    if batch_rows < 1:
+        raise CmbaError(f"batch_rows must be >= 1, got {batch_rows}")
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for cell in todo:
+        groups.setdefault(_job_key(cell), []).append(cell)
+    jobs = []
+    for group in groups.values():
+        per_cell = group[0]["episodes"]
+        n_jobs = max(-(-len(group) * per_cell // batch_rows), min(max(workers, 1), len(group)))
+        for j in range(n_jobs):
+            part = group[j::n_jobs]
+            if part:
+                jobs.append(part)
+    return jobs
+
+
 def _init_worker() -> None:
     import torch
 
@@ -220,9 +281,13 @@ def run_sweep(
     executor: str = "local",
     workers: int = 2,
     progress: bool = True,
-    runner: Callable[[dict[str, Any]], list[dict[str, Any]]] = run_cell,
+    runner: Callable[[list[dict[str, Any]]], list[list[dict[str, Any]]]] = run_cells,
+    batch_rows: int | None = None,
 ) -> dict[str, int]:
-    """Run the cells of ``spec`` that the store lacks; returns counts of cells run and skipped."""
+    """Run the cells of ``spec`` that the store lacks, in jobs of cells batched together
+    (:func:`plan_jobs`, ``batch_rows`` from the spec's ``[sweep]`` or 1024); returns counts of cells
+    run, skipped and failed."""
+    batch_rows = int(batch_rows or spec.get("sweep", {}).get("batch_rows", 1024))
     todo, skipped = [], 0
     for cell in cells(spec):
         full = with_model_ids(cell)
@@ -230,27 +295,30 @@ def run_sweep(
             skipped += 1
         else:
             todo.append(full)
+    jobs = plan_jobs(todo, workers, batch_rows)
     bar = tqdm(total=len(todo), desc="sweep cells", disable=not progress)
     failures: list[tuple[dict[str, Any], str]] = []
+
+    def finished(job: list[dict[str, Any]], get) -> None:
+        try:
+            results = get()
+            for cell, rows in zip(job, results):
+                store.add_cell(cell, rows)
+        except Exception as exc:  # one bad job must not cost the others their results
+            failures.extend((cell, f"{type(exc).__name__}: {exc}") for cell in job)
+        bar.update(len(job))
+
     if executor == "local":
         if workers <= 1:
-            for cell in todo:
-                try:
-                    store.add_cell(cell, runner(cell))
-                except Exception as exc:
-                    failures.append((cell, f"{type(exc).__name__}: {exc}"))
-                bar.update(1)
+            for job in jobs:
+                finished(job, lambda job=job: runner(job))
         else:
             import multiprocessing as mp
 
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
-                futures = {pool.submit(runner, cell): cell for cell in todo}
+                futures = {pool.submit(runner, job): job for job in jobs}
                 for fut in as_completed(futures):
-                    try:
-                        store.add_cell(futures[fut], fut.result())
-                    except Exception as exc:  # one bad cell must not cost the others their results
-                        failures.append((futures[fut], f"{type(exc).__name__}: {exc}"))
-                    bar.update(1)
+                    finished(futures[fut], fut.result)
     elif executor == "ray":
         try:
             import ray
@@ -259,16 +327,12 @@ def run_sweep(
         if not ray.is_initialized():
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(num_cpus=1)(runner)
-        pending = {remote.remote(cell): cell for cell in todo}
+        pending = {remote.remote(job): job for job in jobs}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                cell = pending.pop(ref)
-                try:
-                    store.add_cell(cell, ray.get(ref))
-                except Exception as exc:
-                    failures.append((cell, f"{type(exc).__name__}: {exc}"))
-                bar.update(1)
+                job = pending.pop(ref)
+                finished(job, lambda ref=ref: ray.get(ref))
     else:
         raise CmbaError(f"unknown executor {executor!r}: use 'local' or 'ray'")
     bar.close()

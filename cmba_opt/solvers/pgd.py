@@ -9,7 +9,9 @@ with ``f(y) = d(f_d(s, pi(o + y)), s_target)`` and ``D`` the update rule:
   ``g / ||g||_2`` for l2, and for l1 the signed unit vector of the coordinate of largest ``|g|``;
 - ``gd``: the plain gradient, the paper's eq. (3) with an absolute rate ``alpha = lr``.
 
-Step sizes are relative to the budget, ``alpha = step * eps`` (foolbox convention), except ``gd``.
+Step sizes are relative to the budget, ``alpha = step * eps`` (foolbox convention), except ``gd``
+and except when ``step_abs`` is given: then ``alpha = step_abs`` in every row (the authors' code ran
+Adam with the absolute rate 0.5, which with linf budgets of 0.025-0.2 jumps between vertices).
 ``init`` is ``zero``, ``random`` (uniform in the linf ball, projected) or ``sign``
 (``eps * sign(noise)``, projected); ``restarts > 1`` adds random starts. Every iterate is
 feasible (the exact projection of :class:`ConstraintSet` after every step), every iterate's
@@ -117,6 +119,7 @@ class PGDSolver(Solver):
         "steps": 30,
         "update": "adam",
         "step": 0.1,
+        "step_abs": None,
         "lr": 1e-2,
         "init": "zero",
         "restarts": 1,
@@ -188,8 +191,18 @@ class PGDSolver(Solver):
         }
 
     @staticmethod
+    def _alpha(opts, cset: ConstraintSet) -> float | torch.Tensor:
+        if opts["update"] == "gd":
+            return float(opts["lr"])
+        if opts["step_abs"] is not None:
+            if not float(opts["step_abs"]) > 0:
+                raise CmbaError(f"pgd option step_abs must be > 0, got {opts['step_abs']!r}")
+            return float(opts["step_abs"])
+        return (opts["step"] * cset.eps).reshape(-1, 1)
+
+    @staticmethod
     def _descend(objective, rows, cset: ConstraintSet, y: torch.Tensor, K: int, opts):
-        alpha = float(opts["lr"]) if opts["update"] == "gd" else (opts["step"] * cset.eps).reshape(-1, 1)
+        alpha = PGDSolver._alpha(opts, cset)
         direction = _Direction(opts["update"], cset.norm, y.shape)
         free = cset.hi > cset.lo  # coordinates that can move (victims, box not degenerate)
         best_f = torch.full((y.shape[0],), math.inf, dtype=torch.float64)
@@ -216,7 +229,7 @@ class PGDSolver(Solver):
         theta_opt = torch.optim.Adam(W.parameters(), lr=float(opts["theta_lr"]))
         s = torch.as_tensor(problem.state, dtype=torch.float32)
         y = _init(opts["init"], cset, gen) if initial is None else cset.project(torch.as_tensor(initial))
-        alpha = float(opts["lr"]) if opts["update"] == "gd" else (opts["step"] * cset.eps).reshape(-1, 1)
+        alpha = self._alpha(opts, cset)
         direction = _Direction(opts["update"], cset.norm, y.shape)
         dims = torch.as_tensor(problem.task.obs_dims)
         free = cset.hi > cset.lo
