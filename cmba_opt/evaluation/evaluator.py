@@ -61,6 +61,7 @@ class EvalResult:
     objective: np.ndarray
     solver_stats: dict[str, np.ndarray] = field(default_factory=dict)
     traces: dict[str, np.ndarray] | None = None
+    frames: dict[int, np.ndarray] = field(default_factory=dict)  # timestep -> RGB image of episode 0
 
     @property
     def mean_return(self) -> float:
@@ -123,8 +124,10 @@ def _check_common(task: TaskSpec, agents, episodes, seed) -> None:
 class _Cell:
     """The state of one cell (one attack, ``E`` episodes, one seed) while the cells run in lockstep."""
 
-    def __init__(self, task: TaskSpec, attack: Attack, E: int, seed: int, T: int, record: bool) -> None:
+    def __init__(self, task: TaskSpec, attack: Attack, E: int, seed: int, T: int, record: bool, render=()) -> None:
         n, nan = task.n_agents, math.nan
+        self.render_at = frozenset(int(t) for t in render)
+        self.frames: dict[int, np.ndarray] = {}
         self.task, self.attack, self.E, self.seed, self.record = task, attack, E, int(seed), record
         self.env_seeds = np.random.SeedSequence(seed).generate_state(E).tolist()
         self.rng = np.random.default_rng([seed, 1])
@@ -147,7 +150,7 @@ class _Cell:
         self.active = np.ones(E, dtype=bool)
 
     def start(self) -> None:
-        self.envs = [self.task.make_env() for _ in range(self.E)]
+        self.envs = [self.task.make_env("rgb_array" if self.render_at and k == 0 else None) for k in range(self.E)]
         for k, env in enumerate(self.envs):
             o, _ = env.reset(seed=int(self.env_seeds[k]))
             self.obs[k] = _stack_obs(self.task, o)
@@ -197,8 +200,10 @@ class _Cell:
                 self.solver_stats[key] = np.full_like(self.objective, math.nan)
             self.solver_stats[key][idx, t] = np.asarray(val, dtype=np.float64).reshape(-1)
 
-    def advance(self, idx, obs_b, dx, actions) -> None:
+    def advance(self, idx, obs_b, dx, actions, t: int) -> None:
         task, tr = self.task, self.tr
+        if t in self.render_at and self.active[0]:
+            self.frames[t] = np.asarray(self.envs[0].render())
         for j, k in enumerate(idx):
             acts = {a: actions[j, sl].astype(np.float32) for a, sl in zip(task.agents, task.act_slices)}
             o, r, term, trunc, _ = self.envs[k].step(acts)
@@ -248,6 +253,7 @@ class _Cell:
             objective=self.objective[:, :last],
             solver_stats={k: v[:, :last] for k, v in self.solver_stats.items()},
             traces=None if traces is None else {k: v[:, : last + (1 if k == "state" else 0)] for k, v in traces.items()},
+            frames=dict(self.frames),
         )
 
 
@@ -261,14 +267,16 @@ def evaluate(
     max_steps: int | None = None,
     record: bool = False,
     progress: bool = False,
+    render: tuple[int, ...] = (),
 ) -> EvalResult:
     """Run ``episodes`` batched episodes of ``agents`` under ``attack`` (see module docstring).
 
     ``agents`` is a :class:`cmba_opt.agents.Team` (anything with ``act_numpy(obs (B, D)) -> (B, A)``
-    and ``task``). Returns an :class:`EvalResult`.
+    and ``task``). ``render``: timesteps at which episode 0 is drawn offscreen (``frames``; needs a
+    MuJoCo GL backend, e.g. ``MUJOCO_GL=egl``). Returns an :class:`EvalResult`.
     """
     return evaluate_many(task, agents, [attack], episodes=episodes, seeds=seed, max_steps=max_steps,
-                         record=record, progress=progress)[0]  # fmt: skip
+                         record=record, progress=progress, render=render)[0]  # fmt: skip
 
 
 def evaluate_many(
@@ -281,6 +289,7 @@ def evaluate_many(
     max_steps: int | None = None,
     record: bool = False,
     progress: bool = False,
+    render: tuple[int, ...] = (),
 ) -> list[EvalResult]:
     """Several cells (one attack each, with its own episodes and seed) in lockstep; one result per cell.
 
@@ -309,7 +318,7 @@ def evaluate_many(
     if T < 1:
         raise CmbaError(f"max_steps must be >= 1, got {max_steps!r}")
     obs_low, obs_high = task.obs_bounds()
-    runs = [_Cell(task, a, int(e), int(sd), T, record) for a, e, sd in zip(attacks, eps_list, seed_list)]
+    runs = [_Cell(task, a, int(e), int(sd), T, record, render) for a, e, sd in zip(attacks, eps_list, seed_list)]
     try:
         for r in runs:
             r.start()
@@ -339,7 +348,7 @@ def evaluate_many(
                 # the agents act per cell: a cell's actions never depend on which cells run beside it
                 actions = np.asarray(agents.act_numpy(obs_in.astype(np.float32)), dtype=np.float64)
                 r.measure(idx, t, dx, inputs[j][0], obs_in, steps[j], obs_low, obs_high)
-                r.advance(idx, inputs[j][0], dx, actions)
+                r.advance(idx, inputs[j][0], dx, actions, t)
             bar.update(1)
             bar.set_postfix(active=int(sum(r.active.sum() for r in runs)))
         bar.close()

@@ -1,0 +1,107 @@
+"""``cmba reproduce NAME``: run an experiment of the paper into the results store and write its report.
+
+Names: ``linf-grid`` (issue 6's claim, every task and single victim), ``table1`` / ``table2``
+(the paper's Ant-4x2 tables, beside the paper's numbers), ``figure1``, ``figure4``, ``figure11``
+(the Lin et al. baseline), ``traces`` (Figures 3, 6, 7) and ``frames`` (Figure 2). Sweep-based
+reports compute only the cells their store lacks (kill and rerun to resume) and read every number
+back from the store; ``--quick`` runs 2 episodes of 30 steps into a store of its own, to check the
+pipeline, never to report.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.report import specs
+from cmba_opt.report.paper_tables import TABLE1, TABLE1_EPS, TABLE2, TABLE2_EPS
+
+NAMES = ("linf-grid", "table1", "table2", "figure1", "figure4", "figure11", "traces", "frames")
+DEFAULT_OUT = Path("docs/results")
+QUICK = {"episodes": 2, "max_steps": 30}
+
+
+def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: int, progress: bool, tasks=None):
+    from cmba_opt.experiments.store import ResultStore
+    from cmba_opt.experiments.sweep import run_sweep
+    from cmba_opt.report.tables import summarise
+
+    spec = specs.spec(name, episodes=episodes, max_steps=max_steps, tasks=tasks)
+    store = ResultStore(store_path)
+    try:
+        counts = run_sweep(spec, store, workers=workers, progress=progress)
+        records = summarise(store, spec)
+    finally:
+        store.close()
+    return counts, records
+
+
+def reproduce(
+    name: str,
+    *,
+    episodes: int = 16,
+    quick: bool = False,
+    out_dir: Path | None = None,
+    db: Path | None = None,
+    workers: int = 2,
+    progress: bool = True,
+    tasks: tuple[str, ...] | None = None,
+) -> dict[str, Any]:
+    """Run experiment ``name`` and write its files under ``out_dir``; returns the summary it writes as JSON."""
+    from cmba_opt.report import figures, tables, traces
+
+    if name not in NAMES:
+        raise CmbaError(f"unknown experiment {name!r}: choose one of {', '.join(NAMES)}")
+    if tasks is not None:
+        bad = [t for t in tasks if t not in specs.PAPER_TASKS]
+        if bad:
+            raise CmbaError(f"--tasks {bad[0]!r} is not a paper task: choose from {', '.join(specs.PAPER_TASKS)}")
+    out_dir = Path(out_dir or (DEFAULT_OUT / "quick" if quick else DEFAULT_OUT))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    db = Path(db or out_dir / "store.sqlite")
+    E, T = (QUICK["episodes"], QUICK["max_steps"]) if quick else (episodes, 1000)
+    t0 = time.perf_counter()
+    summary: dict[str, Any] = {"name": name, "episodes": E, "max_steps": T, "quick": quick, "store": str(db)}
+
+    if name in ("linf-grid", "figure1", "figure4", "table1", "table2"):
+        counts, records = _sweep(name, db, E, T, workers, progress, tasks)
+        summary["cells"] = counts
+        if name == "linf-grid":
+            md, rows, wins, total = tables.grid_check(records)
+            head = (f"cMBA's mean return is below both Uniform's and Gaussian's in **{wins} of {total}** cells "
+                    f"({E} episodes each, seed 0, linf budget).\n\n")  # fmt: skip
+            (out_dir / "linf_grid.md").write_text(head + md)
+            tables.write_csv(out_dir / "linf_grid.csv", rows)
+            summary.update({"cmba_lowest": wins, "cells_compared": total})
+        elif name in ("table1", "table2"):
+            paper, eps = (TABLE1, TABLE1_EPS) if name == "table1" else (TABLE2, TABLE2_EPS)
+            norm = "linf" if name == "table1" else "l1"
+            clean = tables.lookup(records, "Ant-4x2", "No attack", 0.0)
+            title = f"{name.title().replace('Table', 'Table ')}: Ant-4x2, {norm} budget, mean (std) of {E} episodes"
+            md, rows = tables.paper_table(records, paper, eps, title, clean)
+            (out_dir / f"{name}.md").write_text(md)
+            tables.write_csv(out_dir / f"{name}.csv", rows)
+            summary["rows"] = rows
+        elif name == "figure1":
+            tk = tasks or specs.PAPER_TASKS
+            figures.figure1(records, out_dir / "figure1.png", tk, specs.LINF_EPS)
+            tables.write_csv(out_dir / "figure1.csv", records)
+        else:
+            tk = tasks or specs.PAPER_TASKS
+            _, rows = figures.figure4(records, out_dir / "figure4.png", tk, specs.LINF_EPS, specs.N_AGENTS)
+            tables.write_csv(out_dir / "figure4.csv", rows)
+            summary["rows"] = rows
+    elif name == "figure11":
+        from cmba_opt.report.figure11 import figure11
+
+        summary["results"] = figure11(out_dir=out_dir, episodes=E, quick=quick, store_path=db)
+    elif name == "traces":
+        summary["results"] = traces.traces(out_dir, max_steps=T if quick else None)
+    else:
+        summary["results"] = traces.frames(out_dir, max_steps=T if quick else None, every=10 if quick else 100)
+    summary["wall_s"] = time.perf_counter() - t0
+    (out_dir / f"{name}.json").write_text(json.dumps(summary, indent=1, default=str))
+    return summary

@@ -1,0 +1,81 @@
+"""The sweep specs of the paper's experiments (Section 4, Appendix B), as :mod:`~cmba_opt.experiments.sweep` dicts.
+
+Every report reads its numbers from the results store through these specs, so a report never mixes
+in rows of other models (the cells carry the SHA-256 of the agent and dynamics files) and an
+experiment that shares cells with another (figure1 with the linf grid, table1 with both) computes
+them once.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.report.paper_tables import TABLE1_EPS, TABLE2_EPS
+
+PAPER_TASKS = ("Walker2d-2x3", "HalfCheetah-2x3", "HalfCheetah-6x1", "Ant-4x2")
+N_AGENTS = {"Walker2d-2x3": 2, "HalfCheetah-2x3": 2, "HalfCheetah-6x1": 6, "Ant-4x2": 4}
+# issue 6's linf budgets (the paper's Figure 1 range for each task)
+LINF_EPS = {"Walker2d-2x3": [0.05, 0.1, 0.2], "HalfCheetah-2x3": [0.05, 0.1, 0.2],
+            "HalfCheetah-6x1": [0.05, 0.1, 0.2], "Ant-4x2": list(TABLE1_EPS)}  # fmt: skip
+BASELINES = ["uniform", "gaussian", "cmba"]
+SELECTION_VARIANTS = ["random", "greedy", "learned"]  # figure4, besides best-fixed
+
+
+def _singles(task: str) -> list[list[int]]:
+    return [[i] for i in range(N_AGENTS[task])]
+
+
+def linf_grid(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
+    """Uniform, Gaussian and cMBA on every single victim of every task, at the linf budgets."""
+    blocks = [{"tasks": [t], "attacks": BASELINES, "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t)}
+              for t in tasks]  # fmt: skip
+    return blocks + [{"tasks": list(tasks), "attacks": ["none"]}]
+
+
+def figure1(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
+    """The linf grid's cells on the fixed agent 0 (paper Figure 1) and the clean runs."""
+    return [{"tasks": [t], "attacks": BASELINES, "eps": LINF_EPS[t], "norms": ["inf"], "victims": [[0]]}
+            for t in tasks] + [{"tasks": list(tasks), "attacks": ["none"]}]  # fmt: skip
+
+
+def _ant_table(norm: str, eps: list[float]) -> list[dict[str, Any]]:
+    t = "Ant-4x2"
+    return [
+        {"tasks": [t], "attacks": BASELINES, "eps": eps, "norms": [norm], "victims": [*_singles(t), [0, 1, 2, 3]]},
+        {"tasks": [t], "attacks": ["cmba"], "eps": eps, "norms": [norm], "selection": ["learned"], "n_victims": [1, 2]},
+        {"tasks": [t], "attacks": ["none"]},
+    ]
+
+
+def table1() -> list[dict[str, Any]]:
+    """Paper Table 1: Ant-4x2, linf, single agents and all four, learned selection of 1 and 2 agents."""
+    return _ant_table("inf", list(TABLE1_EPS))
+
+
+def table2() -> list[dict[str, Any]]:
+    """Paper Table 2: the same rows under an l1 budget."""
+    return _ant_table("1", list(TABLE2_EPS))
+
+
+def figure4(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
+    """Paper Figure 4: best fixed agent (from the fixed single-victim cells), random, greedy, learned."""
+    blocks = [{"tasks": [t], "attacks": ["cmba"], "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t)}
+              for t in tasks]  # fmt: skip
+    blocks += [{"tasks": [t], "attacks": ["cmba"], "eps": LINF_EPS[t], "norms": ["inf"],
+                "selection": SELECTION_VARIANTS, "n_victims": [1]} for t in tasks]  # fmt: skip
+    return blocks
+
+
+SPECS = {"linf-grid": linf_grid, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
+
+
+def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None) -> dict[str, Any]:
+    """The sweep spec of experiment ``name`` with ``episodes`` per cell."""
+    if name not in SPECS:
+        raise CmbaError(f"no sweep spec for {name!r}: choose one of {', '.join(SPECS)}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise CmbaError(f"episodes must be a positive integer, got {episodes!r}")
+    build = SPECS[name]
+    grid = build(tasks) if tasks is not None and name in ("linf-grid", "figure1", "figure4") else build()
+    return {"sweep": {"episodes": episodes, "max_steps": max_steps}, "grid": grid}

@@ -1,0 +1,119 @@
+"""From the results store to tables: mean (std) of the team return per cell, the paper's labels.
+
+The std is the population std over a cell's episodes (``np.std``), as the evaluator reports it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cmba_opt.experiments.store import ResultStore, config_hash
+from cmba_opt.experiments.sweep import cells, with_model_ids
+
+
+def label(cell: dict[str, Any], n_agents: int) -> str:
+    """The paper's row label of a cell: ``cMBA (agent 0)``, ``Uniform noise (4 agents)``, ..."""
+    attack, victims = cell["attack"], cell.get("victims") or []
+    if attack == "none":
+        return "No attack"
+    if attack == "cmba" and cell.get("selection") not in (None, "fixed"):
+        k = cell["n_victims"]
+        name = {"learned": "Learned Victim Selection", "random": "Random Agent", "greedy": "Greedy",
+                "exact": "Exact Selection"}[cell["selection"]]  # fmt: skip
+        return f"{name} ({k} agent{'s' if k > 1 else ''})"
+    who = f"agent {victims[0]}" if len(victims) == 1 else (
+        f"{len(victims)} agents" if len(victims) == n_agents else "agents " + ",".join(map(str, victims)))
+    name = {"uniform": "Uniform noise", "gaussian": "Gaussian noise", "cmba": "cMBA",
+            "adversarial-policy": "Lin et al. (2020)"}.get(attack, attack)  # fmt: skip
+    return f"{name} ({who})"
+
+
+def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
+    """One record per cell of ``spec`` found complete in ``store``: label, eps, mean, std, episodes."""
+    from cmba_opt.report.specs import N_AGENTS
+
+    out = []
+    for cell in cells(spec):
+        full = with_model_ids(cell)
+        rows = store.rows("WHERE config_hash = ?", (config_hash(full),))
+        if len(rows) < cell["episodes"]:
+            continue
+        ret = np.array([r["return"] for r in rows], dtype=np.float64)
+        length = np.array([r["length"] for r in rows], dtype=np.float64)
+        viol = [r["max_budget_violation"] for r in rows if r["max_budget_violation"] is not None]
+        out.append({
+            "task": cell["task"], "label": label(cell, N_AGENTS.get(cell["task"], 0)), "attack": cell["attack"],
+            "selection": cell["selection"], "victims": cell["victims"], "n_victims": cell["n_victims"],
+            "eps": cell["eps"], "norm": cell["norm"], "episodes": len(rows),
+            "mean": float(ret.mean()), "std": float(ret.std()), "mean_length": float(length.mean()),
+            "max_budget_violation": max(viol) if viol else 0.0,
+        })  # fmt: skip
+    return out
+
+
+def lookup(records: list[dict[str, Any]], task: str, lab: str, eps: float) -> dict[str, Any] | None:
+    for r in records:
+        if r["task"] == task and r["label"] == lab and abs(r["eps"] - eps) < 1e-12:
+            return r
+    return None
+
+
+def fmt(mean: float | None, std: float | None) -> str:
+    return "n/a" if mean is None else f"{mean:.0f} ({std:.0f})"
+
+
+def paper_table(records: list[dict[str, Any]], paper: dict[str, list], eps: tuple[float, ...], title: str,
+                clean: dict[str, Any] | None = None) -> tuple[str, list[dict[str, Any]]]:  # fmt: skip
+    """Markdown (ours | paper per eps) and CSV rows for one of the paper's Ant tables."""
+    head = "| method | " + " | ".join(f"eps {e:g}: ours | paper" for e in eps) + " |"
+    lines = [f"**{title}**", "", head, "|---|" + "---|---|" * len(eps)]
+    csv_rows = []
+    if clean is not None:
+        lines.append(f"| No attack | {fmt(clean['mean'], clean['std'])} (all eps) |" + " |" * (2 * len(eps) - 1))
+    for lab, vals in paper.items():
+        cells_md = []
+        for e, (pm, ps) in zip(eps, vals):
+            ours = lookup(records, "Ant-4x2", lab, e)
+            cells_md += [fmt(ours and ours["mean"], ours and ours["std"]), f"{pm:g} ({ps:g})"]
+            csv_rows.append({"method": lab, "eps": e, "ours_mean": ours and ours["mean"], "ours_std": ours and ours["std"],
+                             "ours_episodes": ours and ours["episodes"], "paper_mean": pm, "paper_std": ps})  # fmt: skip
+        lines.append(f"| {lab} | " + " | ".join(cells_md) + " |")
+    return "\n".join(lines) + "\n", csv_rows
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keys = list(rows[0]) if rows else []
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
+    return path
+
+
+def grid_check(records: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]], int, int]:
+    """Issue 6's claim, cell by cell: is cMBA's mean return below both Uniform's and Gaussian's?"""
+    from cmba_opt.report.specs import LINF_EPS, N_AGENTS
+
+    lines = ["| task | victim | eps | Uniform | Gaussian | cMBA | cMBA lowest |", "|---|---|---|---|---|---|---|"]
+    rows, wins, total = [], 0, 0
+    for task, eps_list in LINF_EPS.items():
+        for i in range(N_AGENTS[task]):
+            for e in eps_list:
+                got = {a: lookup(records, task, f"{n} (agent {i})", e) for a, n in
+                       (("uniform", "Uniform noise"), ("gaussian", "Gaussian noise"), ("cmba", "cMBA"))}  # fmt: skip
+                if any(v is None for v in got.values()):
+                    continue
+                win = got["cmba"]["mean"] < min(got["uniform"]["mean"], got["gaussian"]["mean"])
+                wins, total = wins + win, total + 1
+                lines.append(f"| {task} | {i} | {e:g} | " + " | ".join(fmt(got[a]["mean"], got[a]["std"]) for a in
+                             ("uniform", "gaussian", "cmba")) + f" | {'yes' if win else '**no**'} |")  # fmt: skip
+                rows.append({"task": task, "victim": i, "eps": e, **{f"{a}_mean": got[a]["mean"] for a in got},
+                             **{f"{a}_std": got[a]["std"] for a in got}, "cmba_lowest": bool(win)})  # fmt: skip
+    return "\n".join(lines) + "\n", rows, wins, total

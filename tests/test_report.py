@@ -1,0 +1,77 @@
+"""``cmba reproduce``: specs, tables beside the paper's numbers, resume through the store, traces, frames."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cmba_opt.cli import main
+from cmba_opt.errors import CmbaError
+from cmba_opt.experiments.store import ResultStore
+from cmba_opt.report import reproduce
+from cmba_opt.report.paper_tables import TABLE1, TABLE2
+from cmba_opt.report.specs import LINF_EPS, N_AGENTS, spec
+from cmba_opt.report.tables import label, summarise
+
+
+def test_specs_cover_the_papers_rows():
+    from cmba_opt.experiments.sweep import cells
+
+    t1 = {label(c, 4) for c in cells(spec("table1"))} - {"No attack"}
+    assert t1 == set(TABLE1) and set(TABLE1) == set(TABLE2)
+    t2 = cells(spec("table2"))
+    assert {c["norm"] for c in t2 if c["attack"] != "none"} == {"1"}
+    grid = cells(spec("linf-grid"))
+    want = sum(3 * N_AGENTS[t] * len(LINF_EPS[t]) for t in LINF_EPS) + len(LINF_EPS)
+    assert len(grid) == want  # every task x single victim x eps x {uniform, gaussian, cmba}, plus clean
+    with pytest.raises(CmbaError, match="no sweep spec"):
+        spec("table3")
+    with pytest.raises(CmbaError, match="unknown experiment"):
+        reproduce("table3")
+
+
+def test_quick_grid_report_reads_the_store_and_resumes(tmp_path):
+    out = tmp_path / "r"
+    first = reproduce("linf-grid", quick=True, out_dir=out, workers=1, progress=False, tasks=("HalfCheetah-2x3",))
+    n_cells = 3 * 2 * 3 + 1
+    assert first["cells"] == {"run": n_cells, "skipped": 0, "failed": 0}
+    store = ResultStore(out / "store.sqlite")
+    assert store.count() == 2 * n_cells
+    rows = store.rows()
+    assert max(r["max_budget_violation"] or 0.0 for r in rows) <= 1e-9
+    recs = summarise(store, spec("linf-grid", episodes=2, max_steps=30, tasks=("HalfCheetah-2x3",)))
+    store.close()
+    r = next(x for x in recs if x["label"] == "cMBA (agent 1)" and x["eps"] == 0.1)
+    mine = [x["return"] for x in rows if x["attack"] == "cmba" and x["victims"] == "[1]" and x["eps"] == 0.1]
+    assert r["mean"] == pytest.approx(np.mean(mine)) and r["std"] == pytest.approx(np.std(mine))
+    md = (out / "linf_grid.md").read_text()
+    assert f"in **{first['cmba_lowest']} of 6** cells" in md and md.count("| HalfCheetah-2x3 |") == 6
+    again = reproduce("linf-grid", quick=True, out_dir=out, workers=1, progress=False, tasks=("HalfCheetah-2x3",))
+    assert again["cells"] == {"run": 0, "skipped": n_cells, "failed": 0}  # nothing recomputed, nothing doubled
+    assert again["cmba_lowest"] == first["cmba_lowest"]
+
+
+def test_reproduce_cli_figure1_and_traces(tmp_path, capsys):
+    out = tmp_path / "f"
+    assert main(["reproduce", "figure1", "--quick", "--out", str(out), "--workers", "1", "--tasks", "HalfCheetah-2x3",
+                 "--no-progress"]) == 0  # fmt: skip
+    assert (out / "figure1.png").stat().st_size > 10_000
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["cells"]["failed"] == 0
+    assert main(["reproduce", "table1", "--tasks", "Hopper-3x1"]) == 2
+    assert "not a paper task" in capsys.readouterr().err
+    summary = reproduce("traces", quick=True, out_dir=out)
+    for task in ("HalfCheetah-2x3", "Walker2d-2x3"):
+        res = summary["results"][task]
+        assert all((out / f"traces_{task}_{k}.png").exists() for k in ("state", "noise"))
+        assert 0 < res["cmba"]["mean_abs_dx_over_eps"] <= 1.0 and res["none"]["length"] == 30
+
+
+def test_frames_render_or_say_why(tmp_path):
+    summary = reproduce("frames", quick=True, out_dir=tmp_path)
+    res = summary["results"]
+    if "skipped" in res:
+        assert "GL backend" in res["skipped"]
+    else:
+        assert (tmp_path / "frames_Ant-4x2.png").stat().st_size > 10_000
