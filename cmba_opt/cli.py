@@ -280,6 +280,17 @@ def cmd_gap(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from cmba_opt.report import reproduce
+
+    tasks = tuple(t.strip() for t in args.tasks.split(",")) if args.tasks else None
+    summary = reproduce(args.name, episodes=args.episodes, quick=args.quick, out_dir=args.out, db=args.db,
+                        workers=args.workers, progress=not args.no_progress, tasks=tasks)  # fmt: skip
+    keep = {k: v for k, v in summary.items() if k not in ("rows", "results")}
+    print(json.dumps(keep, default=str))
+    return 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from cmba_opt.experiments.store import ResultStore
     from cmba_opt.experiments.sweep import load_spec, run_sweep
@@ -438,6 +449,19 @@ def build_parser() -> argparse.ArgumentParser:
                     help="episode rows batched in one job (default: the spec's batch_rows or 1024)")
     sw.add_argument("--no-progress", action="store_true")
     sw.set_defaults(func=cmd_sweep)
+
+    from cmba_opt.report.reproduce import NAMES
+
+    rp = sub.add_parser("reproduce", help="run one of the paper's experiments into the store and write its report")
+    rp.add_argument("name", choices=NAMES)
+    rp.add_argument("--episodes", type=int, default=16)
+    rp.add_argument("--quick", action="store_true", help="2 episodes of 30 steps into a store of its own (a smoke run)")
+    rp.add_argument("--out", type=Path, default=None, help="report directory (default docs/results, quick: docs/results/quick)")
+    rp.add_argument("--db", type=Path, default=None, help="results store (default OUT/store.sqlite)")
+    rp.add_argument("--workers", type=int, default=2)
+    rp.add_argument("--tasks", default=None, help="comma-separated subset of the paper tasks (grid and figures)")
+    rp.add_argument("--no-progress", action="store_true")
+    rp.set_defaults(func=cmd_reproduce)
 
     ex = sub.add_parser("export", help="export a results store to CSV")
     ex.add_argument("--db", required=True)
