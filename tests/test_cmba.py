@@ -164,3 +164,17 @@ def test_cmba_cells_share_one_solve_per_step_and_keep_their_own_budgets(monkeypa
         alone = evaluate(task, team, make_attack("cmba", task, eps=e, victims=v, team=team, dynamics=dyn),
                          episodes=2, seed=0, max_steps=1)  # fmt: skip
         np.testing.assert_allclose(alone.objective[:, 0], res.objective[:, 0], rtol=1e-4, atol=1e-6)
+
+
+def test_greedy_cells_batch_together_and_each_perturbs_one_agent():
+    from cmba_opt.evaluation import evaluate_many
+
+    task = get_task("HalfCheetah-6x1")
+    team, dyn = small_models(task)
+    attacks = [make_attack("cmba", task, eps=e, team=team, dynamics=dyn, selection="greedy", n_victims=1,
+                           solver_options={"steps": 5}) for e in (0.05, 0.2)]  # fmt: skip
+    assert attacks[0].batch_key() == attacks[1].batch_key() is not None
+    for e, res in zip((0.05, 0.2), evaluate_many(task, team, attacks, episodes=2, seeds=1, max_steps=4)):
+        assert np.nanmax(res.norms["linf"]) <= e * (1 + 1e-9) and np.nanmax(res.budget_violation) <= 1e-9
+        touched = (np.nan_to_num(res.agent_norms["linf"]) > 0).sum(-1)
+        assert touched.max() <= 1 and touched.max() == 1

@@ -137,26 +137,34 @@ class CMBAAttack(Attack):
         return (np.sign(u) if kind == "sign" else u) * self.eps, opts
 
     def batch_key(self) -> Any:
-        if self.selection not in ("fixed", "random"):
-            return None
+        if self.selection not in ("fixed", "random", "greedy"):
+            return None  # learned keeps theta per cell, exact runs the row-by-row checker
         opts = json.dumps(self.solver_options, sort_keys=True, default=str)
-        return ("cmba", id(self.team), id(self.dynamics), self.solver_name, self.norm, self.budget, self.target, opts)
+        kind = ("greedy", self.n_victims) if self.selection == "greedy" else ("fixed",)
+        return ("cmba", id(self.team), id(self.dynamics), self.solver_name, self.norm, self.budget, self.target,
+                opts, kind)  # fmt: skip
 
     @classmethod
     def perturb_group(cls, items) -> list[AttackStep]:
-        """Problem (1)/(2) of several cells as one batch: per-row eps and victim masks, one solve."""
+        """Problem (1)/(2) (fixed, random) or (5) (greedy) of several cells as one batch: per-row
+        eps and victim masks, one solve."""
         first = items[0][0]
         t0 = time.perf_counter()
         masks, inits, opts = [], [], {}
         for attack, obs, _, rng, _ in items:
-            masks.append(attack._masks(obs.shape[0], rng))
+            if first.selection != "greedy":
+                masks.append(attack._masks(obs.shape[0], rng))
             init, opts = attack._solve_options(obs.shape[0], rng)
             inits.append(init)
         obs = np.concatenate([it[1] for it in items])
         state = np.concatenate([it[2] for it in items])
         eps = np.concatenate([np.full(it[1].shape[0], it[0].eps) for it in items])
-        problem = FixedVictimProblem.build(first.task, first.team, first.dynamics, obs, state, victims=np.concatenate(masks),
-                                           eps=eps, norm=first.norm, target=first.target, budget=first.budget)  # fmt: skip
+        args = (first.task, first.team, first.dynamics, obs, state)
+        kw = {"eps": eps, "norm": first.norm, "target": first.target, "budget": first.budget}
+        if first.selection == "greedy":
+            problem = VictimSelectionProblem.build(*args, n_victims=first.n_victims, **kw)
+        else:
+            problem = FixedVictimProblem.build(*args, victims=np.concatenate(masks), **kw)
         initial = None if inits[0] is None else np.concatenate(inits)
         sol = first.solver.solve(problem, initial=initial, **opts)
         wall = time.perf_counter() - t0
@@ -178,7 +186,8 @@ class CMBAAttack(Attack):
             sol = self.solver.solve(FixedVictimProblem.build(*args, victims=mask, **self._kw()), initial=initial, **opts)
         elif self.selection == "greedy":
             problem = VictimSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
-            sol = self.solver.solve(problem, **self.solver_options)
+            initial, opts = self._solve_options(B, rng)
+            sol = self.solver.solve(problem, initial=initial, **opts)
         elif self.selection == "exact":
             problem = VictimSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
             chosen = self._checker.solve(problem, bound=False).victims

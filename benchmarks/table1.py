@@ -1,0 +1,62 @@
+"""Wall time of ``cmba reproduce table1``, with cross-cell batching against one cell at a time.
+
+    python benchmarks/table1.py [--steps 40] [--episodes 16]      # ratio on a short horizon
+    python benchmarks/table1.py --full [--workers 2]               # the whole table, 1000-step episodes
+
+Default: the 69 cells of Table 1 (Ant-4x2, linf, shipped team and dynamics model), ``--episodes``
+each, cut at ``--steps`` steps, run twice in this process with one torch thread: (a) as the sweep
+runs them, in jobs of up to 1024 episode rows solved in one batch per timestep (``run_cells``),
+and (b) one cell at a time (``run_cell``, a 16-row batch). Prints both wall times and their ratio,
+and (a) scaled to 1000 steps per episode (an upper bound: attacked Ant episodes often end early).
+``--full`` runs ``reproduce("table1")`` into a fresh store and prints its wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--full", action="store_true")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    from cmba_opt.experiments.sweep import cells, plan_jobs, run_cell, run_cells, with_model_ids
+    from cmba_opt.report import reproduce
+    from cmba_opt.report.specs import spec
+
+    if args.full:
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            s = reproduce("table1", episodes=args.episodes, out_dir=Path(d), workers=args.workers, progress=False)
+            wall = time.perf_counter() - t0
+        print(f"full table1: {s['cells']['run']} cells x {args.episodes} episodes, {args.workers} workers: "
+              f"{wall / 60:.1f} min wall")  # fmt: skip
+        return
+    todo = [with_model_ids(c) for c in cells(spec("table1", episodes=args.episodes, max_steps=args.steps))]
+    t0 = time.perf_counter()
+    for job in plan_jobs(todo, 1, 1024):
+        run_cells(job)
+    batched = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for cell in todo:
+        run_cell(cell)
+    alone = time.perf_counter() - t0
+    print(f"table1, {len(todo)} cells x {args.episodes} episodes x {args.steps} steps, 1 thread")
+    print(f"  batched across cells : {batched:7.1f} s")
+    print(f"  one cell at a time   : {alone:7.1f} s")
+    print(f"  speed-up             : {alone / batched:7.2f} x")
+    print(f"  batched, scaled to 1000 steps/episode on one core: {batched * 1000 / args.steps / 60:.1f} min "
+          f"(upper bound; halve for 2 workers)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
