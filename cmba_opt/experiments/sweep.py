@@ -61,12 +61,14 @@ def _file_sha(path: str) -> str:
 
 
 def model_id(kind: str, spec: str, task_name: str, fresh: bool = False) -> str:
-    """``spec@sha`` of the weights file an agents/dynamics spec resolves to (``random`` stays as is)."""
+    """``spec@sha`` of the weights file an agents / dynamics / adversary spec resolves to (``random`` stays)."""
     from cmba_opt.agents.zoo import ZOO_DIR
 
     if spec == "random":
         return "random"
-    stem = (ZOO_DIR / task_name / ("agents" if kind == "agents" else "dynamics")) if spec == "zoo" else Path(spec)
+    if kind not in ("agents", "dynamics", "adversary"):
+        raise CmbaError(f"unknown model kind {kind!r}")
+    stem = (ZOO_DIR / task_name / kind) if spec == "zoo" else Path(spec)
     f = stem.with_suffix(".safetensors")
     if not f.exists():
         raise CmbaError(f"{kind} {spec!r} for {task_name}: {f} does not exist")
@@ -163,6 +165,8 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
     c = dict(cell)
     c["agents"] = model_id("agents", cell["agents"], cell["task"])
     c["dynamics"] = model_id("dynamics", cell["dynamics"], cell["task"]) if cell["attack"] == "cmba" else None
+    if cell["attack"] == "adversarial-policy":  # the adversary's weights are part of the cell
+        c["adversary"] = model_id("adversary", "zoo", cell["task"])
     if cell["attack"] == "cmba":  # the defaults under the spec's options: a change of them is another cell
         from cmba_opt.attacks.cmba import PAPER_PGD_OPTIONS
 
@@ -194,7 +198,7 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
         raise CmbaError("run_cells takes cells of one task, agents, episodes and max_steps")
     task = get_task(head["task"])
     for cell in group:
-        for kind in ("agents", "dynamics"):  # the files must still be the ones the cell was planned with
+        for kind in ("agents", "dynamics", "adversary"):  # the files must still be the ones the cell was planned with
             spec = cell.get(kind)
             if spec and "@" in spec and model_id(kind, spec.rsplit("@", 1)[0], cell["task"], fresh=True) != spec:
                 raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")

@@ -58,6 +58,24 @@ def figure1(records: list[dict[str, Any]], out: Path, tasks, eps_of: dict[str, l
     return out
 
 
+def figure11(records: list[dict[str, Any]], out: Path, eps: list[float]) -> Path:
+    plt, fig, axes = _axes(1)
+    ax = axes[0]
+    clean = lookup(records, "Ant-4x2", "No attack", 0.0)
+    for lab, name in (("Uniform noise (agent 0)", "Uniform"), ("Gaussian noise (agent 0)", "Gaussian"),
+                      ("Lin et al. (2020) (agent 0)", "Lin et al. (2020)"), ("cMBA (agent 0)", "cMBA")):  # fmt: skip
+        _line(ax, records, "Ant-4x2", lab, eps, name, clean)
+    ax.set_title("Ant-4x2, agent 0, linf")
+    ax.set_xlabel("eps")
+    ax.set_ylabel("team return")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def best_fixed(records: list[dict[str, Any]], task: str, n_agents: int, eps: float) -> dict[str, Any] | None:
     """The paper's best fixed agent: the single fixed victim with the lowest mean return at this eps."""
     got = [lookup(records, task, f"cMBA (agent {i})", eps) for i in range(n_agents)]

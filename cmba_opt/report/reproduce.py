@@ -66,7 +66,7 @@ def reproduce(
     t0 = time.perf_counter()
     summary: dict[str, Any] = {"name": name, "episodes": E, "max_steps": T, "quick": quick, "store": str(db)}
 
-    if name in ("linf-grid", "figure1", "figure4", "table1", "table2"):
+    if name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
         counts, records = _sweep(name, db, E, T, workers, progress, tasks)
         summary["cells"] = counts
         if name == "linf-grid":
@@ -85,19 +85,26 @@ def reproduce(
             (out_dir / f"{name}.md").write_text(md)
             tables.write_csv(out_dir / f"{name}.csv", rows)
             summary["rows"] = rows
+        elif name == "figure11":
+            figures.figure11(records, out_dir / "figure11.png", list(TABLE1_EPS))
+            tables.write_csv(out_dir / "figure11.csv", records)
+            (out_dir / "figure11.md").write_text(tables.eps_table(records, "Ant-4x2", [
+                "No attack", "Uniform noise (agent 0)", "Gaussian noise (agent 0)", "Lin et al. (2020) (agent 0)",
+                "cMBA (agent 0)"], list(TABLE1_EPS), f"Figure 11: Ant-4x2, agent 0, linf, mean (std) of {E} episodes"))
+            summary["rows"] = records
         elif name == "figure1":
             tk = tasks or specs.PAPER_TASKS
             figures.figure1(records, out_dir / "figure1.png", tk, specs.LINF_EPS)
             tables.write_csv(out_dir / "figure1.csv", records)
-        else:
+        else:  # best fixed agent: the linf grid's fixed cMBA cells, at the grid's episodes (16 unless quick)
             tk = tasks or specs.PAPER_TASKS
+            grid_e = E if quick else 16
+            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk)
+            summary["grid_cells"] = fixed_counts
+            records = records + [r for r in fixed if r["attack"] == "cmba"]
             _, rows = figures.figure4(records, out_dir / "figure4.png", tk, specs.LINF_EPS, specs.N_AGENTS)
             tables.write_csv(out_dir / "figure4.csv", rows)
             summary["rows"] = rows
-    elif name == "figure11":
-        from cmba_opt.report.figure11 import figure11
-
-        summary["results"] = figure11(out_dir=out_dir, episodes=E, quick=quick, store_path=db)
     elif name == "traces":
         summary["results"] = traces.traces(out_dir, max_steps=T if quick else None)
     else:

@@ -59,15 +59,20 @@ def table2() -> list[dict[str, Any]]:
 
 
 def figure4(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
-    """Paper Figure 4: best fixed agent (from the fixed single-victim cells), random, greedy, learned."""
-    blocks = [{"tasks": [t], "attacks": ["cmba"], "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t)}
-              for t in tasks]  # fmt: skip
-    blocks += [{"tasks": [t], "attacks": ["cmba"], "eps": LINF_EPS[t], "norms": ["inf"],
-                "selection": SELECTION_VARIANTS, "n_victims": [1]} for t in tasks]  # fmt: skip
-    return blocks
+    """Paper Figure 4's random, greedy and learned victim selection (n_a = 1); its best fixed agent
+    comes from the fixed single-victim cells of :func:`linf_grid`."""
+    return [{"tasks": [t], "attacks": ["cmba"], "eps": LINF_EPS[t], "norms": ["inf"],
+             "selection": SELECTION_VARIANTS, "n_victims": [1]} for t in tasks]  # fmt: skip
 
 
-SPECS = {"linf-grid": linf_grid, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
+def figure11() -> list[dict[str, Any]]:
+    """Paper Figure 11: Uniform, Gaussian, Lin et al.'s adversarial policy and cMBA on Ant-4x2 agent 0."""
+    t = "Ant-4x2"
+    return [{"tasks": [t], "attacks": [*BASELINES, "adversarial-policy"], "eps": list(TABLE1_EPS), "norms": ["inf"],
+             "victims": [[0]]}, {"tasks": [t], "attacks": ["none"]}]  # fmt: skip
+
+
+SPECS = {"linf-grid": linf_grid, "figure11": figure11, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
 
 
 def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None) -> dict[str, Any]:

@@ -86,6 +86,15 @@ def paper_table(records: list[dict[str, Any]], paper: dict[str, list], eps: tupl
     return "\n".join(lines) + "\n", csv_rows
 
 
+def eps_table(records: list[dict[str, Any]], task: str, labels: list[str], eps: list[float], title: str) -> str:
+    """Markdown: one row per label, one column per eps (the clean row repeats its one value)."""
+    lines = [f"**{title}**", "", "| method | " + " | ".join(f"eps {e:g}" for e in eps) + " |", "|---|" + "---|" * len(eps)]
+    for lab in labels:
+        got = [lookup(records, task, lab, 0.0 if lab == "No attack" else e) for e in eps]
+        lines.append(f"| {lab} | " + " | ".join(fmt(g and g["mean"], g and g["std"]) for g in got) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     keys = list(rows[0]) if rows else []
