@@ -75,3 +75,13 @@ def test_frames_render_or_say_why(tmp_path):
         assert "GL backend" in res["skipped"]
     else:
         assert (tmp_path / "frames_Ant-4x2.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_quick_figure4_has_every_selection_variant(tmp_path):
+    summary = reproduce("figure4", quick=True, out_dir=tmp_path, workers=1, progress=False, tasks=("HalfCheetah-2x3",))
+    variants = {r["variant"].split(" (")[0] for r in summary["rows"]}
+    assert variants == {"Best fixed agent", "Random agent", "Greedy", "Learned victim selection"}
+    assert all(r["episodes"] == 2 for r in summary["rows"]) and (tmp_path / "figure4.png").exists()
+    best = [r for r in summary["rows"] if r["variant"].startswith("Best fixed")]
+    assert len(best) == 3  # one per eps, each the lower of the two fixed agents
