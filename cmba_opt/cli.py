@@ -200,7 +200,7 @@ def cmd_train_dynamics(args: argparse.Namespace) -> int:
     data = load_transitions(dirs, task, limit=args.limit)
     cfg = FitConfig(epochs=args.epochs, batch=args.batch, test_size=args.test_size, seed=args.seed,
                     predict_delta=not args.absolute, target_weight=args.target_weight,
-                    lr_decay=args.lr_decay)  # fmt: skip
+                    lr_decay=args.lr_decay, init=args.init, **({"lrs": tuple(args.lrs)} if args.lrs else {}))  # fmt: skip
     info = {"dirs": [str(d) for d in dirs], "samples": int(len(data["s"])), "limit_per_dir": args.limit}
     model = fit(task, data, Path(args.out), cfg, resume=args.resume, progress=not args.no_progress, data_info=info)
     print(json.dumps({"task": task.name, "selected": model.meta.get("selected"), **model.meta["holdout_errors"]}))
@@ -412,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--absolute", action="store_true", help="predict s' itself instead of s' - s")
     d.add_argument("--target-weight", type=float, default=1.0, help="loss weight of the target indices (default 1)")
     d.add_argument("--lr-decay", choices=("none", "cosine"), default="none", help="anneal the rate to 0 over the run")
+    d.add_argument("--init", default=None, help="fine-tune this saved model (keeps its normalisation)")
+    d.add_argument("--lrs", type=float, nargs="+", default=None, help="learning rates to choose from (default the grid)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--resume", action="store_true")
     d.add_argument("--no-progress", action="store_true")

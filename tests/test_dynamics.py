@@ -50,6 +50,14 @@ def test_fit_beats_persistence_and_resume_continues(tmp_path):
     hist = json.loads((tmp_path / "fit" / "dynamics.json").read_text())["history"]
     assert [h["epoch"] for h in hist][:2] == [1, 2] and model3.meta["fit"]["lr"] == model.meta["fit"]["lr"]
     assert (tmp_path / "fit" / "first_epoch.json").exists()
+    # a warm start keeps the model's normalisation and improves on it; cosine decay reaches lr 0
+    cfg4 = FitConfig(epochs=1, hidden=(64, 64), test_size=800, select_samples=1000, lrs=(1e-4,),
+                     init=str(tmp_path / "fit" / "dynamics"), lr_decay="cosine")  # fmt: skip
+    tuned = fit(task, data, tmp_path / "tuned", cfg4, progress=False)
+    assert torch.equal(tuned.net.in_mean, model3.net.in_mean) and torch.equal(tuned.net.out_std, model3.net.out_std)
+    assert tuned.meta["holdout_errors"]["nmse"] <= model3.meta["holdout_errors"]["nmse"] * 1.01
+    with pytest.raises(ValueError, match="hidden"):
+        fit(task, data, tmp_path / "bad", FitConfig(epochs=1, init=cfg4.init), progress=False)
 
 
 def test_save_load_validation_and_casadi_export(tmp_path):

@@ -8,6 +8,7 @@ shipped model uses because its 78 contact-force dimensions otherwise take the ca
 1. shuffle the pooled data (D_train ∪ D_random) with ``seed`` and hold out ``test_size`` samples;
 2. choose the learning rate from ``{1, 5} x {1e-5, 1e-4, 1e-3}`` (the paper's grid) by held-out
    error after a short run on ``select_samples`` samples, the same initial weights for each rate;
+   (``init``: start from a saved model instead, keeping its normalisation, to fine-tune it);
 3. train ``epochs`` epochs at that rate (``lr_decay="cosine"`` anneals it to 0 over the whole run),
    evaluate after each, keep the best epoch; the state after the first epoch is kept too (the
    paper's "first epoch" ablation).
@@ -50,6 +51,7 @@ class FitConfig:
     seed: int = 0
     target_weight: float = 1.0  # weight of the task's target indices in the loss (1 = the paper's plain MSE)
     lr_decay: str = "none"  # "cosine": lr_k = lr * (1 + cos(pi * k / K)) / 2 over the K batches of all epochs
+    init: str | None = None  # warm start: a saved model (its weights and normalisation) instead of a fresh one
 
 
 def _targets(model: DynamicsModel, s: torch.Tensor, s2: torch.Tensor) -> torch.Tensor:
@@ -122,8 +124,15 @@ def fit(
     if cfg.target_weight != 1.0:
         weight = torch.ones(task.state_dim)
         weight[list(task.target_indices)] = float(cfg.target_weight)
-    base = DynamicsModel.for_task(task, cfg.hidden, cfg.predict_delta)
-    _normalise(base, data["s"][train_idx], data["a"][train_idx], data["s2"][train_idx])
+    if cfg.init is not None:  # fine-tune: keep the model's normalisation so its weights stay meaningful
+        base = DynamicsModel.load(Path(cfg.init), task)
+        if base.predict_delta != cfg.predict_delta or tuple(base.net.hidden) != tuple(cfg.hidden):
+            raise ValueError(f"--init {cfg.init} has predict_delta={base.predict_delta}, hidden={base.net.hidden}; "
+                             f"the fit asks for {cfg.predict_delta}, {cfg.hidden}")  # fmt: skip
+        base.requires_grad_(True)
+    else:
+        base = DynamicsModel.for_task(task, cfg.hidden, cfg.predict_delta)
+        _normalise(base, data["s"][train_idx], data["a"][train_idx], data["s2"][train_idx])
     state_path = out / "fit_state.pt"
     saved = torch.load(state_path, weights_only=True) if resume and state_path.exists() else None
 
