@@ -51,6 +51,7 @@ import torch
 from cmba_opt.agents.batched import BatchedActors, TwinCritic
 from cmba_opt.agents.replay import ReplayBuffer
 from cmba_opt.agents.team import Team
+from cmba_opt.errors import CmbaError
 from cmba_opt.tasks import TaskSpec, get_task
 
 CURVE_FIELDS = ("step", "wall_s", "kind", "episode", "return", "length", "eval_std")
@@ -103,10 +104,10 @@ class Learner:
 
     def __init__(self, task: TaskSpec, cfg: TrainConfig):
         self.task, self.cfg = task, cfg
-        self.actors = BatchedActors(task, cfg.hidden)
-        self.critic = TwinCritic(task.state_dim, task.act_dim, cfg.critic_hidden, n_critics=2 if cfg.td3 else 1)
-        self.actors_t = BatchedActors(task, cfg.hidden)
-        self.critic_t = TwinCritic(task.state_dim, task.act_dim, cfg.critic_hidden, n_critics=2 if cfg.td3 else 1)
+        self.actors = self._make_actors()
+        self.critic = self._make_critic()
+        self.actors_t = self._make_actors()
+        self.critic_t = self._make_critic()
         self.actors_t.load_state_dict(self.actors.state_dict())
         self.critic_t.load_state_dict(self.critic.state_dict())
         for p in (*self.actors_t.parameters(), *self.critic_t.parameters()):
@@ -121,6 +122,15 @@ class Learner:
         self.masks = masks
         self._online = [*self.actors.parameters(), *self.critic.parameters()]
         self._target = [*self.actors_t.parameters(), *self.critic_t.parameters()]
+
+    def _make_actors(self) -> torch.nn.Module:
+        """The trained actors as one module ``state (B, S) -> action (B, A)`` (subclasses may train fewer)."""
+        return BatchedActors(self.task, self.cfg.hidden)
+
+    def _make_critic(self) -> TwinCritic:
+        return TwinCritic(
+            self.task.state_dim, self.task.act_dim, self.cfg.critic_hidden, n_critics=2 if self.cfg.td3 else 1
+        )
 
     def q1(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """First critic with its weights detached (the actor loss must not touch critic gradients)."""
@@ -184,6 +194,52 @@ class Learner:
 
     def team(self, meta: dict[str, Any] | None = None) -> Team:
         return Team(self.task, self.actors.to_mlps(), meta=meta)
+
+
+# ---------------------------------------------------------------------------- what is trained
+class TeamRole:
+    """What :func:`train` learns, how it acts in the env and how it is scored: here the whole team.
+
+    The default role trains every agent to maximise the team reward. Another role (the adversarial
+    policy of :mod:`cmba_opt.agents.adversary`) overrides the hooks: the learner it builds, the
+    joint action sent to the env for the learner's own action, the sign of the reward it learns
+    from, and the Team-like object its evaluation runs. ``score = reward_sign * mean team return``
+    is what "best" means (higher is better).
+    """
+
+    trainer = "cmba_opt.agents.maddpg"
+    best_stem, last_stem = "agents", "team_last"
+    reward_sign = 1.0
+
+    def __init__(self, task: TaskSpec) -> None:
+        self.task = task
+
+    @property
+    def act_dim(self) -> int:
+        """Size of the learner's own action (what the replay buffer stores)."""
+        return self.task.act_dim
+
+    def label(self, algo: str) -> str:
+        return algo
+
+    def describe(self) -> dict[str, Any]:
+        """Extra fields of ``config.json`` and of every saved sidecar (checked on resume)."""
+        return {}
+
+    def make_learner(self, cfg: TrainConfig) -> Learner:
+        return Learner(self.task, cfg)
+
+    def env_action(self, action: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """The joint action ``(A,)`` sent to the env when the learner acts ``action`` in ``state``."""
+        return action
+
+    def agents(self, learner: Learner):
+        """The Team-like object (``act_numpy``, ``task``) that evaluation runs."""
+        return learner.team()
+
+    def save(self, agents, path: Path, meta: dict[str, Any]) -> Path:
+        """Save ``agents`` (what :meth:`agents` returned; built once per save, as building draws on torch's RNG)."""
+        return agents.save(path, meta=meta)
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -264,6 +320,7 @@ def train(
     config: TrainConfig | None = None,
     progress: bool = True,
     time_limit_s: float | None = None,
+    role: TeamRole | None = None,
 ) -> Path:
     """Train a team on ``task`` for ``steps`` env steps; returns the path (no suffix) of the best Team.
 
@@ -271,8 +328,11 @@ def train(
     checked every ``eval_every`` steps and at the end) is ``out/agents``; the Team at the last step
     is ``out/team_last``. ``resume`` continues from ``out/checkpoint`` (the config saved there wins);
     ``time_limit_s`` stops after that many seconds of this call, writing a checkpoint first; so does
-    creating a file ``out/STOP`` (removed when the run stops).
+    creating a file ``out/STOP`` (removed when the run stops). ``role`` (default :class:`TeamRole`)
+    says what is trained and how it is scored; its ``best_stem`` / ``last_stem`` replace
+    ``agents`` / ``team_last``.
     """
+    role = role if role is not None else TeamRole(task)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ckdir = out / "checkpoint"
@@ -282,6 +342,9 @@ def train(
     if resuming:
         saved_cfg = json.loads((out / "config.json").read_text())
         cfg = TrainConfig.from_dict(saved_cfg["config"])
+        for key, want in role.describe().items():
+            if saved_cfg.get(key) != want:
+                raise CmbaError(f"{out} was trained with {key}={saved_cfg.get(key)!r}, not {want!r}: cannot resume it")
     else:
         cfg = config or TrainConfig()
     if cfg.actor_grad not in ("joint", "maddpg"):
@@ -294,15 +357,17 @@ def train(
     torch.set_num_threads(cfg.threads)
     torch.use_deterministic_algorithms(True)
 
-    learner = Learner(task, cfg)
-    buffer = ReplayBuffer(min(cfg.buffer_size, steps), task.state_dim, task.act_dim)
+    learner = role.make_learner(cfg)
+    buffer = ReplayBuffer(min(cfg.buffer_size, steps), task.state_dim, role.act_dim)
     info: dict[str, Any] = {"step": 0, "episode": 0, "wall_s": 0.0, "best_eval": -math.inf, "recent": []}
     if resuming:
         info = _load_checkpoint(ckdir, learner, buffer, rng)
         _rewrite_curve(curve_path, info["step"])
     else:
         (out / "config.json").write_text(
-            json.dumps({"task": task.name, "seed": seed, "steps": steps, "config": cfg.to_dict()}, indent=1)
+            json.dumps(
+                {"task": task.name, "seed": seed, "steps": steps, **role.describe(), "config": cfg.to_dict()}, indent=1
+            )
         )
         with curve_path.open("w", newline="") as f:
             csv.DictWriter(f, fieldnames=CURVE_FIELDS).writeheader()
@@ -310,6 +375,7 @@ def train(
     best_eval = float(info["best_eval"])
     recent: deque[float] = deque(info["recent"], maxlen=10)
     algo = "MATD3" if cfg.td3 else "MADDPG"
+    sign = role.reward_sign
     eval_seed = 1_000_000 + seed
 
     curve_f = curve_path.open("a", newline="")
@@ -323,8 +389,8 @@ def train(
     def run_eval(step: int) -> float:
         nonlocal best_eval, last_eval_step
         last_eval_step = step
-        team = learner.team()
-        rets = _evaluate(task, team, cfg.eval_episodes, eval_seed)
+        agents = role.agents(learner)
+        rets = _evaluate(task, agents, cfg.eval_episodes, eval_seed)
         mean = float(rets.mean())
         curve.writerow(
             {
@@ -338,15 +404,16 @@ def train(
             }
         )
         curve_f.flush()
-        if mean > best_eval:
-            best_eval = mean
-            team.save(out / "agents", meta=_meta(step, mean))
+        if sign * mean > best_eval:
+            best_eval = sign * mean
+            role.save(agents, out / role.best_stem, meta=_meta(step, mean))
         return mean
 
     def _meta(step: int, mean: float) -> dict[str, Any]:
         return {
-            "trainer": "cmba_opt.agents.maddpg",
+            "trainer": role.trainer,
             "algorithm": algo,
+            **role.describe(),
             "seed": seed,
             "steps": step,
             "eval_return": mean,
@@ -367,7 +434,7 @@ def train(
         bar = tqdm(
             total=steps,
             initial=start_step,
-            desc=f"{algo} {task.name}",
+            desc=f"{role.label(algo)} {task.name}",
             mininterval=2.0 if sys.stderr.isatty() else 30.0,
             dynamic_ncols=True,
             smoothing=0.05,
@@ -379,17 +446,18 @@ def train(
         while step < steps:
             # ---- act
             if step < cfg.learning_starts:
-                action = rng.uniform(-1.0, 1.0, size=task.act_dim).astype(np.float32)
+                action = rng.uniform(-1.0, 1.0, size=role.act_dim).astype(np.float32)
             else:
                 with torch.no_grad():
                     action = learner.actors(torch.from_numpy(state)[None])[0].numpy()
-                action = np.clip(action + cfg.expl_noise * rng.standard_normal(task.act_dim), -1.0, 1.0)
+                action = np.clip(action + cfg.expl_noise * rng.standard_normal(role.act_dim), -1.0, 1.0)
                 action = action.astype(np.float32)
-            obs, rew, term, trunc, _ = env.step({ag: action[sl] for ag, sl in zip(task.agents, act_slices)})
-            r = float(rew[task.agents[0]])
+            joint = role.env_action(action, state)
+            obs, rew, term, trunc, _ = env.step({ag: joint[sl] for ag, sl in zip(task.agents, act_slices)})
+            r = float(rew[task.agents[0]])  # the team reward; the curve logs it, the learner gets sign * r
             terminated, truncated = any(term.values()), any(trunc.values())
             next_state = np.asarray(env.state(), dtype=np.float32)
-            buffer.add(state, action, r, next_state, terminated)
+            buffer.add(state, action, sign * r, next_state, terminated)
             state = next_state
             ep_ret += r
             ep_len += 1
@@ -420,7 +488,7 @@ def train(
             # ---- evaluate / checkpoint / stop
             if step % cfg.eval_every == 0 and step >= cfg.learning_starts:
                 last_eval = run_eval(step)
-                msg = f"step {step}: eval {last_eval:.1f} (best {best_eval:.1f}), wall {wall():.0f}s"
+                msg = f"step {step}: eval {last_eval:.1f} (best {sign * best_eval:.1f}), wall {wall():.0f}s"
                 (bar.write if bar else print)(msg)
             out_of_time = step % 100 == 0 and (
                 (time_limit_s is not None and time.monotonic() - t_call > time_limit_s) or (out / "STOP").exists()
@@ -439,7 +507,7 @@ def train(
                 bar.update(1)
                 if step % 1000 == 0:
                     rec = f"{np.mean(recent):.0f}" if recent else "-"
-                    bar.set_postfix_str(f"ret10={rec} eval={last_eval:.0f} best={best_eval:.0f}", refresh=False)
+                    bar.set_postfix_str(f"ret10={rec} eval={last_eval:.0f} best={sign * best_eval:.0f}", refresh=False)
             if out_of_time:
                 stopped_early = step < steps
                 break
@@ -449,18 +517,18 @@ def train(
             bar.close()
 
     # ---- final evaluation, last Team, final checkpoint
-    if last_eval_step != step and (step >= cfg.learning_starts or not (out / "agents.safetensors").exists()):
+    if last_eval_step != step and (step >= cfg.learning_starts or not (out / f"{role.best_stem}.safetensors").exists()):
         last_eval = run_eval(step)
-    learner.team().save(out / "team_last", meta=_meta(step, last_eval))
+    role.save(role.agents(learner), out / role.last_stem, meta=_meta(step, last_eval))
     info = {"step": step, "episode": episode, "wall_s": wall(), "best_eval": best_eval, "recent": list(recent)}
     _save_checkpoint(ckdir, learner, buffer, info, rng)
     curve_f.close()
     (out / "STOP").unlink(missing_ok=True)
     print(
-        f"{'stopped at time limit' if stopped_early else 'finished'}: step {step}, best eval {best_eval:.1f}, "
+        f"{'stopped at time limit' if stopped_early else 'finished'}: step {step}, best eval {sign * best_eval:.1f}, "
         f"last eval {last_eval:.1f}, wall {wall():.0f}s, updates {learner.n_updates}"
     )
-    return out / "agents"
+    return out / role.best_stem
 
 
 # ---------------------------------------------------------------------------- zoo and docs
@@ -622,4 +690,4 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["TrainConfig", "Learner", "train", "ship", "plot_curve", "main"]
+__all__ = ["TrainConfig", "Learner", "TeamRole", "train", "ship", "plot_curve", "main"]

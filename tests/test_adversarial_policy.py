@@ -1,0 +1,271 @@
+"""Adversarial-policy baseline (Lin et al. 2020, continuous; paper Appendix B): trainer, shipped adversaries, attack."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cmba_opt.agents import load_agents
+from cmba_opt.agents.adversary import AdversaryInSeat, file_sha256, load_adversary, save_adversary, train
+from cmba_opt.agents.maddpg import TrainConfig
+from cmba_opt.agents.replay import ReplayBuffer
+from cmba_opt.agents.team import make_actor
+from cmba_opt.agents.zoo import ZOO_DIR
+from cmba_opt.attacks import ATTACKS, make_attack, victim_mask
+from cmba_opt.cli import main
+from cmba_opt.errors import CmbaError
+from cmba_opt.evaluation import evaluate
+from cmba_opt.formulations.sets import ConstraintSet
+from cmba_opt.tasks import get_task
+
+SHIPPED = ("Ant-4x2", "HalfCheetah-2x3")
+SMALL = dict(
+    hidden=(32, 32),
+    critic_hidden=(32, 32),
+    batch_size=32,
+    learning_starts=300,
+    eval_every=500,
+    checkpoint_every=500,
+    eval_episodes=1,
+)
+# what the sweep passes to make_attack for every attack (dynamics and the cmba solver options are not ours)
+SWEEP_KW = dict(budget="shared", dynamics=None, solver="pgd", selection="fixed", n_victims=None,
+                solver_options={"init": "sign", "step": 10.0})  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def ant():
+    task = get_task("Ant-4x2")
+    return task, load_agents("zoo", task)
+
+
+def _states(task, team, n_steps=20, episodes=2):
+    """Real observations: a short clean run, every visited observation."""
+    res = evaluate(task, team, None, episodes=episodes, max_steps=n_steps, record=True)
+    obs = res.traces["obs"].reshape(-1, task.obs_dim)
+    return obs[~np.isnan(obs).any(1)]
+
+
+# ---------------------------------------------------------------------------- the shipped adversaries
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_adversary_loads_with_its_sidecar(name):
+    task = get_task(name)
+    adv = load_adversary("zoo", task, agent=0)
+    assert adv.agent == 0
+    assert (adv.actor.in_dim, adv.actor.out_dim) == (task.obs_dims[0], task.act_dims[0])
+    assert adv.actor.output_activation == "tanh"
+    wpath = ZOO_DIR / name / "adversary.safetensors"
+    assert adv.sha256 == file_sha256(wpath) and wpath.stat().st_size < 1_000_000
+    meta = json.loads((ZOO_DIR / name / "adversary.json").read_text())
+    for key in ("steps", "seed", "training_config", "learning_curve", "team_sha256"):
+        assert key in meta, key
+    assert meta["agent"] == 0 and meta["task"] == name and meta["eval"]["episodes"] == 16
+    assert meta["team_return_with_adversary"] < meta["clean_team_return"]
+    assert meta["team_sha256"] == file_sha256(ZOO_DIR / name / "agents.safetensors")  # trained against this team
+    assert meta["learning_curve"]["evals"]
+
+
+def test_missing_or_mismatched_adversary_is_a_clear_error(tmp_path, ant):
+    task, team = ant
+    with pytest.raises(CmbaError, match="no adversarial policy for Walker2d-2x3"):
+        load_adversary("zoo", get_task("Walker2d-2x3"))
+    with pytest.raises(CmbaError, match="missing"):
+        load_adversary(tmp_path / "nope", task)
+    hc = get_task("HalfCheetah-2x3")
+    save_adversary(make_actor(hc.obs_dims[0], hc.act_dims[0], (8,)), tmp_path / "hc", hc, 0)
+    with pytest.raises(CmbaError, match="HalfCheetah-2x3"):
+        load_adversary(tmp_path / "hc", task)
+    with pytest.raises(CmbaError, match="agent 0's seat"):
+        load_adversary("zoo", task, agent=1)
+    with pytest.raises(CmbaError, match="agent 0's seat"):
+        make_attack("adversarial-policy", task, eps=0.1, victims=(1,), team=team)
+    with pytest.raises(CmbaError, match="exactly one victim"):
+        make_attack("adversarial-policy", task, eps=0.1, victims=(0, 1), team=team)
+    with pytest.raises(CmbaError, match="needs the team"):
+        make_attack("adversarial-policy", task, eps=0.1, victims=(0,))
+    with pytest.raises(CmbaError, match="no option 'bogus'"):
+        make_attack("adversarial-policy", task, eps=0.1, victims=(0,), team=team, attack_options={"bogus": 1})
+    assert "adversarial-policy" in ATTACKS
+
+
+# ---------------------------------------------------------------------------- the attack
+@pytest.mark.parametrize("norm, eps", [("inf", 0.1), (1, 0.5), (2, 0.2)])
+def test_attack_is_feasible_and_leaves_non_victims_alone(ant, norm, eps):
+    task, team = ant
+    attack = make_attack("adversarial-policy", task, eps=eps, norm=norm, victims=(0,), team=team, **SWEEP_KW)
+    res = evaluate(task, team, attack, episodes=2, max_steps=30, record=True)
+    s = res.summary()
+    assert s["max_budget_violation"] <= 1e-9 and s["steps_over_budget"] == 0
+    assert s["max_box_violation"] == 0.0
+    used = {"inf": s["max_linf"], 1: s["max_l1"], 2: s["max_l2"]}[norm]
+    assert 0.5 * eps < used <= eps * (1 + 1e-12)  # it does use the budget
+    # non-victims bit for bit untouched
+    assert np.nanmax(res.agent_norms["l1"][..., 1:]) == 0.0
+    dx = res.traces["dx"]
+    assert np.all(dx[..., task.obs_slices[0].stop :][~np.isnan(dx[..., task.obs_slices[0].stop :])] == 0.0)
+    # never farther from the adversary's action than no perturbation, and strictly closer somewhere
+    d, d0 = res.objective, res.solver_stats["distance_clean"]
+    ok = ~np.isnan(d)
+    assert np.all(d[ok] <= d0[ok]) and np.any(d[ok] < 0.9 * d0[ok])
+    assert res.attack["adversary_sha256"] == file_sha256(ZOO_DIR / "Ant-4x2" / "adversary.safetensors")
+    assert res.attack["options"]["steps"] == 30
+
+
+@pytest.mark.parametrize("norm, eps", [("inf", 0.1), (1, 0.5)])
+def test_every_iterate_is_projected(ant, monkeypatch, norm, eps):
+    task, team = ant
+    obs = _states(task, team, n_steps=5)
+    K = 7
+    attack = make_attack("adversarial-policy", task, eps=eps, norm=norm, victims=(0,), team=team,
+                         attack_options={"steps": K})  # fmt: skip
+    calls = []
+    real = ConstraintSet.project
+
+    def counting(self, y):
+        calls.append(y.shape)
+        return real(self, y)
+
+    monkeypatch.setattr(ConstraintSet, "project", counting)
+    step = attack.perturb(obs.copy(), None, np.random.default_rng(0))
+    assert len(calls) == K + 1  # the start point, then once after every one of the K steps
+
+    monkeypatch.setattr(ConstraintSet, "project", real)
+    cset = attack.constraint_set(obs, victim_mask(task, (0,), len(obs)))
+    target = attack.adversary.act(torch.as_tensor(obs[:, task.obs_slices[0]], dtype=torch.float32))
+    trace: list[torch.Tensor] = []
+    best, best_d, d0 = attack.descend(obs, cset, target, trace=trace)
+    assert len(trace) == K + 1
+    assert any(float(y.abs().max()) > 0 for y in trace[1:])
+    for y in trace:  # every iterate is in C, not only the answer
+        assert float(cset.violation(y).max()) <= 1e-12
+    # the answer is the best iterate by the true distance (on float32(o + dx), as the evaluator feeds it)
+    o = torch.as_tensor(obs, dtype=torch.float64)
+    sl = task.obs_slices[0]
+    with torch.no_grad():
+        dists = torch.stack([(team.actors[0]((o + y).float()[:, sl]) - target).pow(2).sum(-1).double() for y in trace])
+    want = torch.minimum(dists.min(0).values, d0)
+    torch.testing.assert_close(best_d, want, rtol=0, atol=0)
+    np.testing.assert_array_equal(step.objective, best_d.numpy())
+    np.testing.assert_array_equal(step.dx, best.numpy())
+
+
+def test_same_seed_same_result():
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    runs = []
+    for _ in range(2):
+        attack = make_attack("adversarial-policy", task, eps=0.1, victims=(0,), team=team)
+        runs.append(evaluate(task, team, attack, episodes=2, max_steps=30, seed=3))
+    np.testing.assert_array_equal(runs[0].returns, runs[1].returns)
+    np.testing.assert_array_equal(runs[0].objective, runs[1].objective)
+
+
+def test_adversary_in_seat_replaces_only_that_agents_action(ant):
+    task, team = ant
+    adv = load_adversary("zoo", task)
+    wrapped = AdversaryInSeat(team, adv)
+    obs = _states(task, team, n_steps=3)
+    a_w, a_t = wrapped.act_numpy(obs.astype(np.float32)), team.act_numpy(obs.astype(np.float32))
+    asl = task.act_slices[0]
+    np.testing.assert_array_equal(a_w[:, asl.stop :], a_t[:, asl.stop :])
+    want = adv.act(torch.as_tensor(obs[:, task.obs_slices[0]], dtype=torch.float32)).numpy()
+    np.testing.assert_array_equal(a_w[:, asl], want)
+    assert not np.allclose(a_w[:, asl], a_t[:, asl])
+
+
+# ---------------------------------------------------------------------------- the trainer
+def _curve(path):
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _replay(run, task, agent):
+    buf = ReplayBuffer(10**5, task.state_dim, task.act_dims[agent])
+    info = json.loads(torch.load(run / "checkpoint" / "state.pt", weights_only=True)["info"])
+    buf.load_chunks(run / "checkpoint" / "replay", upto=info["step"])
+    return buf, info
+
+
+def test_trainer_runs_resumes_and_learns_from_minus_the_team_reward(tmp_path):
+    task = get_task("HalfCheetah-2x3")  # never terminates: every episode end is a truncation
+    out = tmp_path / "adv"
+    cfg = TrainConfig(**{**SMALL, "eval_every": 10**9})  # one evaluation, at the end
+    best = train(task, agent=1, steps=1200, seed=0, out=out, config=cfg, progress=False)
+    assert best == out / "adversary"
+    for f in ("adversary.safetensors", "adversary.json", "adversary_last.safetensors", "curve.csv", "config.json"):
+        assert (out / f).exists(), f
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["role"] == "adversary" and cfg["agent"] == 1
+    assert cfg["team_sha256"] == file_sha256(ZOO_DIR / task.name / "agents.safetensors")
+    adv = load_adversary(out / "adversary", task, agent=1)
+    assert adv.actor.in_dim == task.obs_dims[1] and adv.actor.out_dim == task.act_dims[1]
+
+    buf, info = _replay(out, task, 1)
+    assert info["step"] == 1200 and buf.action.shape[1] == task.act_dims[1]
+    assert not buf.done[: buf.size].any()  # the truncation at 1000 steps is not a terminal
+    first = next(r for r in _curve(out / "curve.csv") if r["kind"] == "train")
+    assert int(first["length"]) == 1000
+    # the curve logs the team return; the buffer holds minus the team reward
+    np.testing.assert_allclose(buf.reward[:1000].sum(dtype=np.float64), -float(first["return"]), rtol=1e-4, atol=0.05)
+
+    train(task, agent=1, steps=1500, seed=0, out=out, resume=True, progress=False)
+    assert _replay(out, task, 1)[1]["step"] == 1500
+    with pytest.raises(CmbaError, match="agent=1"):
+        train(task, agent=0, steps=1600, seed=0, out=out, resume=True, progress=False)
+
+
+def test_trainer_terminal_flags_only_at_terminations(tmp_path):
+    task = get_task("Walker2d-2x3")  # falls within a few dozen random steps: terminations
+    out = tmp_path / "adv"
+    cfg = TrainConfig(**{**SMALL, "learning_starts": 400, "eval_every": 10**9})
+    train(task, agent=0, steps=800, seed=0, out=out, config=cfg, progress=False)
+    buf, _ = _replay(out, task, 0)
+    ends = [int(r["step"]) for r in _curve(out / "curve.csv") if r["kind"] == "train" and int(r["length"]) < 1000]
+    assert len(ends) >= 2
+    np.testing.assert_array_equal(np.flatnonzero(buf.done[: buf.size]), np.asarray(ends) - 1)
+
+
+# ---------------------------------------------------------------------------- CLI and figure 11
+def test_cli_evaluate_adversarial_policy(capsys, tmp_path):
+    args = ["evaluate", "--task", "HalfCheetah-2x3", "--attack", "adversarial-policy", "--eps", "0.1",
+            "--episodes", "1", "--max-steps", "5", "--json", "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["attack"] == "adversarial-policy" and out["max_budget_violation"] <= 1e-9
+    assert out["adversary_sha256"] == file_sha256(ZOO_DIR / "HalfCheetah-2x3" / "adversary.safetensors")
+    assert main([*args, "--adversary", str(tmp_path / "none")]) == 2
+    assert "cmba: error:" in capsys.readouterr().err
+
+
+def test_figure11_quick_writes_its_files(tmp_path, monkeypatch):
+    path = Path(__file__).resolve().parent.parent / "cmba_opt" / "report" / "figure11.py"
+    spec = importlib.util.spec_from_file_location("figure11_under_test", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    monkeypatch.setattr(mod, "QUICK_EPS", (0.1,))
+    monkeypatch.setattr(mod, "QUICK_MAX_STEPS", 5)
+    out = mod.figure11(out_dir=tmp_path, quick=True)
+    assert set(out["results"]) == {"uniform", "gaussian", "adversarial-policy", "cmba"}
+    for f in ("figure11.png", "figure11.csv", "figure11.md"):
+        assert (tmp_path / f).stat().st_size > 0
+    rows = _curve(tmp_path / "figure11.csv")
+    assert [r["attack"] for r in rows] == ["none", "uniform", "gaussian", "adversarial-policy", "cmba"]
+    for name in ("uniform", "adversarial-policy", "cmba"):
+        assert out["results"][name][0]["max_budget_violation"] <= 1e-9
+
+
+# ---------------------------------------------------------------------------- slow
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SHIPPED)
+def test_trained_adversary_in_the_seat_lowers_the_team_return(name):
+    task = get_task(name)
+    team = load_agents("zoo", task)
+    clean = evaluate(task, team, None, episodes=4, seed=5)
+    seat = evaluate(task, AdversaryInSeat(team, load_adversary("zoo", task)), None, episodes=4, seed=5)
+    assert seat.mean_return < 0.5 * clean.mean_return
