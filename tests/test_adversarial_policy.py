@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +19,7 @@ from cmba_opt.attacks import ATTACKS, make_attack, victim_mask
 from cmba_opt.cli import main
 from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
+from cmba_opt.experiments.store import ResultStore
 from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.tasks import get_task
 
@@ -243,21 +242,19 @@ def test_cli_evaluate_adversarial_policy(capsys, tmp_path):
     assert "cmba: error:" in capsys.readouterr().err
 
 
-def test_figure11_quick_writes_its_files(tmp_path, monkeypatch):
-    path = Path(__file__).resolve().parent.parent / "cmba_opt" / "report" / "figure11.py"
-    spec = importlib.util.spec_from_file_location("figure11_under_test", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    monkeypatch.setattr(mod, "QUICK_EPS", (0.1,))
-    monkeypatch.setattr(mod, "QUICK_MAX_STEPS", 5)
-    out = mod.figure11(out_dir=tmp_path, quick=True)
-    assert set(out["results"]) == {"uniform", "gaussian", "adversarial-policy", "cmba"}
+def test_figure11_quick_goes_through_the_store(tmp_path):
+    from cmba_opt.report import reproduce
+
+    out = reproduce("figure11", quick=True, out_dir=tmp_path, workers=1, progress=False)
+    assert out["cells"]["failed"] == 0
+    labels = {r["label"] for r in out["rows"]}
+    assert {"Uniform noise (agent 0)", "Gaussian noise (agent 0)", "Lin et al. (2020) (agent 0)", "cMBA (agent 0)"} <= labels
+    assert max(r["max_budget_violation"] for r in out["rows"]) <= 1e-9
     for f in ("figure11.png", "figure11.csv", "figure11.md"):
         assert (tmp_path / f).stat().st_size > 0
-    rows = _curve(tmp_path / "figure11.csv")
-    assert [r["attack"] for r in rows] == ["none", "uniform", "gaussian", "adversarial-policy", "cmba"]
-    for name in ("uniform", "adversarial-policy", "cmba"):
-        assert out["results"][name][0]["max_budget_violation"] <= 1e-9
+    cfgs = [json.loads(r["config"]) for r in ResultStore(tmp_path / "store.sqlite").rows()]
+    adv = [c for c in cfgs if c["attack"] == "adversarial-policy"]
+    assert adv and all(c["adversary"].startswith("zoo@") for c in adv)  # the adversary's weights key the cell
 
 
 # ---------------------------------------------------------------------------- slow
