@@ -285,7 +285,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     tasks = tuple(t.strip() for t in args.tasks.split(",")) if args.tasks else None
     summary = reproduce(args.name, episodes=args.episodes, quick=args.quick, out_dir=args.out, db=args.db,
-                        workers=args.workers, progress=not args.no_progress, tasks=tasks)  # fmt: skip
+                        workers=args.workers, progress=not args.no_progress, tasks=tasks,
+                        batch_rows=args.batch_rows)  # fmt: skip
     keep = {k: v for k, v in summary.items() if k not in ("rows", "results")}
     print(json.dumps(keep, default=str))
     return 0
@@ -462,6 +463,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--db", type=Path, default=None, help="results store (default OUT/store.sqlite)")
     rp.add_argument("--workers", type=int, default=2)
     rp.add_argument("--tasks", default=None, help="comma-separated subset of the paper tasks (grid and figures)")
+    rp.add_argument("--batch-rows", type=int, default=None,
+                    help="episode rows per job (default 1024; smaller jobs lose less when killed)")
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 

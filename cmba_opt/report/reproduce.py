@@ -24,7 +24,8 @@ DEFAULT_OUT = Path("docs/results")
 QUICK = {"episodes": 2, "max_steps": 30}
 
 
-def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: int, progress: bool, tasks=None):
+def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: int, progress: bool, tasks=None,
+           batch_rows: int | None = None):  # fmt: skip
     from cmba_opt.experiments.store import ResultStore
     from cmba_opt.experiments.sweep import run_sweep
     from cmba_opt.report.tables import summarise
@@ -32,7 +33,7 @@ def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: 
     spec = specs.spec(name, episodes=episodes, max_steps=max_steps, tasks=tasks)
     store = ResultStore(store_path)
     try:
-        counts = run_sweep(spec, store, workers=workers, progress=progress)
+        counts = run_sweep(spec, store, workers=workers, progress=progress, batch_rows=batch_rows)
         records = summarise(store, spec)
     finally:
         store.close()
@@ -49,6 +50,7 @@ def reproduce(
     workers: int = 2,
     progress: bool = True,
     tasks: tuple[str, ...] | None = None,
+    batch_rows: int | None = None,
 ) -> dict[str, Any]:
     """Run experiment ``name`` and write its files under ``out_dir``; returns the summary it writes as JSON."""
     from cmba_opt.report import figures, tables, traces
@@ -67,7 +69,7 @@ def reproduce(
     summary: dict[str, Any] = {"name": name, "episodes": E, "max_steps": T, "quick": quick, "store": str(db)}
 
     if name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
-        counts, records = _sweep(name, db, E, T, workers, progress, tasks)
+        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows)
         summary["cells"] = counts
         if name == "linf-grid":
             md, rows, wins, total = tables.grid_check(records)
@@ -99,7 +101,7 @@ def reproduce(
         else:  # best fixed agent: the linf grid's fixed cMBA cells, at the grid's episodes (16 unless quick)
             tk = tasks or specs.PAPER_TASKS
             grid_e = E if quick else 16
-            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk)
+            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk, batch_rows)
             summary["grid_cells"] = fixed_counts
             records = records + [r for r in fixed if r["attack"] == "cmba"]
             _, rows = figures.figure4(records, out_dir / "figure4.png", tk, specs.LINF_EPS, specs.N_AGENTS)
