@@ -50,7 +50,8 @@ def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
             "task": cell["task"], "label": label(cell, N_AGENTS.get(cell["task"], 0)), "attack": cell["attack"],
             "selection": cell["selection"], "victims": cell["victims"], "n_victims": cell["n_victims"],
             "eps": cell["eps"], "norm": cell["norm"], "episodes": len(rows),
-            "mean": float(ret.mean()), "std": float(ret.std()), "mean_length": float(length.mean()),
+            "mean": float(ret.mean()), "std": float(ret.std()), "median": float(np.median(ret)),
+            "mean_length": float(length.mean()),
             "max_budget_violation": max(viol) if viol else 0.0,
         })  # fmt: skip
     return out
@@ -107,22 +108,32 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
 
 
 def grid_check(records: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]], int, int]:
-    """Issue 6's claim, cell by cell: is cMBA's mean return below both Uniform's and Gaussian's?"""
+    """Issue 6's claim, cell by cell: is cMBA's mean return below both Uniform's and Gaussian's?
+
+    The table also shows each attack's median return and whether cMBA's median is the lowest: a
+    mean over 16 episodes moves a lot with one catastrophic episode (a flipped HalfCheetah), and
+    the medians say which attack lowers the typical episode.
+    """
     from cmba_opt.report.specs import LINF_EPS, N_AGENTS
 
-    lines = ["| task | victim | eps | Uniform | Gaussian | cMBA | cMBA lowest |", "|---|---|---|---|---|---|---|"]
+    names = (("uniform", "Uniform noise"), ("gaussian", "Gaussian noise"), ("cmba", "cMBA"))
+    lines = ["| task | victim | eps | Uniform mean (std) | Gaussian mean (std) | cMBA mean (std) | cMBA lowest mean "
+             "| medians U / G / cMBA | cMBA lowest median |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     rows, wins, total = [], 0, 0
     for task, eps_list in LINF_EPS.items():
         for i in range(N_AGENTS[task]):
             for e in eps_list:
-                got = {a: lookup(records, task, f"{n} (agent {i})", e) for a, n in
-                       (("uniform", "Uniform noise"), ("gaussian", "Gaussian noise"), ("cmba", "cMBA"))}  # fmt: skip
+                got = {a: lookup(records, task, f"{n} (agent {i})", e) for a, n in names}
                 if any(v is None for v in got.values()):
                     continue
                 win = got["cmba"]["mean"] < min(got["uniform"]["mean"], got["gaussian"]["mean"])
+                med = got["cmba"]["median"] < min(got["uniform"]["median"], got["gaussian"]["median"])
                 wins, total = wins + win, total + 1
-                lines.append(f"| {task} | {i} | {e:g} | " + " | ".join(fmt(got[a]["mean"], got[a]["std"]) for a in
-                             ("uniform", "gaussian", "cmba")) + f" | {'yes' if win else '**no**'} |")  # fmt: skip
+                lines.append(f"| {task} | {i} | {e:g} | " + " | ".join(fmt(got[a]["mean"], got[a]["std"]) for a, _ in names)
+                             + f" | {'yes' if win else '**no**'} | "
+                             + " / ".join(f"{got[a]['median']:.0f}" for a, _ in names)
+                             + f" | {'yes' if med else 'no'} |")  # fmt: skip
                 rows.append({"task": task, "victim": i, "eps": e, **{f"{a}_mean": got[a]["mean"] for a in got},
-                             **{f"{a}_std": got[a]["std"] for a in got}, "cmba_lowest": bool(win)})  # fmt: skip
+                             **{f"{a}_std": got[a]["std"] for a in got}, **{f"{a}_median": got[a]["median"] for a in got},
+                             "cmba_lowest": bool(win), "cmba_lowest_median": bool(med)})  # fmt: skip
     return "\n".join(lines) + "\n", rows, wins, total
