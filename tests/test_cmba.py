@@ -178,3 +178,27 @@ def test_greedy_cells_batch_together_and_each_perturbs_one_agent():
         assert np.nanmax(res.norms["linf"]) <= e * (1 + 1e-9) and np.nanmax(res.budget_violation) <= 1e-9
         touched = (np.nan_to_num(res.agent_norms["linf"]) > 0).sum(-1)
         assert touched.max() <= 1 and touched.max() == 1
+
+
+def test_learned_cells_batch_together_and_keep_their_own_theta():
+    """Algorithm 3 in one batch across cells: each cell's theta rows stay its own."""
+    from cmba_opt.evaluation import evaluate_many
+
+    task = get_task("HalfCheetah-6x1")
+    team, dyn = small_models(task)
+
+    def attacks():
+        return [make_attack("cmba", task, eps=e, team=team, dynamics=dyn, selection="learned", n_victims=1,
+                            solver_options={"steps": 3}) for e in (0.05, 0.2)]  # fmt: skip
+
+    grouped = attacks()
+    assert grouped[0].batch_key() == grouped[1].batch_key() is not None
+    many = evaluate_many(task, team, grouped, episodes=2, seeds=0, max_steps=3)
+    for e, res, a in zip((0.05, 0.2), many, grouped):
+        assert np.nanmax(res.norms["linf"]) <= e * (1 + 1e-9) and np.nanmax(res.budget_violation) <= 1e-9
+        assert ((np.nan_to_num(res.agent_norms["linf"]) > 0).sum(-1)).max() <= 1
+        assert next(iter(a._theta.values())).shape[0] == 2  # its own two episodes' networks
+    alone = evaluate(task, team, attacks()[1], episodes=2, seed=0, max_steps=3)
+    # same start, same theta; only float differences of the batched products, which Adam's normalised
+    # steps on theta can amplify, separate the two answers
+    np.testing.assert_allclose(alone.objective[:, 0], many[1].objective[:, 0], rtol=5e-2, atol=1e-6)

@@ -108,6 +108,17 @@ class CMBAAttack(Attack):
     def _fresh_theta(self, rows: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         return init_theta(rows, self.task.state_dim, self.task.n_agents, (200, 200), int(rng.integers(2**31)))
 
+    def _theta_rows(self, B: int, rng: np.random.Generator, episodes: np.ndarray) -> dict[str, torch.Tensor]:
+        """theta of ``W(s; theta)`` for these rows: fresh each step, or the episodes' kept theta."""
+        if self.theta_persist == "step" or self._theta is None:
+            return self._fresh_theta(B, rng)
+        return {k: v[episodes] for k, v in self._theta.items()}
+
+    def _keep_theta(self, theta: dict[str, torch.Tensor], episodes: np.ndarray) -> None:
+        if self.theta_persist != "step" and self._theta is not None:
+            for k, v in theta.items():
+                self._theta[k][episodes] = v
+
     def _pgd_options(self) -> dict[str, Any]:
         return self.solver_options if self.solver_name == "pgd" else {}
 
@@ -137,10 +148,13 @@ class CMBAAttack(Attack):
         return (np.sign(u) if kind == "sign" else u) * self.eps, opts
 
     def batch_key(self) -> Any:
-        if self.selection not in ("fixed", "random", "greedy"):
-            return None  # learned keeps theta per cell, exact runs the row-by-row checker
+        if self.selection == "exact":
+            return None  # the row-by-row MIQP checker gains nothing from a larger batch
         opts = json.dumps(self.solver_options, sort_keys=True, default=str)
-        kind = ("greedy", self.n_victims) if self.selection == "greedy" else ("fixed",)
+        if self.selection in ("greedy", "learned"):
+            kind: tuple = (self.selection, self.n_victims, self.theta_persist)
+        else:
+            kind = ("fixed",)
         return ("cmba", id(self.team), id(self.dynamics), self.solver_name, self.norm, self.budget, self.target,
                 opts, kind)  # fmt: skip
 
@@ -161,12 +175,22 @@ class CMBAAttack(Attack):
         eps = np.concatenate([np.full(it[1].shape[0], it[0].eps) for it in items])
         args = (first.task, first.team, first.dynamics, obs, state)
         kw = {"eps": eps, "norm": first.norm, "target": first.target, "budget": first.budget}
-        if first.selection == "greedy":
-            problem = VictimSelectionProblem.build(*args, n_victims=first.n_victims, **kw)
-        else:
-            problem = FixedVictimProblem.build(*args, victims=np.concatenate(masks), **kw)
         initial = None if inits[0] is None else np.concatenate(inits)
-        sol = first.solver.solve(problem, initial=initial, **opts)
+        if first.selection == "learned":  # theta rows are independent networks: concatenate the cells'
+            problem = LearnedSelectionProblem.build(*args, n_victims=first.n_victims, **kw)
+            thetas = [a._theta_rows(o.shape[0], rng, ep) for a, o, _, rng, ep in items]
+            theta = {k: torch.cat([t[k] for t in thetas]) for k in thetas[0]}
+            sol = first.solver.solve(problem, initial=initial, theta=theta, **opts)
+            start = 0
+            for a, o, _, _, ep in items:
+                a._keep_theta({k: v[start : start + o.shape[0]] for k, v in sol.extra["theta"].items()}, ep)
+                start += o.shape[0]
+        else:
+            if first.selection == "greedy":
+                problem = VictimSelectionProblem.build(*args, n_victims=first.n_victims, **kw)
+            else:
+                problem = FixedVictimProblem.build(*args, victims=np.concatenate(masks), **kw)
+            sol = first.solver.solve(problem, initial=initial, **opts)
         wall = time.perf_counter() - t0
         out, start = [], 0
         for it in items:
@@ -197,14 +221,10 @@ class CMBAAttack(Attack):
             sol = self.solver.solve(problem.restricted(chosen), **self.solver_options)
         else:  # learned
             problem = LearnedSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
-            if self.theta_persist == "step" or self._theta is None:
-                theta = self._fresh_theta(B, rng)
-            else:
-                theta = {k: v[episodes] for k, v in self._theta.items()}
-            sol = self.solver.solve(problem, theta=theta, **self.solver_options)
-            if self.theta_persist != "step" and self._theta is not None:
-                for k, v in sol.extra["theta"].items():
-                    self._theta[k][episodes] = v
+            initial, opts = self._solve_options(B, rng)
+            theta = self._theta_rows(B, rng, episodes)
+            sol = self.solver.solve(problem, initial=initial, theta=theta, **opts)
+            self._keep_theta(sol.extra["theta"], episodes)
         return _step(sol, slice(0, B), (time.perf_counter() - t0) / B)
 
     def config(self) -> dict[str, Any]:
