@@ -121,6 +121,15 @@ def _check_common(task: TaskSpec, agents, episodes, seed) -> None:
         raise CmbaError(f"the agents were made for {agent_task.name} (obsk {agent_task.agent_obsk}), not {task.name}")
 
 
+def _look_at_torso(env) -> None:
+    """Centre the offscreen (free) camera on the robot's torso, body 1, so it stays in the frame."""
+    inner = getattr(getattr(env, "single_agent_env", env), "unwrapped", None)
+    renderer = getattr(inner, "mujoco_renderer", None)
+    if renderer is None:
+        return
+    renderer._get_viewer("rgb_array").cam.lookat[:] = inner.data.xpos[1]
+
+
 class _Cell:
     """The state of one cell (one attack, ``E`` episodes, one seed) while the cells run in lockstep."""
 
@@ -203,6 +212,7 @@ class _Cell:
     def advance(self, idx, obs_b, dx, actions, t: int) -> None:
         task, tr = self.task, self.tr
         if t in self.render_at and self.active[0]:
+            _look_at_torso(self.envs[0])
             self.frames[t] = np.asarray(self.envs[0].render())
         for j, k in enumerate(idx):
             acts = {a: actions[j, sl].astype(np.float32) for a, sl in zip(task.agents, task.act_slices)}
