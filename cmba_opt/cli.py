@@ -286,7 +286,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     tasks = tuple(t.strip() for t in args.tasks.split(",")) if args.tasks else None
     summary = reproduce(args.name, episodes=args.episodes, quick=args.quick, out_dir=args.out, db=args.db,
                         workers=args.workers, progress=not args.no_progress, tasks=tasks,
-                        batch_rows=args.batch_rows)  # fmt: skip
+                        batch_rows=args.batch_rows, run=not args.report_only)  # fmt: skip
     keep = {k: v for k, v in summary.items() if k not in ("rows", "results")}
     print(json.dumps(keep, default=str))
     return 0
@@ -300,7 +300,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     store = ResultStore(args.db)
     try:
         counts = run_sweep(spec, store, executor=args.executor, workers=args.workers, progress=not args.no_progress,
-                           batch_rows=args.batch_rows)  # fmt: skip
+                           batch_rows=args.batch_rows, run=not args.report_only)  # fmt: skip
         print(json.dumps({"db": str(args.db), **counts, "episodes_in_store": store.count()}))
         if args.csv:
             store.export_csv(args.csv)
@@ -465,6 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--tasks", default=None, help="comma-separated subset of the paper tasks (grid and figures)")
     rp.add_argument("--batch-rows", type=int, default=None,
                     help="episode rows per job (default 1024; smaller jobs lose less when killed)")
+    rp.add_argument("--report-only", action="store_true", help="compute nothing: report the cells the store has")
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 

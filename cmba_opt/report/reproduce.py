@@ -25,7 +25,7 @@ QUICK = {"episodes": 2, "max_steps": 30}
 
 
 def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: int, progress: bool, tasks=None,
-           batch_rows: int | None = None):  # fmt: skip
+           batch_rows: int | None = None, run: bool = True):  # fmt: skip
     from cmba_opt.experiments.store import ResultStore
     from cmba_opt.experiments.sweep import run_sweep
     from cmba_opt.report.tables import summarise
@@ -33,7 +33,8 @@ def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: 
     spec = specs.spec(name, episodes=episodes, max_steps=max_steps, tasks=tasks)
     store = ResultStore(store_path)
     try:
-        counts = run_sweep(spec, store, workers=workers, progress=progress, batch_rows=batch_rows)
+        counts = (run_sweep(spec, store, workers=workers, progress=progress, batch_rows=batch_rows) if run
+                  else {"run": 0, "skipped": 0, "failed": 0, "report_only": True})  # fmt: skip
         records = summarise(store, spec)
     finally:
         store.close()
@@ -51,8 +52,13 @@ def reproduce(
     progress: bool = True,
     tasks: tuple[str, ...] | None = None,
     batch_rows: int | None = None,
+    run: bool = True,
 ) -> dict[str, Any]:
-    """Run experiment ``name`` and write its files under ``out_dir``; returns the summary it writes as JSON."""
+    """Run experiment ``name`` and write its files under ``out_dir``; returns the summary it writes as JSON.
+
+    ``run=False`` computes nothing: the report is written from the cells the store already has
+    (missing cells show as n/a), e.g. for a sweep that is still running or was stopped.
+    """
     from cmba_opt.report import figures, tables, traces
 
     if name not in NAMES:
@@ -69,7 +75,7 @@ def reproduce(
     summary: dict[str, Any] = {"name": name, "episodes": E, "max_steps": T, "quick": quick, "store": str(db)}
 
     if name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
-        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows)
+        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run)
         summary["cells"] = counts
         if name == "linf-grid":
             md, rows, wins, total = tables.grid_check(records)
@@ -84,6 +90,8 @@ def reproduce(
             norm = "linf" if name == "table1" else "l1"
             clean = tables.lookup(records, "Ant-4x2", "No attack", 0.0)
             title = f"{name.title().replace('Table', 'Table ')}: Ant-4x2, {norm} budget, mean (std) of {E} episodes"
+            if not run:
+                title += f" (from the store as it was; {len(records)} cells present)"
             md, rows = tables.paper_table(records, paper, eps, title, clean)
             (out_dir / f"{name}.md").write_text(md)
             tables.write_csv(out_dir / f"{name}.csv", rows)
@@ -102,7 +110,7 @@ def reproduce(
         else:  # best fixed agent: the linf grid's fixed cMBA cells, at the grid's episodes (16 unless quick)
             tk = tasks or specs.PAPER_TASKS
             grid_e = E if quick else 16
-            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk, batch_rows)
+            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk, batch_rows, run)
             summary["grid_cells"] = fixed_counts
             records = records + [r for r in fixed if r["attack"] == "cmba"]
             _, rows = figures.figure4(records, out_dir / "figure4.png", tk, specs.LINF_EPS, specs.N_AGENTS)
