@@ -300,7 +300,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     store = ResultStore(args.db)
     try:
         counts = run_sweep(spec, store, executor=args.executor, workers=args.workers, progress=not args.no_progress,
-                           batch_rows=args.batch_rows, run=not args.report_only)  # fmt: skip
+                           batch_rows=args.batch_rows)  # fmt: skip
         print(json.dumps({"db": str(args.db), **counts, "episodes_in_store": store.count()}))
         if args.csv:
             store.export_csv(args.csv)

@@ -62,10 +62,11 @@ def test_killed_sweep_resumes_without_loss_or_doubles(tmp_path):
     db = tmp_path / "r.sqlite"
     cmd = [sys.executable, "-m", "cmba_opt.cli", "sweep", str(spec), "--db", str(db), "--workers", "1", "--batch-rows", "2", "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 120
+    deadline = time.time() + 600  # generous: on a loaded machine the subprocess takes a while to start
     n = 0
     while time.time() < deadline and n < 4:
         time.sleep(0.2)
+        assert proc.poll() is None, f"the sweep exited (status {proc.returncode}) before it could be killed"
         if db.exists():
             try:
                 n = sqlite3.connect(db).execute("SELECT COUNT(*) FROM episodes").fetchone()[0]
