@@ -33,11 +33,30 @@ def _line(ax, records, task, lab, eps, name, clean):
         r = lookup(records, task, lab, e)
         if r is not None:
             xs.append(e), ms.append(r["mean"]), ss.append(r["std"])
-    if len(xs) <= (clean is not None):
-        return
-    m, s = np.array(ms), np.array(ss)
+    if len(xs) > (clean is not None):
+        _band(ax, xs, ms, ss, name)
+
+
+def _band(ax, xs, means, stds, name) -> None:
+    """One line: the means with markers, a band of +- one std."""
+    m, s = np.asarray(means), np.asarray(stds)
     ax.plot(xs, m, marker="o", label=name)
     ax.fill_between(xs, m - s, m + s, alpha=0.2)
+
+
+def _finish(ax, title: str) -> None:
+    ax.set_title(title)
+    ax.set_xlabel("eps")
+    ax.set_ylabel("team return")
+    ax.legend(fontsize=8)
+
+
+def _save(plt, fig, out: Path) -> Path:
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
 
 
 def figure1(records: list[dict[str, Any]], out: Path, tasks, eps_of: dict[str, list[float]]) -> Path:
@@ -47,15 +66,8 @@ def figure1(records: list[dict[str, Any]], out: Path, tasks, eps_of: dict[str, l
         for lab, name in (("Uniform noise (agent 0)", "Uniform"), ("Gaussian noise (agent 0)", "Gaussian"),
                           ("cMBA (agent 0)", "cMBA")):  # fmt: skip
             _line(ax, records, task, lab, eps_of[task], name, clean)
-        ax.set_title(f"{task}, agent 0, linf")
-        ax.set_xlabel("eps")
-        ax.set_ylabel("team return")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+        _finish(ax, f"{task}, agent 0, linf")
+    return _save(plt, fig, out)
 
 
 def figure11(records: list[dict[str, Any]], out: Path, eps: list[float]) -> Path:
@@ -65,15 +77,8 @@ def figure11(records: list[dict[str, Any]], out: Path, eps: list[float]) -> Path
     for lab, name in (("Uniform noise (agent 0)", "Uniform"), ("Gaussian noise (agent 0)", "Gaussian"),
                       ("Lin et al. (2020) (agent 0)", "Lin et al. (2020)"), ("cMBA (agent 0)", "cMBA")):  # fmt: skip
         _line(ax, records, "Ant-4x2", lab, eps, name, clean)
-    ax.set_title("Ant-4x2, agent 0, linf")
-    ax.set_xlabel("eps")
-    ax.set_ylabel("team return")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    _finish(ax, "Ant-4x2, agent 0, linf")
+    return _save(plt, fig, out)
 
 
 def best_fixed(records: list[dict[str, Any]], task: str, n_agents: int, eps: float) -> dict[str, Any] | None:
@@ -90,10 +95,7 @@ def figure4(records: list[dict[str, Any]], out: Path, tasks, eps_of, n_agents: d
         bf = [(e, best_fixed(records, task, n_agents[task], e)) for e in eps_of[task]]
         bf = [(e, r) for e, r in bf if r is not None]
         if bf:
-            m = np.array([r["mean"] for _, r in bf])
-            s = np.array([r["std"] for _, r in bf])
-            ax.plot([e for e, _ in bf], m, marker="o", label="Best fixed agent")
-            ax.fill_between([e for e, _ in bf], m - s, m + s, alpha=0.2)
+            _band(ax, [e for e, _ in bf], [r["mean"] for _, r in bf], [r["std"] for _, r in bf], "Best fixed agent")
             rows += [{"task": task, "variant": f"Best fixed agent ({r['label']})", "eps": e, "mean": r["mean"],
                       "std": r["std"], "episodes": r["episodes"]} for e, r in bf]  # fmt: skip
         for lab, name in (("Random Agent (1 agent)", "Random agent"), ("Greedy (1 agent)", "Greedy"),
@@ -101,12 +103,5 @@ def figure4(records: list[dict[str, Any]], out: Path, tasks, eps_of, n_agents: d
             _line(ax, records, task, lab, eps_of[task], name, None)
             rows += [{"task": task, "variant": name, "eps": e, "mean": r["mean"], "std": r["std"], "episodes": r["episodes"]}
                      for e in eps_of[task] if (r := lookup(records, task, lab, e)) is not None]  # fmt: skip
-        ax.set_title(f"{task}, 1 victim, linf")
-        ax.set_xlabel("eps")
-        ax.set_ylabel("team return")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out, rows
+        _finish(ax, f"{task}, 1 victim, linf")
+    return _save(plt, fig, out), rows
