@@ -50,13 +50,15 @@ def cmd_tasks(args: argparse.Namespace) -> int:
                 "act": ",".join(map(str, t.act_dims)),
                 "state": t.state_dim,
                 "target": ", ".join(f"s[{i}]->{v:g}" for i, v in zip(t.target_indices, t.target_values)) or "(none)",
+                "names": ", ".join(f"{k}={i}" for k, i in t.layout.items()) or "(none)",
             }
         )
     if args.json:
         print(json.dumps([get_task(n, agent_obsk=args.obsk).describe() for n in names]))
         return 0
     cols = [("task", "task", "s"), ("agents", "agents", "d"), ("obs", "obs dims", "s"), ("act", "act dims", "s")]
-    _print_table(rows, [*cols, ("state", "state", "d"), ("target", "target (Appendix A)", "s")])
+    _print_table(rows, [*cols, ("state", "state", "d"), ("target", "target (Appendix A)", "s"),
+                       ("names", "named state indices (for --target)", "s")])
     return 0
 
 
@@ -83,7 +85,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise CmbaError(f"--solver-options is not JSON ({exc.msg})") from None
     attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
                          dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
-                         solver_options=solver_options, adversary=args.adversary)  # fmt: skip
+                         solver_options=solver_options, adversary=args.adversary, target=args.target)  # fmt: skip
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)
     res = evaluate(
@@ -354,6 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--obsk", type=int, default=1)
     e.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--target", default="paper",
+                   help="cmba target state: paper (Appendix A) or KEY=VALUE pairs, KEY a state index or a name "
+                        "of `cmba tasks`, e.g. 8=0 or torso_angle=3.14")
     e.add_argument("--adversary", default="zoo", help="adversarial-policy attack: zoo | PATH of an adversary")
     e.set_defaults(func=cmd_evaluate)
 

@@ -202,3 +202,34 @@ def test_learned_cells_batch_together_and_keep_their_own_theta():
     # same start, same theta; only float differences of the batched products, which Adam's normalised
     # steps on theta can amplify, separate the two answers
     np.testing.assert_allclose(alone.objective[:, 0], many[1].objective[:, 0], rtol=5e-2, atol=1e-6)
+
+
+def test_a_user_target_is_parsed_checked_and_minimised():
+    """``--target``: indices or layout names; the attack then minimises the distance to that target."""
+    from cmba_opt.formulations.problems import FixedVictimProblem, Target
+
+    task = get_task("HalfCheetah-2x3")
+    assert Target.parse("paper", task) == Target.paper(task)
+    t = Target.parse("torso_angle=3.14, 8=-1", task)
+    assert (t.indices, t.values) == ((1, 8), (3.14, -1.0))
+    assert Target.parse(t.describe(), task) == t
+    for bad, msg in [("height=0", "neither a state index nor a named quantity"), ("1", "not KEY=VALUE"),
+                     ("1=x", "not a number"), ("99=0", "outside the 17-dim state"), ("", "empty"),
+                     ("1=0,torso_angle=1", "twice"), ("1=inf", "finite")]:  # fmt: skip
+        with pytest.raises(CmbaError, match=msg):
+            Target.parse(bad, task)
+    team, dyn = small_models(task)
+    with pytest.raises(CmbaError, match="option of the cmba attack"):
+        make_attack("uniform", task, eps=0.1, target="1=0")
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(8, task.obs_dim)) * 0.1
+    state = rng.normal(size=(8, task.state_dim)) * 0.1
+    atk = make_attack("cmba", task, eps=0.2, team=team, dynamics=dyn, target="torso_angle=3.14")
+    assert atk.config()["target"] == {"1": 3.14}
+    step = atk.perturb(obs, state, np.random.default_rng(1))
+    prob = FixedVictimProblem.build(task, team, dyn, obs, state, victims=(0,), eps=0.2, norm="inf",
+                                    target=Target((1,), (3.14,)))  # fmt: skip
+    # the attack's answer is measured against the user's target, and beats no perturbation on it
+    assert np.allclose(prob.value(step.dx), step.objective, rtol=1e-5, atol=1e-6)
+    assert np.all(prob.value(step.dx) <= prob.clean_value() + 1e-9)
+    assert np.mean(prob.value(step.dx) < prob.clean_value() - 1e-6) > 0.5

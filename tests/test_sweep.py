@@ -126,3 +126,26 @@ def test_jobs_hold_whole_cells_of_one_task_and_feed_every_worker(tmp_path):
     assert cells(spec) == cells(load_spec_text(tmp_path, text.replace("[sweep]\n", "[sweep]\nbatch_rows = 8\n")))
     with pytest.raises(CmbaError, match="batch_rows must be >= 1"):
         plan_jobs(todo, 1, 0)
+
+
+def test_a_sweep_target_is_its_own_cell_and_the_paper_target_keeps_old_hashes(tmp_path):
+    from cmba_opt.experiments.store import config_hash
+    from cmba_opt.report.tables import label
+
+    p = tmp_path / "s.toml"
+    p.write_text(SPEC.replace('attacks = ["none", "uniform", "gaussian"]', 'attacks = ["cmba"]')
+                 .replace("seeds = [0]", 'seeds = [0]\ntargets = ["paper", "torso_angle=3.14", "1=3.14"]'))  # fmt: skip
+    cs = cells(load_spec(p))
+    assert len(cs) == 2 * 2 * 2  # the two spellings of one target are one cell
+    paper = [c for c in cs if "target" not in c]
+    assert len(paper) == 4 and all(c["target"] == "1=3.14" for c in cs if c not in paper)
+    # a paper-target cell hashes as it did before targets were a grid key
+    p.write_text(SPEC.replace('attacks = ["none", "uniform", "gaussian"]', 'attacks = ["cmba"]'))
+    assert {config_hash(c) for c in cells(load_spec(p))} == {config_hash(c) for c in paper}
+    assert label(next(c for c in cs if "target" in c), 2) == "cMBA [1=3.14] (agent 0)"
+    p.write_text(SPEC.replace("seeds = [0]", "seeds = [0]\ntargets = [3.14]"))
+    with pytest.raises(CmbaError, match="targets are strings"):
+        cells(load_spec(p))
+    p.write_text(SPEC.replace("seeds = [0]", 'seeds = [0]\ntargets = ["tilt=1"]'))
+    with pytest.raises(CmbaError, match="neither a state index"):
+        cells(load_spec(p))

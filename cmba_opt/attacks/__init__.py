@@ -39,13 +39,18 @@ def make_attack(
     solver_options: dict | None = None,
     adversary: str = "zoo",
     attack_options: dict | None = None,
+    target: str | None = None,
 ) -> Attack:
     """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``; ``cmba`` needs ``team`` and ``dynamics``.
 
     ``adversarial-policy`` needs ``team`` and loads ``adversary`` (``zoo``: ``cmba_opt/zoo/<task>/adversary``,
     or a checkpoint path) for the seat of its one victim; its inner-loop options (``steps``, ``update``,
     ``step``, ``init``, ``seed``) come from ``attack_options``, never from the cmba ``solver_options``.
+    ``target`` (cmba only): ``paper`` (Appendix A, the default) or ``KEY=VALUE`` pairs
+    (:meth:`~cmba_opt.formulations.problems.Target.parse`).
     """
+    if target not in (None, "paper") and name != "cmba":
+        raise CmbaError(f"a target state is an option of the cmba attack, not of {name!r}")
     if name == "none":
         return NoAttack(task)
     if name in ("uniform", "uniform-raw"):
@@ -57,8 +62,11 @@ def make_attack(
 
         if team is None or dynamics is None:
             raise CmbaError("the cmba attack needs the team and a dynamics model")
+        from cmba_opt.formulations.problems import Target
+
         return CMBAAttack(task, team, dynamics, eps, norm, solver=solver, selection=selection, victims=victims,
-                          n_victims=n_victims, budget=budget, solver_options=solver_options)  # fmt: skip
+                          n_victims=n_victims, budget=budget, solver_options=solver_options,
+                          target=Target.parse(target or "paper", task))  # fmt: skip
     if name == "adversarial-policy":
         from cmba_opt.agents.adversary import load_adversary
         from cmba_opt.attacks.adversarial_policy import AdversarialPolicyAttack

@@ -19,6 +19,7 @@ is the union of its blocks, duplicates removed)::
     selection = ["fixed"]          # cmba only: fixed | random | greedy | learned | exact
     n_victims = [1]                # for selections other than fixed
     solver = ["pgd"]               # cmba only
+    targets = ["paper"]            # cmba only: paper (Appendix A) or KEY=VALUE pairs, e.g. "1=3.14"
     seeds = [0]
 
 A cell's config includes the SHA-256 of the agent and dynamics files it used, so results of other
@@ -49,9 +50,11 @@ from tqdm.auto import tqdm
 
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore, config_hash
+from cmba_opt.formulations.problems import Target
 from cmba_opt.formulations.sets import check_eps, parse_norm
+from cmba_opt.tasks import get_task
 
-GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "seeds"}
+GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "seeds"}
 SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget", "batch_rows"}
 
 
@@ -110,6 +113,7 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             "selection": g.get("selection", ["fixed"]),
             "n_victims": g.get("n_victims", [1]),
             "solver": g.get("solver", ["pgd"]),
+            "target": g.get("targets", ["paper"]),
             "seed": g.get("seeds", [0]),
         }
         _check_grid(lists)
@@ -126,6 +130,10 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
                 c["victims"] = []
             if c["attack"] == "none":
                 c["eps"], c["norm"], c["victims"] = 0.0, "inf", []
+            # the paper's target is left out of the config, so cells stored before targets existed keep their hash
+            tgt = c.pop("target")
+            if c["attack"] == "cmba" and tgt != "paper":
+                c["target"] = Target.parse(tgt, get_task(c["task"])).describe()
             cell = {**base, **c}
             key = config_hash(cell)
             if key not in seen:
@@ -139,7 +147,6 @@ def _check_grid(lists: dict[str, list]) -> None:
     from cmba_opt.attacks import ATTACKS
     from cmba_opt.attacks.cmba import SELECTIONS
     from cmba_opt.solvers import solver_names
-    from cmba_opt.tasks import get_task
 
     for key, value in lists.items():
         if not isinstance(value, list):
@@ -149,6 +156,11 @@ def _check_grid(lists: dict[str, list]) -> None:
             raise CmbaError(f"[[grid]] victims must be a list of lists of agent indices, e.g. [[0], [1, 2]]; got {v!r}")
     for t in lists["task"]:
         get_task(t)
+    for tgt in lists["target"]:
+        if not isinstance(tgt, str):
+            raise CmbaError(f"[[grid]] targets are strings such as \"paper\" or \"1=3.14,8=0\"; got {tgt!r}")
+        for t in lists["task"]:
+            Target.parse(tgt, get_task(t))
     for a in lists["attack"]:
         if a not in ATTACKS:
             raise CmbaError(f"unknown attack {a!r} in the sweep spec: choose from {', '.join(ATTACKS)}")
@@ -190,7 +202,6 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
     from cmba_opt.attacks import make_attack
     from cmba_opt.dynamics import load_dynamics
     from cmba_opt.evaluation import evaluate_many
-    from cmba_opt.tasks import get_task
 
     torch.set_num_threads(1)
     head = group[0]
@@ -214,7 +225,8 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
         attacks.append(make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"],
                                    victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
                                    dynamics=dyn, solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed",
-                                   n_victims=cell["n_victims"], solver_options=cell["solver_options"] or None))  # fmt: skip
+                                   n_victims=cell["n_victims"], solver_options=cell["solver_options"] or None,
+                                   target=cell.get("target")))  # fmt: skip
     results = evaluate_many(task, team, attacks, episodes=[c["episodes"] for c in group],
                             seeds=[c["seed"] for c in group], max_steps=head["max_steps"])  # fmt: skip
     return [_rows(cell, res) for cell, res in zip(group, results)]

@@ -56,6 +56,47 @@ class Target:
             raise CmbaError(f"{task.name} has no paper target state: give one with indices and values")
         return Target(task.target_indices, task.target_values)
 
+    @staticmethod
+    def parse(text: str, task: TaskSpec) -> Target:
+        """A target written ``paper`` or ``KEY=VALUE[,KEY=VALUE...]``, each KEY a state index or a
+        named quantity of the task's layout (``cmba tasks``), e.g. ``8=0`` or ``torso_angle=3.14``."""
+        text = str(text).strip()
+        if text == "paper":
+            return Target.paper(task)
+        idx, vals = [], []
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            key, sep, value = part.partition("=")
+            key = key.strip()
+            if not sep:
+                raise CmbaError(f"target part {part!r} is not KEY=VALUE (e.g. '8=0' or 'torso_angle=3.14')")
+            if key.lstrip("-").isdigit():
+                i = int(key)
+            elif key in task.layout:
+                i = task.layout[key]
+            else:
+                names = ", ".join(task.layout) or "none"
+                raise CmbaError(f"target key {key!r} is neither a state index nor a named quantity of {task.name} "
+                                f"({names})")  # fmt: skip
+            try:
+                v = float(value)
+            except ValueError:
+                raise CmbaError(f"target value {value.strip()!r} of {key!r} is not a number") from None
+            if not np.isfinite(v):
+                raise CmbaError(f"target value of {key!r} must be finite, got {v}")
+            idx.append(i)
+            vals.append(v)
+        if not idx:
+            raise CmbaError("the target is empty: write 'paper' or KEY=VALUE pairs such as '8=0'")
+        if len(set(idx)) != len(idx):
+            raise CmbaError(f"target {text!r} names a state index twice")
+        target = Target(tuple(idx), tuple(vals))
+        target.check(task)
+        return target
+
+    def describe(self) -> str:
+        """``KEY=VALUE`` pairs of this target (the inverse of :meth:`parse` for unweighted targets)."""
+        return ",".join(f"{i}={v:g}" for i, v in zip(self.indices, self.values))
+
     def check(self, task: TaskSpec) -> None:
         if len(self.indices) == 0 or len(self.indices) != len(self.values):
             raise CmbaError(f"target needs as many values as indices, got {len(self.indices)} and {len(self.values)}")
