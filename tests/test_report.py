@@ -48,9 +48,30 @@ def test_quick_grid_report_reads_the_store_and_resumes(tmp_path):
     assert r["mean"] == pytest.approx(np.mean(mine)) and r["std"] == pytest.approx(np.std(mine))
     md = (out / "linf_grid.md").read_text()
     assert f"in **{first['cmba_lowest']} of 6** cells" in md and md.count("| HalfCheetah-2x3 |") == 6
+    assert "bootstrap interval" in md and md.count(" [") >= 6  # cMBA - lower baseline [lo, hi] in every row
     again = reproduce("linf-grid", quick=True, out_dir=out, workers=1, progress=False, tasks=("HalfCheetah-2x3",))
     assert again["cells"] == {"run": 0, "skipped": n_cells, "failed": 0}  # nothing recomputed, nothing doubled
     assert again["cmba_lowest"] == first["cmba_lowest"]
+
+
+def test_mean_difference_interval_covers_a_known_shift_and_is_reproducible():
+    from cmba_opt.report.tables import mean_difference_ci
+
+    rng = np.random.default_rng(3)
+    cover = 0
+    for _ in range(40):
+        a, b = rng.normal(100.0, 50.0, 16), rng.normal(0.0, 50.0, 16)
+        d, lo, hi = mean_difference_ci(a, b)
+        assert lo < d < hi and d == pytest.approx(a.mean() - b.mean())
+        cover += lo <= 100.0 <= hi
+    assert cover >= 33  # a 95% interval (the percentile bootstrap runs a little narrow at n = 16)
+    assert mean_difference_ci(a, b) == mean_difference_ci(a, b)
+    # one catastrophic episode among 16 widens the interval over 0: the loss is not resolved
+    flat = np.full(16, 4800.0) + rng.normal(0, 50, 16)
+    flipped = flat.copy()
+    flipped[0] = 1600.0
+    d, lo, hi = mean_difference_ci(flat - 100.0, flipped)
+    assert d > 0 and lo < 0 < hi
 
 
 def test_reproduce_cli_figure1_and_traces(tmp_path, capsys):

@@ -80,11 +80,15 @@ def reproduce(
         if name == "linf-grid":
             md, rows, wins, total = tables.grid_check(records)
             med = sum(r["cmba_lowest_median"] for r in rows)
+            worse = sum(r["diff_ci_low"] > 0 for r in rows)
             head = (f"cMBA's mean return is below both Uniform's and Gaussian's in **{wins} of {total}** cells "
-                    f"({E} episodes each, seed 0, linf budget); its median return is the lowest in {med} of {total}.\n\n")  # fmt: skip
+                    f"({E} episodes each, seed 0, linf budget); its median return is the lowest in {med} of {total}. "
+                    f"In {worse} of the {total - wins} other cells the 95% bootstrap interval of cMBA's mean minus "
+                    f"the lower baseline's lies above 0.\n\n")  # fmt: skip
             (out_dir / "linf_grid.md").write_text(head + md)
             tables.write_csv(out_dir / "linf_grid.csv", rows)
-            summary.update({"cmba_lowest": wins, "cmba_lowest_median": med, "cells_compared": total})
+            summary.update({"cmba_lowest": wins, "cmba_lowest_median": med, "cells_compared": total,
+                            "cmba_resolved_higher": worse})  # fmt: skip
         elif name in ("table1", "table2"):
             paper, eps = (TABLE1, TABLE1_EPS) if name == "table1" else (TABLE2, TABLE2_EPS)
             norm = "linf" if name == "table1" else "l1"

@@ -56,7 +56,7 @@ def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
             "selection": cell["selection"], "victims": cell["victims"], "n_victims": cell["n_victims"],
             "eps": cell["eps"], "norm": cell["norm"], "episodes": len(rows),
             "mean": float(ret.mean()), "std": float(ret.std()), "median": float(np.median(ret)),
-            "mean_length": float(length.mean()),
+            "mean_length": float(length.mean()), "returns": ret.tolist(),
             "max_budget_violation": max(viol) if viol else 0.0,
         })  # fmt: skip
     return out
@@ -112,18 +112,33 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
     return path
 
 
+def mean_difference_ci(a: list[float], b: list[float], level: float = 0.95, draws: int = 4000,
+                       seed: int = 0) -> tuple[float, float, float]:  # fmt: skip
+    """``mean(a) - mean(b)`` and its percentile-bootstrap ``level`` interval (episodes resampled
+    with replacement within each cell, ``draws`` times, a fixed seed so a report is reproducible)."""
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    d = (x[rng.integers(0, x.size, (draws, x.size))].mean(1) - y[rng.integers(0, y.size, (draws, y.size))].mean(1))
+    lo, hi = np.quantile(d, [(1 - level) / 2, (1 + level) / 2])
+    return float(x.mean() - y.mean()), float(lo), float(hi)
+
+
 def grid_check(records: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]], int, int]:
     """Issue 6's claim, cell by cell: is cMBA's mean return below both Uniform's and Gaussian's?
 
     The table also shows each attack's median return and whether cMBA's median is the lowest: a
     mean over 16 episodes moves a lot with one catastrophic episode (a flipped HalfCheetah), and
-    the medians say which attack lowers the typical episode.
+    the medians say which attack lowers the typical episode. The last column is cMBA's mean minus
+    the lower of the two baselines' means with its 95% bootstrap interval
+    (:func:`mean_difference_ci`): an interval above 0 is a loss the 16 episodes resolve, one
+    that holds 0 is not resolved either way.
     """
     from cmba_opt.report.specs import LINF_EPS, N_AGENTS
 
     names = (("uniform", "Uniform noise"), ("gaussian", "Gaussian noise"), ("cmba", "cMBA"))
     lines = ["| task | victim | eps | Uniform mean (std) | Gaussian mean (std) | cMBA mean (std) | cMBA lowest mean "
-             "| medians U / G / cMBA | cMBA lowest median |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "| medians U / G / cMBA | cMBA lowest median | cMBA - lower baseline [95% CI] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     rows, wins, total = [], 0, 0
     for task, eps_list in LINF_EPS.items():
         for i in range(N_AGENTS[task]):
@@ -134,11 +149,14 @@ def grid_check(records: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]
                 win = got["cmba"]["mean"] < min(got["uniform"]["mean"], got["gaussian"]["mean"])
                 med = got["cmba"]["median"] < min(got["uniform"]["median"], got["gaussian"]["median"])
                 wins, total = wins + win, total + 1
+                base = min(("uniform", "gaussian"), key=lambda a: got[a]["mean"])
+                diff, lo, hi = mean_difference_ci(got["cmba"]["returns"], got[base]["returns"])
                 lines.append(f"| {task} | {i} | {e:g} | " + " | ".join(fmt(got[a]["mean"], got[a]["std"]) for a, _ in names)
                              + f" | {'yes' if win else '**no**'} | "
                              + " / ".join(f"{got[a]['median']:.0f}" for a, _ in names)
-                             + f" | {'yes' if med else 'no'} |")  # fmt: skip
+                             + f" | {'yes' if med else 'no'} | {diff:+.0f} [{lo:+.0f}, {hi:+.0f}] |")  # fmt: skip
                 rows.append({"task": task, "victim": i, "eps": e, **{f"{a}_mean": got[a]["mean"] for a in got},
                              **{f"{a}_std": got[a]["std"] for a in got}, **{f"{a}_median": got[a]["median"] for a in got},
-                             "cmba_lowest": bool(win), "cmba_lowest_median": bool(med)})  # fmt: skip
+                             "cmba_lowest": bool(win), "cmba_lowest_median": bool(med), "diff_vs_lower_baseline": diff,
+                             "diff_ci_low": lo, "diff_ci_high": hi})  # fmt: skip
     return "\n".join(lines) + "\n", rows, wins, total
