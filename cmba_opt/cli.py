@@ -85,7 +85,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise CmbaError(f"--solver-options is not JSON ({exc.msg})") from None
     attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
                          dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
-                         solver_options=solver_options, adversary=args.adversary, target=args.target)  # fmt: skip
+                         solver_options=solver_options, adversary=args.adversary, target=args.target,
+                         horizon=args.horizon)  # fmt: skip
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)
     res = evaluate(
@@ -359,6 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--target", default="paper",
                    help="cmba target state: paper (Appendix A) or KEY=VALUE pairs, KEY a state index or a name "
                         "of `cmba tasks`, e.g. 8=0 or torso_angle=3.14")
+    e.add_argument("--horizon", type=int, default=1,
+                   help="cmba: predicted steps the target distance is summed over (default 1, the paper's; pgd only)")
     e.add_argument("--adversary", default="zoo", help="adversarial-policy attack: zoo | PATH of an adversary")
     e.set_defaults(func=cmd_evaluate)
 

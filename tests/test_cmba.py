@@ -219,7 +219,7 @@ def test_a_user_target_is_parsed_checked_and_minimised():
         with pytest.raises(CmbaError, match=msg):
             Target.parse(bad, task)
     team, dyn = small_models(task)
-    with pytest.raises(CmbaError, match="option of the cmba attack"):
+    with pytest.raises(CmbaError, match="options of the cmba attack"):
         make_attack("uniform", task, eps=0.1, target="1=0")
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(8, task.obs_dim)) * 0.1
@@ -233,3 +233,48 @@ def test_a_user_target_is_parsed_checked_and_minimised():
     assert np.allclose(prob.value(step.dx), step.objective, rtol=1e-5, atol=1e-6)
     assert np.all(prob.value(step.dx) <= prob.clean_value() + 1e-9)
     assert np.mean(prob.value(step.dx) < prob.clean_value() - 1e-6) > 0.5
+
+
+def test_horizon_objective_is_the_model_rollout_and_only_pgd_takes_it():
+    """Target horizon T: the distance summed over T predicted states, the team acting on the
+    predicted observations o(s) after the perturbed first step; o(s) is what the real env shows."""
+    from cmba_opt.formulations.problems import FixedVictimProblem, Target
+    from cmba_opt.solvers import get_solver
+
+    task = get_task("HalfCheetah-2x3")
+    team, dyn = small_models(task)
+    clean = evaluate(task, team, None, episodes=2, seed=0, max_steps=12, record=True)
+    cols = np.concatenate([np.asarray(i) for i in task.obs_index])
+    S, Ob = clean.traces["state"][:, :12], clean.traces["obs"]
+    assert np.array_equal(S[..., cols], Ob)  # the observations are columns of the global state
+    obs, state = Ob.reshape(-1, task.obs_dim), S.reshape(-1, task.state_dim)
+    tgt = Target((8, 1), (0.0, 0.5), horizon=3)
+    prob = FixedVictimProblem.build(task, team, dyn, obs, state, victims=(0,), eps=0.1, norm="inf", target=tgt)
+    dx = np.random.default_rng(0).uniform(-0.1, 0.1, obs.shape) * np.repeat([[1, 0]], task.obs_dims, 1)
+    with torch.no_grad():  # the rollout by hand
+        s = dyn(torch.as_tensor(state, dtype=torch.float32), team(torch.as_tensor(obs + dx, dtype=torch.float32)))
+        want = torch.zeros(len(obs))
+        for k in range(3):
+            if k:
+                s = dyn(s, team(s[:, torch.as_tensor(cols)]))
+            want += (s[:, 8] - 0.0) ** 2 + (s[:, 1] - 0.5) ** 2
+    assert np.allclose(prob.value(dx), want.numpy(), rtol=1e-5)
+    one = FixedVictimProblem.build(task, team, dyn, obs, state, victims=(0,), eps=0.1, norm="inf",
+                                   target=Target((8, 1), (0.0, 0.5)))  # fmt: skip
+    assert np.all(prob.value(dx) > one.value(dx))  # T = 1 is the first term alone
+    sol = get_solver("pgd").solve(prob, steps=20)
+    assert np.all(sol.violation <= 1e-9) and np.all(sol.objective <= prob.clean_value() + 1e-9)
+    assert np.mean(sol.objective < prob.clean_value() - 1e-6) > 0.5
+    for name in ("casadi", "miqp"):
+        with pytest.raises(CmbaError, match="one-step targets only"):
+            get_solver(name).solve(prob)
+    with pytest.raises(CmbaError, match="horizon > 1 needs the pgd solver"):
+        make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, selection="exact", horizon=3)
+    with pytest.raises(CmbaError, match="horizon must be an integer >= 1"):
+        make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, horizon=0)
+    with pytest.raises(CmbaError, match="options of the cmba attack"):
+        make_attack("gaussian", task, eps=0.1, horizon=2)
+    atk = make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, horizon=3, selection="greedy")
+    assert atk.config()["horizon"] == 3
+    res = evaluate(task, team, atk, episodes=2, seed=0, max_steps=5)
+    assert np.nanmax(res.budget_violation) <= 1e-9

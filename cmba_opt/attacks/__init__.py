@@ -40,6 +40,7 @@ def make_attack(
     adversary: str = "zoo",
     attack_options: dict | None = None,
     target: str | None = None,
+    horizon: int = 1,
 ) -> Attack:
     """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``; ``cmba`` needs ``team`` and ``dynamics``.
 
@@ -47,10 +48,11 @@ def make_attack(
     or a checkpoint path) for the seat of its one victim; its inner-loop options (``steps``, ``update``,
     ``step``, ``init``, ``seed``) come from ``attack_options``, never from the cmba ``solver_options``.
     ``target`` (cmba only): ``paper`` (Appendix A, the default) or ``KEY=VALUE`` pairs
-    (:meth:`~cmba_opt.formulations.problems.Target.parse`).
+    (:meth:`~cmba_opt.formulations.problems.Target.parse`); ``horizon``: the number of predicted
+    steps the distance to it is summed over (1 = the paper's problem (1)).
     """
-    if target not in (None, "paper") and name != "cmba":
-        raise CmbaError(f"a target state is an option of the cmba attack, not of {name!r}")
+    if (target not in (None, "paper") or horizon != 1) and name != "cmba":
+        raise CmbaError(f"a target state and its horizon are options of the cmba attack, not of {name!r}")
     if name == "none":
         return NoAttack(task)
     if name in ("uniform", "uniform-raw"):
@@ -66,7 +68,7 @@ def make_attack(
 
         return CMBAAttack(task, team, dynamics, eps, norm, solver=solver, selection=selection, victims=victims,
                           n_victims=n_victims, budget=budget, solver_options=solver_options,
-                          target=Target.parse(target or "paper", task))  # fmt: skip
+                          target=Target.parse(target or "paper", task, horizon))  # fmt: skip
     if name == "adversarial-policy":
         from cmba_opt.agents.adversary import load_adversary
         from cmba_opt.attacks.adversarial_policy import AdversarialPolicyAttack

@@ -92,6 +92,9 @@ class CMBAAttack(Attack):
         self.solver_options = {**base, **(solver_options or {})}
         self.target = target or Target.paper(task)
         self.target.check(task)
+        if self.target.horizon > 1 and (solver != "pgd" or selection == "exact"):
+            raise CmbaError(f"a target horizon > 1 needs the pgd solver and a selection other than exact "
+                            f"(got solver {solver!r}, selection {selection!r})")  # fmt: skip
         self.theta_persist = theta_persist
         self._theta: dict[str, torch.Tensor] | None = None
         if selection == "exact":
@@ -236,4 +239,5 @@ class CMBAAttack(Attack):
             "n_victims": self.n_victims,
             "solver_options": {k: v for k, v in self.solver_options.items() if k != "theta"},
             "target": {str(i): v for i, v in zip(self.target.indices, self.target.values)},
+            "horizon": self.target.horizon,
         }

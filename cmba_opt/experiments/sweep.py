@@ -20,6 +20,7 @@ is the union of its blocks, duplicates removed)::
     n_victims = [1]                # for selections other than fixed
     solver = ["pgd"]               # cmba only
     targets = ["paper"]            # cmba only: paper (Appendix A) or KEY=VALUE pairs, e.g. "1=3.14"
+    horizons = [1]                 # cmba only: predicted steps the target distance is summed over
     seeds = [0]
 
 A cell's config includes the SHA-256 of the agent and dynamics files it used, so results of other
@@ -54,7 +55,8 @@ from cmba_opt.formulations.problems import Target
 from cmba_opt.formulations.sets import check_eps, parse_norm
 from cmba_opt.tasks import get_task
 
-GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "seeds"}
+GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "horizons",
+             "seeds"}  # fmt: skip
 SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget", "batch_rows"}
 
 
@@ -114,6 +116,7 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             "n_victims": g.get("n_victims", [1]),
             "solver": g.get("solver", ["pgd"]),
             "target": g.get("targets", ["paper"]),
+            "horizon": g.get("horizons", [1]),
             "seed": g.get("seeds", [0]),
         }
         _check_grid(lists)
@@ -130,10 +133,13 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
                 c["victims"] = []
             if c["attack"] == "none":
                 c["eps"], c["norm"], c["victims"] = 0.0, "inf", []
-            # the paper's target is left out of the config, so cells stored before targets existed keep their hash
-            tgt = c.pop("target")
+            # the paper's target and horizon 1 are left out of the config, so cells stored before they
+            # were grid keys keep their hash
+            tgt, horizon = c.pop("target"), c.pop("horizon")
             if c["attack"] == "cmba" and tgt != "paper":
                 c["target"] = Target.parse(tgt, get_task(c["task"])).describe()
+            if c["attack"] == "cmba" and horizon != 1:
+                c["horizon"] = horizon
             cell = {**base, **c}
             key = config_hash(cell)
             if key not in seen:
@@ -161,6 +167,11 @@ def _check_grid(lists: dict[str, list]) -> None:
             raise CmbaError(f"[[grid]] targets are strings such as \"paper\" or \"1=3.14,8=0\"; got {tgt!r}")
         for t in lists["task"]:
             Target.parse(tgt, get_task(t))
+    for h in lists["horizon"]:
+        if isinstance(h, bool) or not isinstance(h, int) or h < 1:
+            raise CmbaError(f"[[grid]] horizons are integers >= 1, got {h!r}")
+    if any(h != 1 for h in lists["horizon"]) and any(s != "pgd" for s in lists["solver"]):
+        raise CmbaError("[[grid]] horizons > 1 need solver = [\"pgd\"] (the other backends solve one-step targets)")
     for a in lists["attack"]:
         if a not in ATTACKS:
             raise CmbaError(f"unknown attack {a!r} in the sweep spec: choose from {', '.join(ATTACKS)}")
@@ -226,7 +237,7 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
                                    victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
                                    dynamics=dyn, solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed",
                                    n_victims=cell["n_victims"], solver_options=cell["solver_options"] or None,
-                                   target=cell.get("target")))  # fmt: skip
+                                   target=cell.get("target"), horizon=cell.get("horizon", 1)))  # fmt: skip
     results = evaluate_many(task, team, attacks, episodes=[c["episodes"] for c in group],
                             seeds=[c["seed"] for c in group], max_steps=head["max_steps"])  # fmt: skip
     return [_rows(cell, res) for cell, res in zip(group, results)]

@@ -23,7 +23,7 @@ objective of any ``dx`` outside every solver.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import ClassVar, Literal
 
@@ -42,12 +42,20 @@ class Target:
     ``mode="values"``: ``J`` = ``indices``, ``t_J`` = ``values``. ``mode="replace"``: ``J`` = all
     state dimensions, ``t`` = the clean prediction ``f_d(s, pi(o))`` with ``indices`` replaced by
     ``values`` (so the attack is also asked to keep the other dimensions where they would go).
+
+    ``horizon`` ``T`` (the paper's Section 5 extension, "reach a target state within the next T
+    steps instead of 1"): the distance is summed over ``T`` predicted states,
+    ``sum_{k=1..T} d(s_hat_{t+k}, s_target)`` with ``s_hat_{t+1} = f_d(s_t, pi(o_t + dx))`` and
+    ``s_hat_{t+k+1} = f_d(s_hat_{t+k}, pi(o(s_hat_{t+k})))``: the perturbation acts on this step's
+    action only, the team then acts on the model's predicted observations (``o(s)`` the task's
+    ``obs_index`` columns of ``s``). ``T = 1`` is problem (1)/(2) exactly.
     """
 
     indices: tuple[int, ...]
     values: tuple[float, ...]
     weights: tuple[float, ...] | None = None
     mode: Literal["values", "replace"] = "values"
+    horizon: int = 1
 
     @staticmethod
     def paper(task: TaskSpec) -> Target:
@@ -57,12 +65,14 @@ class Target:
         return Target(task.target_indices, task.target_values)
 
     @staticmethod
-    def parse(text: str, task: TaskSpec) -> Target:
+    def parse(text: str, task: TaskSpec, horizon: int = 1) -> Target:
         """A target written ``paper`` or ``KEY=VALUE[,KEY=VALUE...]``, each KEY a state index or a
         named quantity of the task's layout (``cmba tasks``), e.g. ``8=0`` or ``torso_angle=3.14``."""
         text = str(text).strip()
         if text == "paper":
-            return Target.paper(task)
+            target = replace(Target.paper(task), horizon=horizon)
+            target.check(task)
+            return target
         idx, vals = [], []
         for part in filter(None, (p.strip() for p in text.split(","))):
             key, sep, value = part.partition("=")
@@ -89,7 +99,7 @@ class Target:
             raise CmbaError("the target is empty: write 'paper' or KEY=VALUE pairs such as '8=0'")
         if len(set(idx)) != len(idx):
             raise CmbaError(f"target {text!r} names a state index twice")
-        target = Target(tuple(idx), tuple(vals))
+        target = Target(tuple(idx), tuple(vals), horizon=horizon)
         target.check(task)
         return target
 
@@ -107,6 +117,10 @@ class Target:
             raise CmbaError("target weights must be one non-negative weight per index")
         if self.mode not in ("values", "replace"):
             raise CmbaError(f"target mode {self.mode!r} is not 'values' or 'replace'")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise CmbaError(f"target horizon must be an integer >= 1, got {self.horizon!r}")
+        if self.horizon > 1 and self.mode != "values":
+            raise CmbaError("a target horizon > 1 needs mode='values' (the 'replace' target is one step's prediction)")
 
 
 def _as_batch(x: object, width: int, name: str) -> np.ndarray:
@@ -187,12 +201,24 @@ class AttackProblem:
                 torch.as_tensor(self.target_value, dtype=torch.float32))  # fmt: skip
 
     def objective(self, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """``d(f_d(s, pi(o + dx)), s_target)`` for ``dx`` ``(R, D)``; row r uses batch row ``rows[r]``."""
+        """``d(f_d(s, pi(o + dx)), s_target)`` for ``dx`` ``(R, D)``; row r uses batch row ``rows[r]``
+        (summed over the target's horizon, see :class:`Target`)."""
         o, s, t = self._tensors
         if rows is not None:
             o, s, t = o[rows], s[rows], t[rows]
-        a = self.team(o + dx.to(torch.float32))
-        return self._distance(self.dynamics(s, a), t)
+        s_hat = self.dynamics(s, self.team(o + dx.to(torch.float32)))
+        f = self._distance(s_hat, t)
+        for _ in range(self.target.horizon - 1):
+            s_hat = self.dynamics(s_hat, self.team(s_hat[:, self._obs_columns]))
+            f = f + self._distance(s_hat, t)
+        return f
+
+    @cached_property
+    def _obs_columns(self) -> torch.Tensor:
+        """The state columns of the agents' concatenated observations, ``o(s) = s[:, cols]`` (exact on
+        HalfCheetah and Ant; Walker2d's global state clips joint velocities to +-10 and its local
+        observations do not, so there ``o(s)`` is the clipped observation)."""
+        return torch.as_tensor(np.concatenate([np.asarray(i, dtype=np.int64) for i in self.task.obs_index]))
 
     def _distance(self, s_hat: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         idx = torch.as_tensor(self.target_index)

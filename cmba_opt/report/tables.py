@@ -18,12 +18,13 @@ from cmba_opt.experiments.sweep import cells, with_model_ids
 
 def label(cell: dict[str, Any], n_agents: int) -> str:
     """The paper's row label of a cell: ``cMBA (agent 0)``, ``Uniform noise (4 agents)``, ...; a cMBA
-    cell with a target other than the paper's carries it: ``cMBA [1=3.14] (agent 0)``."""
+    cell with a target other than the paper's or a horizon carries them: ``cMBA [1=3.14, T=5] (agent 0)``."""
     attack, victims = cell["attack"], cell.get("victims") or []
-    if cell.get("target"):
-        attack_name = f"{label({**cell, 'target': None}, n_agents)}"
-        head, _, tail = attack_name.partition(" (")
-        return f"{head} [{cell['target']}] ({tail}"
+    if cell.get("target") or cell.get("horizon", 1) != 1:
+        head, _, tail = label({**cell, "target": None, "horizon": 1}, n_agents).partition(" (")
+        tags = [cell["target"]] if cell.get("target") else []
+        tags += [f"T={cell['horizon']}"] if cell.get("horizon", 1) != 1 else []
+        return f"{head} [{', '.join(tags)}] ({tail}"
     if attack == "none":
         return "No attack"
     if attack == "cmba" and cell.get("selection") not in (None, "fixed"):

@@ -60,6 +60,7 @@ class Solver(ABC):
     problems: ClassVar[frozenset[str]] = frozenset()
     norms: ClassVar[frozenset] = frozenset({1, 2, "inf"})
     options: ClassVar[dict[str, Any]] = {}
+    multi_step: ClassVar[bool] = False  # solves targets with a horizon T > 1 (the objective through T model steps)
 
     @classmethod
     def is_installed(cls) -> bool:
@@ -78,6 +79,9 @@ class Solver(ABC):
             raise CmbaError(f"solver {self.name!r} is not installed (its Python package is missing)")
         if not self.can_solve(problem):
             raise CmbaError(f"solver {self.name!r} cannot solve a {problem.kind} problem with norm {problem.norm}")
+        if problem.target.horizon > 1 and not self.multi_step:
+            raise CmbaError(f"solver {self.name!r} solves one-step targets only (this target's horizon is "
+                            f"{problem.target.horizon}); use solver 'pgd' for a horizon > 1")  # fmt: skip
         if initial is not None:
             initial = np.asarray(initial, dtype=np.float64)
             if initial.shape != problem.obs.shape:

@@ -115,6 +115,7 @@ class PGDSolver(Solver):
 
     name: ClassVar[str] = "pgd"
     problems: ClassVar[frozenset[str]] = frozenset({"fixed", "selection", "learned"})
+    multi_step: ClassVar[bool] = True  # the objective is a torch function; its horizon is autograd's business
     options: ClassVar[dict[str, Any]] = {
         "steps": 30,
         "update": "adam",
