@@ -43,7 +43,7 @@ from cmba_opt.agents.adversary import Adversary, AdversaryInSeat
 from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.sets import ConstraintSet
-from cmba_opt.solvers.pgd import INITS, UPDATES, _Direction, _init
+from cmba_opt.solvers.pgd import INITS, UPDATES, _Direction, _init, descend
 from cmba_opt.tasks import TaskSpec
 
 __all__ = ["AdversarialPolicyAttack", "AdversaryInSeat", "OPTIONS"]
@@ -107,7 +107,6 @@ class AdversarialPolicyAttack(Attack):
         ``trace``, when a list, receives every iterate ``y_k`` (float64, after its projection).
         """
         opts = self.options
-        K = int(opts["steps"])
         o64 = torch.as_tensor(obs, dtype=torch.float64)
         sl, asl = self.task.obs_slices[self.agent], self.task.act_slices[self.agent]
 
@@ -125,21 +124,8 @@ class AdversarialPolicyAttack(Attack):
         y = _init(opts["init"], cset, self._gen)
         alpha = (float(opts["step"]) * cset.eps).reshape(-1, 1)
         direction = _Direction(opts["update"], cset.norm, y.shape)
-        free = cset.hi > cset.lo
-        best, best_d = torch.zeros_like(y), d_zero.clone()  # dx = 0 is a candidate
-        for k in range(K + 1):
-            if trace is not None:
-                trace.append(y.detach().clone())
-            yk = y.detach().requires_grad_(k < K)
-            d = distance(yk)
-            dd = d.detach().double()
-            better = dd < best_d
-            best_d = torch.where(better, dd, best_d)
-            best[better] = y[better]
-            if k == K:
-                break
-            (g,) = torch.autograd.grad(d.sum(), yk)
-            y = cset.project(y.detach() - alpha * direction(torch.where(free, g, 0.0)))
+        best, best_d = descend(distance, cset, y, int(opts["steps"]), alpha, direction,
+                               best=torch.zeros_like(y), best_f=d_zero.clone(), trace=trace)  # dx = 0 is a candidate
         return best, best_d, d_zero
 
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:

@@ -82,6 +82,35 @@ class _Direction:
         return m_hat / (v_hat.sqrt() + 1e-12)
 
 
+def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, direction: _Direction, *,
+            best: torch.Tensor | None = None, best_f: torch.Tensor | None = None,
+            trace: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """``K`` projected steps ``y_{k+1} = proj_C(y_k - alpha * D(grad f(y_k)))`` from the feasible ``y``.
+
+    ``objective`` maps float64 iterates ``(R, D)`` to ``(R,)`` values (it casts as its model needs;
+    the gradient flows through the cast). Coordinates the set cannot move get no step. Every
+    iterate's value is measured and the best iterate per row is returned with its value; ``best`` /
+    ``best_f`` seed the incumbent (e.g. ``dx = 0``). ``trace``, a list, receives every iterate.
+    """
+    free = cset.hi > cset.lo  # coordinates that can move (victims, box not degenerate)
+    if best is None or best_f is None:
+        best, best_f = y.clone(), torch.full((y.shape[0],), math.inf, dtype=torch.float64)
+    for k in range(K + 1):
+        if trace is not None:
+            trace.append(y.detach().clone())
+        yk = y.detach().requires_grad_(k < K)
+        f = objective(yk)
+        fd = f.detach().double()
+        better = fd < best_f
+        best_f = torch.where(better, fd, best_f)
+        best[better] = y[better]
+        if k == K:
+            break
+        (g,) = torch.autograd.grad(f.sum(), yk)
+        y = cset.project(y.detach() - alpha * direction(torch.where(free, g.double(), 0.0)))
+    return best, best_f
+
+
 class _RowMLP(torch.nn.Module):
     """``R`` independent softmax MLPs ``W_r(s)`` evaluated with batched matmuls (one per batch row)."""
 
@@ -168,7 +197,9 @@ class PGDSolver(Solver):
                 y0[block] = sub.project(torch.as_tensor(initial)) if initial is not None else _init(opts["init"], sub, gen)
             else:
                 y0[block] = _init("random", sub, gen)
-        best, best_f = self._descend(problem.objective, rows, cset, y0, K, opts)
+        direction = _Direction(opts["update"], cset.norm, y0.shape)
+        best, best_f = descend(lambda y: problem.objective(y.to(torch.float32), rows), cset, y0, K,
+                               self._alpha(opts, cset), direction)  # fmt: skip
         # dx = 0 is always feasible: never return a point worse than no attack (random or sign starts can be)
         with torch.no_grad():
             f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim)).double()[rows]
@@ -200,26 +231,6 @@ class PGDSolver(Solver):
                 raise CmbaError(f"pgd option step_abs must be > 0, got {opts['step_abs']!r}")
             return float(opts["step_abs"])
         return (opts["step"] * cset.eps).reshape(-1, 1)
-
-    @staticmethod
-    def _descend(objective, rows, cset: ConstraintSet, y: torch.Tensor, K: int, opts):
-        alpha = PGDSolver._alpha(opts, cset)
-        direction = _Direction(opts["update"], cset.norm, y.shape)
-        free = cset.hi > cset.lo  # coordinates that can move (victims, box not degenerate)
-        best_f = torch.full((y.shape[0],), math.inf, dtype=torch.float64)
-        best = y.clone()
-        for k in range(K + 1):
-            yt = y.to(torch.float32).requires_grad_(k < K)
-            f = objective(yt, rows)
-            fd = f.detach().double()
-            better = fd < best_f
-            best_f = torch.where(better, fd, best_f)
-            best[better] = y[better]
-            if k == K:
-                break
-            (g,) = torch.autograd.grad(f.sum(), yt)
-            y = cset.project(y - alpha * direction(torch.where(free, g.double(), 0.0)))
-        return best, best_f
 
     def _learned(self, problem: LearnedSelectionProblem, initial, opts, gen) -> dict[str, Any]:
         B, n, K = problem.batch, problem.task.n_agents, int(opts["steps"])
