@@ -124,11 +124,16 @@ class _RowMLP(torch.nn.Module):
             self.weights.append(torch.nn.Parameter((torch.rand(rows, a, b, generator=gen) * 2 - 1) * bound))
             self.biases.append(torch.nn.Parameter((torch.rand(rows, 1, b, generator=gen) * 2 - 1) * bound))
 
+        # plain references for forward (ParameterList indexing costs ~6% of a learned solve);
+        # load_state_dict copies into these same tensors, so they stay current
+        self._layers = list(zip(self.weights, self.biases))
+
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         h = s.unsqueeze(1)
-        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+        last = len(self._layers) - 1
+        for k, (w, b) in enumerate(self._layers):
             h = torch.baddbmm(b, h, w)
-            if k < len(self.weights) - 1:
+            if k < last:
                 h = torch.relu(h)
         return torch.softmax(h.squeeze(1), dim=-1)
 
