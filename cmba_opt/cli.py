@@ -289,7 +289,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     tasks = tuple(t.strip() for t in args.tasks.split(",")) if args.tasks else None
     summary = reproduce(args.name, episodes=args.episodes, quick=args.quick, out_dir=args.out, db=args.db,
                         workers=args.workers, progress=not args.no_progress, tasks=tasks,
-                        batch_rows=args.batch_rows, run=not args.report_only)  # fmt: skip
+                        batch_rows=args.batch_rows, run=not args.report_only, horizon=args.horizon)  # fmt: skip
     keep = {k: v for k, v in summary.items() if k not in ("rows", "results")}
     print(json.dumps(keep, default=str))
     return 0
@@ -474,6 +474,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--batch-rows", type=int, default=None,
                     help="episode rows per job (default 1024; smaller jobs lose less when killed)")
     rp.add_argument("--report-only", action="store_true", help="compute nothing: report the cells the store has")
+    rp.add_argument("--horizon", type=int, default=1,
+                    help="linf-grid only: cMBA's target over T predicted steps (default 1, the paper's)")
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 

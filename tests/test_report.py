@@ -52,6 +52,14 @@ def test_quick_grid_report_reads_the_store_and_resumes(tmp_path):
     again = reproduce("linf-grid", quick=True, out_dir=out, workers=1, progress=False, tasks=("HalfCheetah-2x3",))
     assert again["cells"] == {"run": 0, "skipped": n_cells, "failed": 0}  # nothing recomputed, nothing doubled
     assert again["cmba_lowest"] == first["cmba_lowest"]
+    # a horizon adds only its cMBA cells; the noise cells and the one-step report are kept
+    before = (out / "linf_grid.md").read_text()
+    h = reproduce("linf-grid", quick=True, out_dir=out, workers=1, progress=False, tasks=("HalfCheetah-2x3",), horizon=2)
+    assert h["cells"] == {"run": 2 * 3, "skipped": n_cells - 2 * 3, "failed": 0} and h["cells_compared"] == 6
+    assert (out / "linf_grid.md").read_text() == before
+    assert "T = 2" in (out / "linf_grid_T2.md").read_text() and (out / "linf-grid_T2.json").exists()
+    with pytest.raises(CmbaError, match="linf-grid only"):
+        reproduce("table1", quick=True, out_dir=out, horizon=2)
 
 
 def test_mean_difference_interval_covers_a_known_shift_and_is_reproducible():

@@ -25,12 +25,12 @@ QUICK = {"episodes": 2, "max_steps": 30}
 
 
 def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: int, progress: bool, tasks=None,
-           batch_rows: int | None = None, run: bool = True):  # fmt: skip
+           batch_rows: int | None = None, run: bool = True, horizon: int = 1):  # fmt: skip
     from cmba_opt.experiments.store import ResultStore
     from cmba_opt.experiments.sweep import run_sweep
     from cmba_opt.report.tables import summarise
 
-    spec = specs.spec(name, episodes=episodes, max_steps=max_steps, tasks=tasks)
+    spec = specs.spec(name, episodes=episodes, max_steps=max_steps, tasks=tasks, horizon=horizon)
     store = ResultStore(store_path)
     try:
         counts = (run_sweep(spec, store, workers=workers, progress=progress, batch_rows=batch_rows) if run
@@ -53,16 +53,21 @@ def reproduce(
     tasks: tuple[str, ...] | None = None,
     batch_rows: int | None = None,
     run: bool = True,
+    horizon: int = 1,
 ) -> dict[str, Any]:
     """Run experiment ``name`` and write its files under ``out_dir``; returns the summary it writes as JSON.
 
     ``run=False`` computes nothing: the report is written from the cells the store already has
     (missing cells show as n/a), e.g. for a sweep that is still running or was stopped.
+    ``horizon`` (linf-grid only): cMBA's target over T predicted steps; the report goes to
+    ``linf_grid_T{T}.md`` / ``.csv`` beside the paper's one-step ``linf_grid.md``.
     """
     from cmba_opt.report import figures, tables, traces
 
     if name not in NAMES:
         raise CmbaError(f"unknown experiment {name!r}: choose one of {', '.join(NAMES)}")
+    if horizon != 1 and name != "linf-grid":
+        raise CmbaError(f"a cMBA horizon is an option of linf-grid only, not of {name!r}")
     if tasks is not None:
         bad = [t for t in tasks if t not in specs.PAPER_TASKS]
         if bad:
@@ -75,18 +80,21 @@ def reproduce(
     summary: dict[str, Any] = {"name": name, "episodes": E, "max_steps": T, "quick": quick, "store": str(db)}
 
     if name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
-        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run)
+        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, horizon)
         summary["cells"] = counts
         if name == "linf-grid":
-            md, rows, wins, total = tables.grid_check(records)
+            stem = "linf_grid" if horizon == 1 else f"linf_grid_T{horizon}"
+            md, rows, wins, total = tables.grid_check(records, "cMBA" if horizon == 1 else f"cMBA [T={horizon}]")
             med = sum(r["cmba_lowest_median"] for r in rows)
             worse = sum(r["diff_ci_low"] > 0 for r in rows)
             head = (f"cMBA's mean return is below both Uniform's and Gaussian's in **{wins} of {total}** cells "
                     f"({E} episodes each, seed 0, linf budget); its median return is the lowest in {med} of {total}. "
                     f"In {worse} of the {total - wins} other cells the 95% bootstrap interval of cMBA's mean minus "
                     f"the lower baseline's lies above 0.\n\n")  # fmt: skip
-            (out_dir / "linf_grid.md").write_text(head + md)
-            tables.write_csv(out_dir / "linf_grid.csv", rows)
+            if horizon != 1:
+                head = f"cMBA with its target over a horizon of T = {horizon} predicted steps.\n\n" + head
+            (out_dir / f"{stem}.md").write_text(head + md)
+            tables.write_csv(out_dir / f"{stem}.csv", rows)
             summary.update({"cmba_lowest": wins, "cmba_lowest_median": med, "cells_compared": total,
                             "cmba_resolved_higher": worse})  # fmt: skip
         elif name in ("table1", "table2"):
@@ -125,5 +133,8 @@ def reproduce(
     else:
         summary["results"] = traces.frames(out_dir, max_steps=T if quick else None, every=10 if quick else 100)
     summary["wall_s"] = time.perf_counter() - t0
-    (out_dir / f"{name}.json").write_text(json.dumps(summary, indent=1, default=str))
+    if horizon != 1:
+        summary["horizon"] = horizon
+    (out_dir / (f"{name}.json" if horizon == 1 else f"{name}_T{horizon}.json")).write_text(
+        json.dumps(summary, indent=1, default=str))
     return summary

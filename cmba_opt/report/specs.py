@@ -26,10 +26,13 @@ def _singles(task: str) -> list[list[int]]:
     return [[i] for i in range(N_AGENTS[task])]
 
 
-def linf_grid(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
-    """Uniform, Gaussian and cMBA on every single victim of every task, at the linf budgets."""
-    blocks = [{"tasks": [t], "attacks": BASELINES, "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t)}
+def linf_grid(tasks=PAPER_TASKS, horizon: int = 1) -> list[dict[str, Any]]:
+    """Uniform, Gaussian and cMBA on every single victim of every task, at the linf budgets
+    (cMBA's target summed over ``horizon`` predicted steps; 1 is the paper's problem (1))."""
+    blocks = [{"tasks": [t], "attacks": BASELINES[:2], "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t)}
               for t in tasks]  # fmt: skip
+    blocks += [{"tasks": [t], "attacks": ["cmba"], "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t),
+                "horizons": [horizon]} for t in tasks]  # fmt: skip
     return blocks + [{"tasks": list(tasks), "attacks": ["none"]}]
 
 
@@ -75,12 +78,17 @@ def figure11() -> list[dict[str, Any]]:
 SPECS = {"linf-grid": linf_grid, "figure11": figure11, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
 
 
-def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None) -> dict[str, Any]:
-    """The sweep spec of experiment ``name`` with ``episodes`` per cell."""
+def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, horizon: int = 1) -> dict[str, Any]:
+    """The sweep spec of experiment ``name`` with ``episodes`` per cell (``horizon``: linf-grid only)."""
     if name not in SPECS:
         raise CmbaError(f"no sweep spec for {name!r}: choose one of {', '.join(SPECS)}")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise CmbaError(f"episodes must be a positive integer, got {episodes!r}")
+    if horizon != 1 and name != "linf-grid":
+        raise CmbaError(f"a cMBA horizon is an option of linf-grid only, not of {name!r}")
     build = SPECS[name]
-    grid = build(tasks) if tasks is not None and name in ("linf-grid", "figure1", "figure4") else build()
+    if name == "linf-grid":
+        grid = linf_grid(tasks if tasks is not None else PAPER_TASKS, horizon)
+    else:
+        grid = build(tasks) if tasks is not None and name in ("figure1", "figure4") else build()
     return {"sweep": {"episodes": episodes, "max_steps": max_steps}, "grid": grid}

@@ -124,7 +124,7 @@ def mean_difference_ci(a: list[float], b: list[float], level: float = 0.95, draw
     return float(x.mean() - y.mean()), float(lo), float(hi)
 
 
-def grid_check(records: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]], int, int]:
+def grid_check(records: list[dict[str, Any]], cmba: str = "cMBA") -> tuple[str, list[dict[str, Any]], int, int]:
     """Issue 6's claim, cell by cell: is cMBA's mean return below both Uniform's and Gaussian's?
 
     The table also shows each attack's median return and whether cMBA's median is the lowest: a
@@ -132,11 +132,12 @@ def grid_check(records: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]
     the medians say which attack lowers the typical episode. The last column is cMBA's mean minus
     the lower of the two baselines' means with its 95% bootstrap interval
     (:func:`mean_difference_ci`): an interval above 0 is a loss the 16 episodes resolve, one
-    that holds 0 is not resolved either way.
+    that holds 0 is not resolved either way. ``cmba``: the label of the cMBA rows (``cMBA [T=10]``
+    for a horizon).
     """
     from cmba_opt.report.specs import LINF_EPS, N_AGENTS
 
-    names = (("uniform", "Uniform noise"), ("gaussian", "Gaussian noise"), ("cmba", "cMBA"))
+    names = (("uniform", "Uniform noise"), ("gaussian", "Gaussian noise"), ("cmba", cmba))
     lines = ["| task | victim | eps | Uniform mean (std) | Gaussian mean (std) | cMBA mean (std) | cMBA lowest mean "
              "| medians U / G / cMBA | cMBA lowest median | cMBA - lower baseline [95% CI] |",
              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
