@@ -213,14 +213,19 @@ def test_a_user_target_is_parsed_checked_and_minimised():
     t = Target.parse("torso_angle=3.14, 8=-1", task)
     assert (t.indices, t.values) == ((1, 8), (3.14, -1.0))
     assert Target.parse(t.describe(), task) == t
+    pi = Target.parse("1=3.14159265358979", task)
+    assert pi.values == (3.14159265358979,) and Target.parse(pi.describe(), task) == pi  # exact, not %g
     for bad, msg in [("height=0", "neither a state index nor a named quantity"), ("1", "not KEY=VALUE"),
                      ("1=x", "not a number"), ("99=0", "outside the 17-dim state"), ("", "empty"),
-                     ("1=0,torso_angle=1", "twice"), ("1=inf", "finite")]:  # fmt: skip
+                     ("1=0,torso_angle=1", "index 1 twice"), ("1=inf", "finite"), ("-1=0", "negative"),
+                     ("\u00b2=0", "neither a state index")]:  # fmt: skip
         with pytest.raises(CmbaError, match=msg):
             Target.parse(bad, task)
     team, dyn = small_models(task)
     with pytest.raises(CmbaError, match="options of the cmba attack"):
         make_attack("uniform", task, eps=0.1, target="1=0")
+    with pytest.raises(CmbaError, match="empty"):
+        make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, target="")
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(8, task.obs_dim)) * 0.1
     state = rng.normal(size=(8, task.state_dim)) * 0.1
@@ -276,5 +281,8 @@ def test_horizon_objective_is_the_model_rollout_and_only_pgd_takes_it():
         make_attack("gaussian", task, eps=0.1, horizon=2)
     atk = make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, horizon=3, selection="greedy")
     assert atk.config()["horizon"] == 3
+    keys = {make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, horizon=h, target=t).batch_key()
+            for h, t in [(1, None), (1, "paper"), (3, None), (1, "1=0")]}  # fmt: skip
+    assert len(keys) == 3  # cells of another target or horizon never share a solve
     res = evaluate(task, team, atk, episodes=2, seed=0, max_steps=5)
     assert np.nanmax(res.budget_violation) <= 1e-9

@@ -48,7 +48,7 @@ def test_quick_grid_report_reads_the_store_and_resumes(tmp_path):
     assert r["mean"] == pytest.approx(np.mean(mine)) and r["std"] == pytest.approx(np.std(mine))
     md = (out / "linf_grid.md").read_text()
     assert f"in **{first['cmba_lowest']} of 6** cells" in md and md.count("| HalfCheetah-2x3 |") == 6
-    assert "bootstrap interval" in md and md.count(" [") >= 6  # cMBA - lower baseline [lo, hi] in every row
+    assert "bootstrap interval" in md and md.count(" [") == 6 + 1  # [lo, hi] in every row, and the header
     again = reproduce("linf-grid", quick=True, out_dir=out, workers=1, progress=False, tasks=("HalfCheetah-2x3",))
     assert again["cells"] == {"run": 0, "skipped": n_cells, "failed": 0}  # nothing recomputed, nothing doubled
     assert again["cmba_lowest"] == first["cmba_lowest"]
@@ -60,6 +60,22 @@ def test_quick_grid_report_reads_the_store_and_resumes(tmp_path):
     assert "T = 2" in (out / "linf_grid_T2.md").read_text() and (out / "linf-grid_T2.json").exists()
     with pytest.raises(CmbaError, match="linf-grid only"):
         reproduce("table1", quick=True, out_dir=out, horizon=2)
+
+
+@pytest.mark.parametrize("name", ["linf-grid", "table1", "table2", "figure11"])
+def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(name):
+    """The committed results were computed under the cell hashing of today's code: a change of the
+    config keys (e.g. a new option that is not left out at its default) would orphan them."""
+    from pathlib import Path
+
+    from cmba_opt.experiments.sweep import cells
+
+    store = ResultStore(Path(__file__).parents[1] / "docs" / "results" / "store.sqlite")
+    try:
+        got = summarise(store, spec(name))
+    finally:
+        store.close()
+    assert len(got) == len(cells(spec(name)))
 
 
 def test_mean_difference_interval_covers_a_known_shift_and_is_reproducible():

@@ -147,6 +147,8 @@ def test_a_sweep_target_is_its_own_cell_and_the_paper_target_keeps_old_hashes(tm
     with pytest.raises(CmbaError, match="targets are strings"):
         cells(load_spec(p))
     p.write_text(SPEC.replace("seeds = [0]", 'seeds = [0]\ntargets = ["tilt=1"]'))
+    assert len(cells(load_spec(p))) == 1 + 2 * 2 * 2  # no cmba in the grid: its options are not read
+    p.write_text(SPEC.replace('"gaussian"]', '"cmba"]').replace("seeds = [0]", 'seeds = [0]\ntargets = ["tilt=1"]'))
     with pytest.raises(CmbaError, match="neither a state index"):
         cells(load_spec(p))
 
@@ -168,4 +170,13 @@ def test_a_sweep_horizon_is_its_own_cell_and_needs_pgd(tmp_path):
         cells(load_spec(p))
     p.write_text(cmba.replace("seeds = [0]", "seeds = [0]\nhorizons = [0]"))
     with pytest.raises(CmbaError, match="integers >= 1"):
+        cells(load_spec(p))
+    p.write_text(cmba.replace("seeds = [0]", 'seeds = [0]\nhorizons = [3]\nselection = ["exact"]'))
+    with pytest.raises(CmbaError, match="exact"):
+        cells(load_spec(p))
+    # a task without a paper target sweeps its noise cells; cMBA on it needs a target
+    p.write_text(SPEC.replace("HalfCheetah-2x3", "Hopper-3x1"))
+    assert len(cells(load_spec(p))) == 1 + 2 * 2 * 2
+    p.write_text(cmba.replace("HalfCheetah-2x3", "Hopper-3x1"))
+    with pytest.raises(CmbaError, match="no paper target.*KEY=VALUE"):
         cells(load_spec(p))

@@ -68,7 +68,7 @@ def make_attack(
 
         return CMBAAttack(task, team, dynamics, eps, norm, solver=solver, selection=selection, victims=victims,
                           n_victims=n_victims, budget=budget, solver_options=solver_options,
-                          target=Target.parse(target or "paper", task, horizon))  # fmt: skip
+                          target=Target.parse("paper" if target is None else target, task, int(horizon)))  # fmt: skip
     if name == "adversarial-policy":
         from cmba_opt.agents.adversary import load_adversary
         from cmba_opt.attacks.adversarial_policy import AdversarialPolicyAttack

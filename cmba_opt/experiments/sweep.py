@@ -162,16 +162,6 @@ def _check_grid(lists: dict[str, list]) -> None:
             raise CmbaError(f"[[grid]] victims must be a list of lists of agent indices, e.g. [[0], [1, 2]]; got {v!r}")
     for t in lists["task"]:
         get_task(t)
-    for tgt in lists["target"]:
-        if not isinstance(tgt, str):
-            raise CmbaError(f"[[grid]] targets are strings such as \"paper\" or \"1=3.14,8=0\"; got {tgt!r}")
-        for t in lists["task"]:
-            Target.parse(tgt, get_task(t))
-    for h in lists["horizon"]:
-        if isinstance(h, bool) or not isinstance(h, int) or h < 1:
-            raise CmbaError(f"[[grid]] horizons are integers >= 1, got {h!r}")
-    if any(h != 1 for h in lists["horizon"]) and any(s != "pgd" for s in lists["solver"]):
-        raise CmbaError("[[grid]] horizons > 1 need solver = [\"pgd\"] (the other backends solve one-step targets)")
     for a in lists["attack"]:
         if a not in ATTACKS:
             raise CmbaError(f"unknown attack {a!r} in the sweep spec: choose from {', '.join(ATTACKS)}")
@@ -181,6 +171,25 @@ def _check_grid(lists: dict[str, list]) -> None:
     for sol in lists["solver"]:
         if sol not in solver_names():
             raise CmbaError(f"unknown solver {sol!r} in the sweep spec: choose from {', '.join(solver_names())}")
+    for tgt in lists["target"]:
+        if not isinstance(tgt, str):
+            raise CmbaError(f"[[grid]] targets are strings such as \"paper\" or \"1=3.14,8=0\"; got {tgt!r}")
+    for h in lists["horizon"]:
+        if isinstance(h, bool) or not isinstance(h, int) or h < 1:
+            raise CmbaError(f"cMBA horizons are integers >= 1 (grid key horizons, --horizon), got {h!r}")
+    if "cmba" not in lists["attack"]:
+        return  # targets and horizons are cmba's options; other attacks ignore them
+    for tgt in lists["target"]:
+        for t in lists["task"]:
+            try:
+                Target.parse(tgt, get_task(t))
+            except CmbaError as exc:
+                raise CmbaError(f"[[grid]] target {tgt!r} on {t}: {exc} (set targets = [\"KEY=VALUE\"])") from None
+    if any(h != 1 for h in lists["horizon"]):
+        if any(s != "pgd" for s in lists["solver"]):
+            raise CmbaError("[[grid]] horizons > 1 need solver = [\"pgd\"] (the other backends solve one-step targets)")
+        if "exact" in lists["selection"]:
+            raise CmbaError("[[grid]] horizons > 1 do not go with selection \"exact\" (the MIQP checker is one-step)")
 
 
 def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:

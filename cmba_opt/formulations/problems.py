@@ -23,6 +23,7 @@ objective of any ``dx`` outside every solver.
 from __future__ import annotations
 
 import itertools
+import re
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import ClassVar, Literal
@@ -79,8 +80,10 @@ class Target:
             key = key.strip()
             if not sep:
                 raise CmbaError(f"target part {part!r} is not KEY=VALUE (e.g. '8=0' or 'torso_angle=3.14')")
-            if key.lstrip("-").isdigit():
+            if re.fullmatch(r"-?[0-9]+", key):
                 i = int(key)
+                if key.startswith("-"):
+                    raise CmbaError(f"target index {key} is negative: state indices run from 0 to {task.state_dim - 1}")
             elif key in task.layout:
                 i = task.layout[key]
             else:
@@ -97,15 +100,22 @@ class Target:
             vals.append(v)
         if not idx:
             raise CmbaError("the target is empty: write 'paper' or KEY=VALUE pairs such as '8=0'")
-        if len(set(idx)) != len(idx):
-            raise CmbaError(f"target {text!r} names a state index twice")
+        twice = sorted({i for i in idx if idx.count(i) > 1})
+        if twice:
+            raise CmbaError(f"target {text!r} names state index {twice[0]} twice")
         target = Target(tuple(idx), tuple(vals), horizon=horizon)
         target.check(task)
         return target
 
     def describe(self) -> str:
-        """``KEY=VALUE`` pairs of this target (the inverse of :meth:`parse` for unweighted targets)."""
-        return ",".join(f"{i}={v:g}" for i, v in zip(self.indices, self.values))
+        """``KEY=VALUE`` pairs of this target's indices and values, exact (``parse(describe())`` gives
+        the same indices and values back; weights, mode and horizon are not part of the text)."""
+
+        def exact(v: float) -> str:
+            short = f"{v:g}"
+            return short if float(short) == v else repr(float(v))
+
+        return ",".join(f"{i}={exact(v)}" for i, v in zip(self.indices, self.values))
 
     def check(self, task: TaskSpec) -> None:
         if len(self.indices) == 0 or len(self.indices) != len(self.values):
@@ -117,7 +127,7 @@ class Target:
             raise CmbaError("target weights must be one non-negative weight per index")
         if self.mode not in ("values", "replace"):
             raise CmbaError(f"target mode {self.mode!r} is not 'values' or 'replace'")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
             raise CmbaError(f"target horizon must be an integer >= 1, got {self.horizon!r}")
         if self.horizon > 1 and self.mode != "values":
             raise CmbaError("a target horizon > 1 needs mode='values' (the 'replace' target is one step's prediction)")

@@ -131,8 +131,8 @@ def grid_check(records: list[dict[str, Any]], cmba: str = "cMBA") -> tuple[str, 
     mean over 16 episodes moves a lot with one catastrophic episode (a flipped HalfCheetah), and
     the medians say which attack lowers the typical episode. The last column is cMBA's mean minus
     the lower of the two baselines' means with its 95% bootstrap interval
-    (:func:`mean_difference_ci`): an interval above 0 is a loss the 16 episodes resolve, one
-    that holds 0 is not resolved either way. ``cmba``: the label of the cMBA rows (``cMBA [T=10]``
+    (:func:`mean_difference_ci`; the percentile bootstrap runs somewhat narrow at 16 episodes, so
+    an interval that holds 0 is the stronger statement: the loss is not resolved). ``cmba``: the label of the cMBA rows (``cMBA [T=10]``
     for a horizon).
     """
     from cmba_opt.report.specs import LINF_EPS, N_AGENTS
