@@ -130,3 +130,6 @@ def test_quick_figure4_has_every_selection_variant(tmp_path):
     assert all(r["episodes"] == 2 for r in summary["rows"]) and (tmp_path / "figure4.png").exists()
     best = [r for r in summary["rows"] if r["variant"].startswith("Best fixed")]
     assert len(best) == 3  # one per eps, each the lower of the two fixed agents
+    md = (tmp_path / "figure4.md").read_text().splitlines()
+    assert len([x for x in md if x.startswith("| HalfCheetah-2x3 |")]) == 4  # one line per variant
+    assert all(line.count("eps ") == 3 and "n/a" not in line for line in md if line.startswith("| HalfCheetah"))

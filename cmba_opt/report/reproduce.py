@@ -127,6 +127,8 @@ def reproduce(
             records = records + [r for r in fixed if r["attack"] == "cmba"]
             _, rows = figures.figure4(records, out_dir / "figure4.png", tk, specs.LINF_EPS, specs.N_AGENTS)
             tables.write_csv(out_dir / "figure4.csv", rows)
+            (out_dir / "figure4.md").write_text(tables.variant_table(
+                rows, specs.LINF_EPS, f"Figure 4: one victim per step, linf, mean (std) of {E} episodes"))
             summary["rows"] = rows
     elif name == "traces":
         summary["results"] = traces.traces(out_dir, max_steps=T if quick else None)

@@ -102,6 +102,23 @@ def eps_table(records: list[dict[str, Any]], task: str, labels: list[str], eps: 
     return "\n".join(lines) + "\n"
 
 
+def variant_table(rows: list[dict[str, Any]], eps_of: dict[str, list[float]], title: str) -> str:
+    """Markdown of Figure 4's rows (task, variant, eps, mean, std): one line per task and variant."""
+    lines = [f"**{title}**", "", "| task | variant | mean (std) per eps |", "|---|---|---|"]
+    seen: dict[tuple[str, str], dict[float, dict[str, Any]]] = {}
+    for r in rows:
+        variant = r["variant"].split(" (")[0] if r["variant"].startswith("Best fixed") else r["variant"]
+        seen.setdefault((r["task"], variant), {})[r["eps"]] = r
+    for (task, variant), by_eps in seen.items():
+        cells = []
+        for e in eps_of[task]:
+            r = by_eps.get(e)
+            who = f" [{r['variant'][len('Best fixed agent ('):-1]}]" if r and r["variant"].startswith("Best fixed") else ""
+            cells.append(f"eps {e:g}: " + (fmt(r["mean"], r["std"]) + who if r else "n/a"))
+        lines.append(f"| {task} | {variant} | " + "; ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     keys = list(rows[0]) if rows else []
