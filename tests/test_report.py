@@ -58,6 +58,11 @@ def test_quick_grid_report_reads_the_store_and_resumes(tmp_path):
     assert h["cells"] == {"run": 2 * 3, "skipped": n_cells - 2 * 3, "failed": 0} and h["cells_compared"] == 6
     assert (out / "linf_grid.md").read_text() == before
     assert "T = 2" in (out / "linf_grid_T2.md").read_text() and (out / "linf-grid_T2.json").exists()
+    # a report at other than 16 episodes (here of nothing: the store has no 64-episode cells) has its own files
+    e64 = reproduce("linf-grid", episodes=64, run=False, out_dir=out, db=out / "store.sqlite", progress=False,
+                    tasks=("HalfCheetah-2x3",))  # fmt: skip
+    assert e64["cells_compared"] == 0 and "0 of 0" in (out / "linf_grid_E64.md").read_text()
+    assert (out / "linf_grid.md").read_text() == before and (out / "linf-grid_E64.json").exists()
     with pytest.raises(CmbaError, match="linf-grid only"):
         reproduce("table1", quick=True, out_dir=out, horizon=2)
 

@@ -180,3 +180,19 @@ def test_a_sweep_horizon_is_its_own_cell_and_needs_pgd(tmp_path):
     p.write_text(cmba.replace("HalfCheetah-2x3", "Hopper-3x1"))
     with pytest.raises(CmbaError, match="no paper target.*KEY=VALUE"):
         cells(load_spec(p))
+
+
+def test_csv_export_names_each_cells_target_and_horizon(tmp_path):
+    import csv
+
+    p = tmp_path / "s.toml"
+    p.write_text(SPEC.replace('attacks = ["none", "uniform", "gaussian"]', 'attacks = ["uniform", "cmba"]')
+                 .replace("seeds = [0]", 'seeds = [0]\ntargets = ["paper", "1=3.14"]\nhorizons = [1, 3]'))  # fmt: skip
+    cs = [c for c in cells(load_spec(p)) if c["eps"] == cells(load_spec(p))[0]["eps"] and c["victims"] == [0]]
+    store = ResultStore(tmp_path / "r.sqlite")
+    for c in cs:  # a row per cell is enough: export reads the config, not the numbers
+        store.add_cell(c, [{"episode": 0, "task": c["task"], "attack": c["attack"], "return": 1.0, "length": 1}])
+    with store.export_csv(tmp_path / "r.csv").open() as f:
+        got = sorted((r["attack"], r["target"], r["horizon"], r["cell_episodes"]) for r in csv.DictReader(f))
+    assert got == [("cmba", "1=3.14", "1", "2"), ("cmba", "1=3.14", "3", "2"), ("cmba", "paper", "1", "2"),
+                   ("cmba", "paper", "3", "2"), ("uniform", "", "", "2")]  # fmt: skip

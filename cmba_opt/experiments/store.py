@@ -82,11 +82,26 @@ class ResultStore:
         return int(self.conn.execute("SELECT COUNT(*) FROM episodes").fetchone()[0])
 
     def export_csv(self, out: str | Path) -> Path:
+        """Every row as CSV: the columns of the table but ``config``, then :data:`CONFIG_COLUMNS` read
+        from each row's config (so two cells that differ only in target or horizon are told apart)."""
         out = Path(out)
         rows = self.rows()
         with out.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=[c for c in COLUMNS if c != "config"])
+            w = csv.DictWriter(f, fieldnames=[c for c in COLUMNS if c != "config"] + list(CONFIG_COLUMNS))
             w.writeheader()
             for r in rows:
-                w.writerow({k: v for k, v in r.items() if k != "config"})
+                w.writerow({**{k: v for k, v in r.items() if k != "config"}, **config_columns(json.loads(r["config"]))})
         return out
+
+
+CONFIG_COLUMNS = ("cell_episodes", "max_steps", "budget", "target", "horizon")
+
+
+def config_columns(config: dict[str, Any]) -> dict[str, Any]:
+    """The export columns a cell's config holds beyond the table's own: its episode count, step
+    limit, budget sharing, and for cMBA its target (``paper`` = Appendix A, else
+    :meth:`~cmba_opt.formulations.problems.Target.describe`) and horizon (1 unless given)."""
+    cmba = config.get("attack") == "cmba"
+    return {"cell_episodes": config.get("episodes"), "max_steps": config.get("max_steps"), "budget": config.get("budget"),
+            "target": config.get("target", "paper") if cmba else None,
+            "horizon": config.get("horizon", 1) if cmba else None}  # fmt: skip

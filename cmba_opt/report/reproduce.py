@@ -41,6 +41,12 @@ def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: 
     return counts, records
 
 
+def _suffix(horizon: int, episodes: int, quick: bool) -> str:
+    """The linf-grid report's file-name suffix: ``_T{T}`` for a horizon, ``_E{n}`` for a full run at
+    other than the paper's 16 episodes (so neither overwrites the paper's ``linf_grid.md``)."""
+    return (f"_T{horizon}" if horizon != 1 else "") + (f"_E{episodes}" if episodes != 16 and not quick else "")
+
+
 def reproduce(
     name: str,
     *,
@@ -60,7 +66,8 @@ def reproduce(
     ``run=False`` computes nothing: the report is written from the cells the store already has
     (missing cells show as n/a), e.g. for a sweep that is still running or was stopped.
     ``horizon`` (linf-grid only): cMBA's target over T predicted steps; the report goes to
-    ``linf_grid_T{T}.md`` / ``.csv`` beside the paper's one-step ``linf_grid.md``.
+    ``linf_grid_T{T}.md`` / ``.csv`` beside the paper's one-step ``linf_grid.md``; episodes other than 16 add
+    ``_E{n}`` (:func:`_suffix`).
     """
     from cmba_opt.report import figures, tables, traces
 
@@ -83,7 +90,7 @@ def reproduce(
         counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, horizon)
         summary["cells"] = counts
         if name == "linf-grid":
-            stem = "linf_grid" if horizon == 1 else f"linf_grid_T{horizon}"
+            stem = "linf_grid" + _suffix(horizon, E, quick)
             md, rows, wins, total = tables.grid_check(records, "cMBA" if horizon == 1 else f"cMBA [T={horizon}]")
             med = sum(r["cmba_lowest_median"] for r in rows)
             worse = sum(r["diff_ci_low"] > 0 for r in rows)
@@ -137,6 +144,6 @@ def reproduce(
     summary["wall_s"] = time.perf_counter() - t0
     if horizon != 1:
         summary["horizon"] = horizon
-    (out_dir / (f"{name}.json" if horizon == 1 else f"{name}_T{horizon}.json")).write_text(
+    (out_dir / f"{name}{_suffix(horizon, E, quick) if name == 'linf-grid' else ''}.json").write_text(
         json.dumps(summary, indent=1, default=str))
     return summary
