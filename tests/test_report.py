@@ -83,6 +83,28 @@ def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(n
     assert len(got) == len(cells(spec(name)))
 
 
+def test_the_64_episode_replicate_reads_each_cells_first_16_episodes():
+    """``linf_grid_E64.md``'s second 16-episode run is the store's episodes 0-15 of the 64-episode
+    cells, and the 16-episode grid replicates itself exactly."""
+    from pathlib import Path
+
+    from cmba_opt.report.tables import first_episodes, replicate_check
+
+    hc = ("HalfCheetah-2x3", "HalfCheetah-6x1")
+    store = ResultStore(Path(__file__).parents[1] / "docs" / "results" / "store.sqlite")
+    try:
+        r64, r16 = summarise(store, spec("linf-grid", episodes=64, tasks=hc)), summarise(store, spec("linf-grid", tasks=hc))
+    finally:
+        store.close()
+    assert len(r64) == len(r16) == 2 + 3 * 3 * (2 + 6)  # the clean cells and every attack, victim and eps
+    cut = first_episodes(r64, 16)
+    assert all(c["episodes"] == 16 and c["mean"] == pytest.approx(np.mean(r["returns"][:16])) for c, r in zip(cut, r64))
+    _, same = replicate_check(r16, r16)
+    assert same["verdicts_flipped"] == 0 and same["cmba_mean_moved_max"] == 0 and same["cells_with_16_episode_grid"] == 24
+    _, rep = replicate_check(r64, r16)
+    assert rep["cells_with_16_episode_grid"] == 24 and 0 <= rep["verdicts_flipped"] <= 24
+
+
 def test_mean_difference_interval_covers_a_known_shift_and_is_reproducible():
     from cmba_opt.report.tables import mean_difference_ci
 

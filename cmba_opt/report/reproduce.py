@@ -100,6 +100,11 @@ def reproduce(
                     f"the lower baseline's lies above 0.\n\n")  # fmt: skip
             if horizon != 1:
                 head = f"cMBA with its target over a horizon of T = {horizon} predicted steps.\n\n" + head
+            if E > 16 and not quick:  # the grid's own 16-episode verdict, replicated (tables.replicate_check)
+                _, grid16 = _sweep(name, db, 16, T, workers, progress, tasks, batch_rows, False, horizon)
+                text, rep = tables.replicate_check(records, grid16, "cMBA" if horizon == 1 else f"cMBA [T={horizon}]")
+                head += text
+                summary.update(rep)
             (out_dir / f"{stem}.md").write_text(head + md)
             tables.write_csv(out_dir / f"{stem}.csv", rows)
             summary.update({"cmba_lowest": wins, "cmba_lowest_median": med, "cells_compared": total,

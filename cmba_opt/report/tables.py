@@ -179,3 +179,44 @@ def grid_check(records: list[dict[str, Any]], cmba: str = "cMBA") -> tuple[str, 
                              "cmba_lowest": bool(win), "cmba_lowest_median": bool(med), "diff_vs_lower_baseline": diff,
                              "diff_ci_low": lo, "diff_ci_high": hi})  # fmt: skip
     return "\n".join(lines) + "\n", rows, wins, total
+
+
+def first_episodes(records: list[dict[str, Any]], n: int) -> list[dict[str, Any]]:
+    """``records`` cut to each cell's first ``n`` episodes (mean, std and median recomputed).
+
+    Episode ``k`` of a cell starts from the same reset seed whatever the cell's episode count, so
+    the first 16 episodes of a 64-episode cell replicate a 16-episode cell: cMBA's attack is
+    deterministic and differs only through batched floating-point sums, the noise baselines also
+    through their draws (one generator per cell, drawn for the whole batch each step).
+    """
+    out = []
+    for r in records:
+        ret = np.asarray(r["returns"][:n], dtype=np.float64)
+        out.append({**r, "episodes": len(ret), "returns": ret.tolist(), "mean": float(ret.mean()),
+                    "std": float(ret.std()), "median": float(np.median(ret))})  # fmt: skip
+    return out
+
+
+def replicate_check(records: list[dict[str, Any]], grid16: list[dict[str, Any]], cmba: str = "cMBA") -> tuple[str, dict]:
+    """How stable a 16-episode verdict of :func:`grid_check` is: the verdict on the first 16 episodes
+    of ``records`` (cells of more episodes, see :func:`first_episodes`) against the 16-episode cells
+    ``grid16`` of the same configs, and how far cMBA's 16-episode means moved between the two.
+    """
+    _, rep, wins, total = grid_check(first_episodes(records, 16), cmba)
+    _, base, _, _ = grid_check(grid16, cmba)
+    verdict = {(r["task"], r["victim"], r["eps"]): r for r in base}
+    both = [(r, verdict[(r["task"], r["victim"], r["eps"])]) for r in rep if (r["task"], r["victim"], r["eps"]) in verdict]
+    flipped = sum(a["cmba_lowest"] != b["cmba_lowest"] for a, b in both)
+    moved = np.array([abs(a["cmba_mean"] - b["cmba_mean"]) for a, b in both]) if both else np.zeros(0)
+    stats = {"replicate_cmba_lowest": wins, "replicate_cells": total, "cells_with_16_episode_grid": len(both),
+             "verdicts_flipped": flipped, "cmba_mean_moved_median": float(np.median(moved)) if both else None,
+             "cmba_mean_moved_max": float(moved.max()) if both else None}  # fmt: skip
+    if not both:
+        return "", stats
+    text = (f"**A second 16-episode run.** On the first 16 episodes of these cells (the grid's reset seeds; "
+            f"the batches, and so the floating-point sums and the baselines' draws, differ) cMBA's mean is "
+            f"the lowest in {wins} of {total}; against the 16-episode cells of the same configs, "
+            f"{flipped} of {len(both)} verdicts differ, and cMBA's 16-episode mean moved by "
+            f"{stats['cmba_mean_moved_median']:.0f} (median over cells, at most "
+            f"{stats['cmba_mean_moved_max']:.0f}).\n\n")  # fmt: skip
+    return text, stats
