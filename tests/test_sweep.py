@@ -188,7 +188,8 @@ def test_csv_export_names_each_cells_target_and_horizon(tmp_path):
     p = tmp_path / "s.toml"
     p.write_text(SPEC.replace('attacks = ["none", "uniform", "gaussian"]', 'attacks = ["uniform", "cmba"]')
                  .replace("seeds = [0]", 'seeds = [0]\ntargets = ["paper", "1=3.14"]\nhorizons = [1, 3]'))  # fmt: skip
-    cs = [c for c in cells(load_spec(p)) if c["eps"] == cells(load_spec(p))[0]["eps"] and c["victims"] == [0]]
+    every = cells(load_spec(p))
+    cs = [c for c in every if c["eps"] == every[0]["eps"] and c["victims"] == [0]]
     store = ResultStore(tmp_path / "r.sqlite")
     for c in cs:  # a row per cell is enough: export reads the config, not the numbers
         store.add_cell(c, [{"episode": 0, "task": c["task"], "attack": c["attack"], "return": 1.0, "length": 1}])

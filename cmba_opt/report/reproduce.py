@@ -91,7 +91,8 @@ def reproduce(
         summary["cells"] = counts
         if name == "linf-grid":
             stem = "linf_grid" + _suffix(horizon, E, quick)
-            md, rows, wins, total = tables.grid_check(records, "cMBA" if horizon == 1 else f"cMBA [T={horizon}]")
+            cmba_label = "cMBA" if horizon == 1 else f"cMBA [T={horizon}]"  # as tables.label names the cells
+            md, rows, wins, total = tables.grid_check(records, cmba_label)
             med = sum(r["cmba_lowest_median"] for r in rows)
             worse = sum(r["diff_ci_low"] > 0 for r in rows)
             head = (f"cMBA's mean return is below both Uniform's and Gaussian's in **{wins} of {total}** cells "
@@ -102,7 +103,7 @@ def reproduce(
                 head = f"cMBA with its target over a horizon of T = {horizon} predicted steps.\n\n" + head
             if E > 16 and not quick:  # the grid's own 16-episode verdict, replicated (tables.replicate_check)
                 _, grid16 = _sweep(name, db, 16, T, workers, progress, tasks, batch_rows, False, horizon)
-                text, rep = tables.replicate_check(records, grid16, "cMBA" if horizon == 1 else f"cMBA [T={horizon}]")
+                text, rep = tables.replicate_check(records, grid16, cmba_label)
                 head += text
                 summary.update(rep)
             (out_dir / f"{stem}.md").write_text(head + md)
