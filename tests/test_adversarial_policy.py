@@ -22,6 +22,7 @@ from cmba_opt.evaluation import evaluate
 from cmba_opt.experiments.store import ResultStore
 from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.tasks import get_task
+from tests.tolerances import F32_LAYER
 
 SHIPPED = ("Ant-4x2", "HalfCheetah-2x3")
 SMALL = dict(
@@ -149,6 +150,7 @@ def test_every_iterate_is_projected(ant, monkeypatch, norm, eps):
     with torch.no_grad():
         dists = torch.stack([(team.actors[0]((o + y).float()[:, sl]) - target).pow(2).sum(-1).double() for y in trace])
     want = torch.minimum(dists.min(0).values, d0)
+    # the same actor on the same (B, d) float32 inputs as the attack's own distance: one path, exact
     torch.testing.assert_close(best_d, want, rtol=0, atol=0)
     np.testing.assert_array_equal(step.objective, best_d.numpy())
     np.testing.assert_array_equal(step.dx, best.numpy())
@@ -172,9 +174,10 @@ def test_adversary_in_seat_replaces_only_that_agents_action(ant):
     obs = _states(task, team, n_steps=3)
     a_w, a_t = wrapped.act_numpy(obs.astype(np.float32)), team.act_numpy(obs.astype(np.float32))
     asl = task.act_slices[0]
-    np.testing.assert_array_equal(a_w[:, asl.stop :], a_t[:, asl.stop :])
+    np.testing.assert_array_equal(a_w[:, asl.stop :], a_t[:, asl.stop :])  # the same team forward: exact
     want = adv.act(torch.as_tensor(obs[:, task.obs_slices[0]], dtype=torch.float32)).numpy()
-    np.testing.assert_array_equal(a_w[:, asl], want)
+    # a strided slice of the joint observation against a contiguous copy: two layouts, up to rounding
+    np.testing.assert_allclose(a_w[:, asl], want, **F32_LAYER)
     assert not np.allclose(a_w[:, asl], a_t[:, asl])
 
 

@@ -10,6 +10,7 @@ from cmba_opt.attacks import make_attack
 from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import AttackContractError, evaluate, evaluate_many
 from cmba_opt.tasks import get_task
+from tests.tolerances import EPISODE_RETURN
 
 
 class RecordingTeam(Team):
@@ -136,7 +137,7 @@ def test_an_attack_that_touches_a_non_victim_is_caught():
 
 
 def test_cells_run_together_give_each_cell_its_own_result():
-    """evaluate_many: every cell is seeded as if alone, so noise cells match evaluate exactly."""
+    """evaluate_many: every cell is seeded as if alone, so noise cells match evaluate (up to batch rounding)."""
     task = get_task("HalfCheetah-2x3")
     team = Team.random(task, seed=2)
     specs = [("uniform", 0.1, (0,), 2, 0), ("gaussian", 0.2, (1,), 3, 5), ("none", 0.0, (0,), 1, 0)]
@@ -144,8 +145,11 @@ def test_cells_run_together_give_each_cell_its_own_result():
                          episodes=[s[3] for s in specs], seeds=[s[4] for s in specs], max_steps=40)  # fmt: skip
     for (a, e, v, n, sd), got in zip(specs, many):
         alone = evaluate(task, team, make_attack(a, task, eps=e, victims=v), episodes=n, seed=sd, max_steps=40)
-        assert np.array_equal(alone.returns, got.returns) and np.array_equal(alone.lengths, got.lengths)
-        assert np.array_equal(alone.norms["linf"], got.norms["linf"], equal_nan=True)
+        # the same seeds and noise, but the team runs on a batch of one cell against a batch of
+        # three: two kernels' float32 rounding, which the episode carries along
+        assert np.array_equal(alone.lengths, got.lengths)
+        np.testing.assert_allclose(alone.returns, got.returns, **EPISODE_RETURN)
+        np.testing.assert_allclose(alone.norms["linf"], got.norms["linf"], **EPISODE_RETURN)
     shared = make_attack("uniform", task, eps=0.1)
     with pytest.raises(CmbaError, match="its own attack object"):
         evaluate_many(task, team, [shared, shared], episodes=1, max_steps=5)

@@ -13,6 +13,7 @@ from cmba_opt.agents.batched import BatchedActors
 from cmba_opt.agents.maddpg import Learner, TrainConfig, train
 from cmba_opt.agents.team import Team
 from cmba_opt.tasks import get_task
+from tests.tolerances import F32_LAYER
 
 SMALL = dict(
     hidden=(32, 32),
@@ -41,8 +42,8 @@ def test_batched_actors_equal_team(name):
     s = _states(task)
     obs = torch.cat([s[:, list(i)] for i in task.obs_index], dim=1)
     with torch.no_grad():
-        torch.testing.assert_close(team(obs), ba(s), rtol=1e-5, atol=1e-6)
-    # round trip MLP -> batched -> MLP is exact
+        torch.testing.assert_close(team(obs), ba(s), **F32_LAYER)  # two kernels: up to rounding
+    # round trip MLP -> batched -> MLP copies the weights: the same Team forward on the same weights is exact
     ba2 = BatchedActors(task, (64, 64), actors=team.actors)
     with torch.no_grad():
         torch.testing.assert_close(Team(task, ba2.to_mlps())(obs), team(obs), rtol=0, atol=0)
@@ -76,14 +77,15 @@ def test_train_checkpoint_resume_and_team(tmp_path):
     # 300 random steps, then one update at every even step
     assert payload["learner"]["n_updates"] == len(range(300, 1501, 2))
 
-    # the saved last Team is exactly the trained batched actors
+    # the saved last Team is the trained batched actors: two kernels (one Linear per agent against
+    # the learner's grouped baddbmm) compute the same function, equal up to float32 rounding
     learner = Learner(task, cfg)
     learner.load_state_dict(payload["learner"])
     team = Team.load(out / "team_last", task)
     s = _states(task)
     obs = torch.cat([s[:, list(i)] for i in task.obs_index], dim=1)
     with torch.no_grad():
-        torch.testing.assert_close(team(obs), learner.actors(s), rtol=0, atol=0)
+        torch.testing.assert_close(team(obs), learner.actors(s), **F32_LAYER)
 
 
 def test_same_seed_same_run(tmp_path):

@@ -31,6 +31,13 @@ seeds = [0]
 """
 
 
+# Every run below uses batch_rows = 2 (= the episodes of one cell), so each cell runs alone in its
+# batch however the sweep was split, killed or distributed: the same computation path each time,
+# so the numbers must match exactly (a batch of several cells would be another path, see
+# tests/tolerances.py).
+ONE_CELL = 2
+
+
 def _key(rows):
     return sorted((r["config_hash"], r["episode"], r["return"], r["length"]) for r in rows)
 
@@ -60,7 +67,7 @@ def test_killed_sweep_resumes_without_loss_or_doubles(tmp_path):
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC)
     db = tmp_path / "r.sqlite"
-    cmd = [sys.executable, "-m", "cmba_opt.cli", "sweep", str(spec), "--db", str(db), "--workers", "1", "--batch-rows", "2", "--no-progress"]
+    cmd = [sys.executable, "-m", "cmba_opt.cli", "sweep", str(spec), "--db", str(db), "--workers", "1", "--batch-rows", str(ONE_CELL), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 600  # generous: on a loaded machine the subprocess takes a while to start
     n = 0
@@ -78,12 +85,12 @@ def test_killed_sweep_resumes_without_loss_or_doubles(tmp_path):
     part = store.count()
     total_cells = len(cells(load_spec(spec)))
     assert 0 < part < 2 * total_cells and part % 2 == 0  # whole cells only
-    counts = run_sweep(load_spec(spec), store, workers=1, progress=False)
+    counts = run_sweep(load_spec(spec), store, workers=1, progress=False, batch_rows=ONE_CELL)
     assert counts["skipped"] == part // 2 and counts["run"] == total_cells - part // 2 and counts["failed"] == 0
     resumed = store.rows()
     assert len(resumed) == 2 * total_cells == len({(r["config_hash"], r["episode"]) for r in resumed})
     fresh = ResultStore(tmp_path / "fresh.sqlite")
-    run_sweep(load_spec(spec), fresh, workers=2, progress=False)
+    run_sweep(load_spec(spec), fresh, workers=2, progress=False, batch_rows=ONE_CELL)
     assert _key(fresh.rows()) == _key(resumed)  # same numbers as an uninterrupted run
     assert run_sweep(load_spec(spec), store, workers=1, progress=False) == {"run": 0, "skipped": total_cells, "failed": 0}
     out = store.export_csv(tmp_path / "r.csv")
@@ -94,9 +101,9 @@ def test_ray_executor_gives_the_same_rows_as_local(tmp_path):
     ray = pytest.importorskip("ray")
     spec = load_spec_text(tmp_path, SPEC.replace('attacks = ["none", "uniform", "gaussian"]', 'attacks = ["uniform"]'))
     local, remote = ResultStore(tmp_path / "l.sqlite"), ResultStore(tmp_path / "r.sqlite")
-    run_sweep(spec, local, workers=1, progress=False)
+    run_sweep(spec, local, workers=1, progress=False, batch_rows=ONE_CELL)
     try:
-        run_sweep(spec, remote, executor="ray", workers=2, progress=False)
+        run_sweep(spec, remote, executor="ray", workers=2, progress=False, batch_rows=ONE_CELL)
     finally:
         ray.shutdown()
     assert _key(local.rows()) == _key(remote.rows()) and len(local.rows()) == 8
