@@ -1,6 +1,21 @@
-"""Milliseconds per attacked timestep for each solver backend, and PGD's GFLOP/s against a matmul peak.
+"""Solver benchmarks: the frontier of PGD settings (share of the reference decrease against ms per
+row), and milliseconds per attacked timestep for each backend with PGD's GFLOP/s.
 
+    python benchmarks/solvers.py --frontier [--tasks ...] [--states 48] [--norms inf,1] [--settings a,b]
     python benchmarks/solvers.py [--tasks Ant-4x2,...] [--batches 1,16,256] [--threads 1] [--casadi-rows 8]
+
+**Frontier.** For every task and eps of the paper's grids (linf: the linf-grid budgets of each
+task; l1: Table 2's budgets, on Ant-4x2 where the paper has them), ``--states`` real states from
+clean rollouts of the zoo team (victim agent 0, the paper's target) are solved with every setting
+of :data:`SETTINGS`, timed in the same run (ms per row; ``x paper`` is the ratio to the ``paper``
+preset's time measured on the same problem just before). Then the ``reference`` preset runs,
+started also from every setting's answer, and each setting's share of the total decrease
+``sum (f_0 - f) / sum (f_0 - f_ref)`` (and the 10th percentile of the per-row share) is printed,
+with ``f_ref`` the best any setting or the reference found. ``warm`` settings start also from the
+answer of the same setting on the state one step earlier in the same episode, which is what the
+attack does with ``warm_start`` (that previous solve is not counted in the time).
+
+**Speed** (without ``--frontier``):
 
 For each task: real states from clean rollouts of the zoo agents (random actors when the zoo has
 none), the zoo dynamics model (a random paper-sized 3 x 1000 model when none is shipped; the cost
@@ -26,6 +41,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.gap import sample_states
 from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.solvers import get_solver
+from cmba_opt.solvers.presets import BASE, pgd_options
 from cmba_opt.tasks import PAPER_TASKS, get_task
 
 
@@ -57,6 +73,84 @@ def models(task):
     return team, dyn, which, dwhich
 
 
+# name -> pgd options (a preset name, or {"preset": ..., overrides}); "warm" in a name adds the answer
+# on the previous state as a start
+SETTINGS: dict[str, object] = {
+    "paper": "paper",
+    "default": "default",
+    "adam-zero-30 (solver base)": {"preset": "default", **{k: BASE[k] for k in ("update", "step", "steps", "init",
+                                   "restarts", "restart_init", "schedule", "screen", "keep")}},
+    "steepest 16x8 const": {"update": "steepest", "step": 0.5, "steps": 8, "restarts": 16, "restart_init": "random",
+                            "init": "sign", "schedule": "constant", "screen": 0},
+    "steepest 32x20 cos, screen 1 keep 2": {"update": "steepest", "step": 0.5, "steps": 20, "restarts": 32,
+                                            "init": "sign", "restart_init": "mixed", "schedule": "cosine",
+                                            "screen": 1, "keep": 2},
+    "adam 32x30 cos 0.5, screen 1 keep 2": {"preset": "default", "step": 0.5},
+    "adam 16x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 16},
+    "adam 64x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 64},
+    "adam 32x30 cos, screen 1 keep 1": {"preset": "default", "keep": 1},
+    "adam 32x30 cos, patience 5": {"preset": "default", "screen": 0, "patience": 5},
+    "default + warm": "default",
+}
+
+
+def _state_pairs(task, team, n: int, seed: int = 0):
+    """``n`` (obs, state) rows from clean rollouts and the rows one step earlier (the same row at t = 0)."""
+    from cmba_opt.evaluation import evaluate
+
+    res = evaluate(task, team, None, episodes=4, seed=seed, record=True)
+    idx = [(k, t) for k, length in enumerate(res.lengths) for t in range(length)]
+    pick = np.sort(np.random.default_rng(seed).choice(len(idx), size=min(n, len(idx)), replace=False))
+    cur = [idx[i] for i in pick]
+    prev = [(k, max(t - 1, 0)) for k, t in cur]
+    ob, st = res.traces["obs"], res.traces["state"]
+    take = lambda kt, a: np.stack([a[k, t] for k, t in kt])  # noqa: E731
+    return take(cur, ob), take(cur, st), take(prev, ob), take(prev, st)
+
+
+def frontier(args) -> None:
+    from cmba_opt.experiments.gap import decrease_shares
+    from cmba_opt.report.paper_tables import TABLE2_EPS
+    from cmba_opt.report.specs import LINF_EPS
+
+    names = list(SETTINGS) if not args.settings else [s.strip() for s in args.settings.split(";")]
+    pgd = get_solver("pgd")
+    print(f"{'task':>16} {'norm':>4} {'eps':>6} {'setting':>40} {'share':>7} {'p10':>6} {'ms/row':>8} {'x paper':>8}")
+    for name in args.tasks.split(","):
+        task = get_task(name)
+        team, dyn, _, _ = models(task)
+        obs, st, obs_p, st_p = _state_pairs(task, team, args.states)
+        grids = []
+        if "inf" in args.norms.split(","):
+            grids += [("inf", e) for e in LINF_EPS[name]]
+        if "1" in args.norms.split(",") and name == "Ant-4x2":
+            grids += [(1, e) for e in TABLE2_EPS]
+        for norm, eps in grids:
+            prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=eps, norm=norm, victims=(0,))
+            prev = FixedVictimProblem.build(task, team, dyn, obs_p, st_p, eps=eps, norm=norm, victims=(0,))
+            f0 = prob.clean_value()
+            pgd.solve(prob, steps=1)  # warm-up
+            res = {}
+            for s in names:
+                opts = pgd_options(SETTINGS[s])
+                initial = None
+                if "warm" in s:
+                    initial = pgd.solve(prev, **opts).dx[None]
+                t0 = time.perf_counter()
+                sol = pgd.solve(prob, initial=initial, **opts)
+                res[s] = (sol, time.perf_counter() - t0)
+            starts = np.stack([sol.dx for sol, _ in res.values()])
+            ref = pgd.solve(prob, initial=starts, **pgd_options("reference"))
+            f_ref = np.minimum(ref.objective, np.min([sol.objective for sol, _ in res.values()], 0))
+            paper_ms = 1000 * res["paper"][1] / prob.batch if "paper" in res else float("nan")
+            for s, (sol, wall) in [*res.items(), ("reference", (ref, float("nan")))]:
+                sh = decrease_shares(f0, sol.objective, f_ref)
+                ms = 1000 * wall / prob.batch
+                p10 = sh["share_p10"] if sh["share_p10"] is not None else float("nan")
+                print(f"{name:>16} {str(norm):>4} {eps:>6g} {s:>40} {sh['share_of_reference']:>7.3f} {p10:>6.2f} "
+                      f"{ms:>8.1f} {ms / paper_ms:>8.2f}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--tasks", default=",".join(PAPER_TASKS))
@@ -64,8 +158,15 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--casadi-rows", type=int, default=8)
     ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--frontier", action="store_true", help="share of the reference decrease against ms per row")
+    ap.add_argument("--states", type=int, default=48)
+    ap.add_argument("--norms", default="inf,1")
+    ap.add_argument("--settings", default=None, help="names of SETTINGS separated by ';' (default: all)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.frontier:
+        frontier(args)
+        return
     batches = [int(b) for b in args.batches.split(",")]
     peak = matmul_peak_gflops()
     print(f"matmul peak (float32, {args.threads} thread(s)): {peak:.1f} GFLOP/s")

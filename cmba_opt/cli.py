@@ -62,6 +62,24 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
+def _solver_options(text: str | None) -> str | dict | None:
+    """``--solver-options``: a preset name (``paper``, ``default``, ``reference``) or a JSON object."""
+    from cmba_opt.solvers.presets import PRESETS
+
+    if not text:
+        return None
+    if text.strip() in PRESETS:
+        return text.strip()
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CmbaError(f"--solver-options is neither a preset ({', '.join(PRESETS)}) nor JSON ({exc.msg}); "
+                        'e.g. paper or \'{"preset": "default", "restarts": 64}\'') from None  # fmt: skip
+    if not isinstance(value, dict):
+        raise CmbaError(f"--solver-options must be a preset name or a JSON object, got {text!r}")
+    return value
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from cmba_opt.agents import load_agents
     from cmba_opt.attacks import make_attack
@@ -79,10 +97,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from cmba_opt.dynamics import load_dynamics
 
         dynamics = load_dynamics(args.dynamics, task)
-    try:
-        solver_options = json.loads(args.solver_options) if args.solver_options else None
-    except json.JSONDecodeError as exc:
-        raise CmbaError(f"--solver-options is not JSON ({exc.msg})") from None
+    solver_options = _solver_options(args.solver_options)
     attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
                          dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
                          solver_options=solver_options, adversary=args.adversary, target=args.target,
@@ -260,7 +275,7 @@ def cmd_gap(args: argparse.Namespace) -> int:
     dyn = load_dynamics(args.dynamics, task)
     backends = args.backends.split(",") if args.backends else None
     out = run_gap(task, team, dyn, states=args.states, eps=eps, norm=norm, victims=args.victims, seed=args.seed,
-                  backends=backends, options=options)  # fmt: skip
+                  backends=backends, options=options, reference=not args.no_reference)  # fmt: skip
     if args.json:
         print(json.dumps(out))
         return 0
@@ -269,10 +284,16 @@ def cmd_gap(args: argparse.Namespace) -> int:
     rows = [{"backend": k, **v} for k, v in out["backends"].items()]
     if "learned" in out:
         rows.append({"backend": "pgd (learned, Alg. 3)", **out["learned"]})
-    print(f"rows where some backend decreased the objective: {out['rows_with_decrease']} of {out['states']}")
-    _print_table(rows, [("backend", "backend", "s"), ("median_gap", "median gap", ".4f"), ("max_gap", "max gap", ".4f"),
-                        ("median_gap_where_decrease", "median gap (rows with decrease)", ".4f"),
-                        ("ms_per_solve", "ms/solve", ".1f")])  # fmt: skip
+    if "reference" in out:
+        ref = out["reference"]
+        rows.append({"backend": "reference", **ref})
+        print(f"reference: pgd preset reference, {ref['starts']} starts ({ref['starts_from_backends']} from the "
+              f"backends' answers) x {ref['steps']} steps, {ref['gradient_steps_per_row']:.0f} gradient steps per row")
+    print(f"rows where some method decreased the objective: {out['rows_with_decrease']} of {out['states']}")
+    _print_table(rows, [("backend", "backend", "s"), ("share_of_reference", "share of reference", ".3f"),
+                        ("share_median", "median row share", ".3f"), ("share_p10", "p10 row share", ".3f"),
+                        ("rows_without_decrease", "rows w/o decrease", "d"), ("median_gap", "median gap", ".4f"),
+                        ("max_gap", "max gap", ".4f"), ("ms_per_row", "ms/row", ".1f")])  # fmt: skip
     if "set_agreement" in out:
         print("victim-set agreement: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in out["set_agreement"].items()))
     if "exact" in out:
@@ -289,7 +310,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     tasks = tuple(t.strip() for t in args.tasks.split(",")) if args.tasks else None
     summary = reproduce(args.name, episodes=args.episodes, quick=args.quick, out_dir=args.out, db=args.db,
                         workers=args.workers, progress=not args.no_progress, tasks=tasks,
-                        batch_rows=args.batch_rows, run=not args.report_only, horizon=args.horizon)  # fmt: skip
+                        batch_rows=args.batch_rows, run=not args.report_only, horizon=args.horizon,
+                        preset=args.solver_options)  # fmt: skip
     keep = {k: v for k, v in summary.items() if k not in ("rows", "results")}
     print(json.dumps(keep, default=str))
     return 0
@@ -344,7 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--selection", default="fixed", help="cmba victim selection: fixed | random | greedy | learned | exact")
     e.add_argument("--n-victims", type=int, default=None, help="victims per step for random/greedy/learned/exact")
     e.add_argument("--dynamics", default="zoo", help="cmba dynamics model: zoo | PATH (default zoo)")
-    e.add_argument("--solver-options", default=None, help='solver options as JSON, e.g. {"steps": 30}')
+    e.add_argument("--solver-options", default=None,
+                   help='a pgd preset (paper, default, reference) or options as JSON, e.g. {"preset": "paper", "steps": 50}')
     e.add_argument("--eps", type=float, default=0.1, help="budget eps >= 0 (default 0.1)")
     e.add_argument("--norm", default="inf", help="budget norm: inf, 1 or 2 (default inf)")
     e.add_argument(
@@ -444,7 +467,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--victims", default="0", help="agent indices (0,2) for problem (1), or choose:K for problem (5)")
     g.add_argument("--agents", default="zoo")
     g.add_argument("--dynamics", default="zoo")
-    g.add_argument("--backends", default=None, help="comma-separated (default: every installed backend)")
+    g.add_argument("--backends", default=None,
+                   help="comma-separated; pgd takes a preset as pgd:NAME (default: pgd, pgd:paper, casadi, miqp)")
+    g.add_argument("--no-reference", action="store_true", help="skip the reference solve (shares are then against the best backend)")
     g.add_argument("--options", default=None, help='per-backend options as JSON, e.g. {"pgd": {"steps": 30}}')
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--json", action="store_true")
@@ -476,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--report-only", action="store_true", help="compute nothing: report the cells the store has")
     rp.add_argument("--horizon", type=int, default=1,
                     help="linf-grid only: cMBA's target over T predicted steps (default 1, the paper's)")
+    rp.add_argument("--solver-options", default="paper", choices=("paper", "default"),
+                    help="the cmba attack's pgd preset: the authors' settings (paper, the default here) or the engine's default")
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 

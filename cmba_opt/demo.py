@@ -1,7 +1,8 @@
 """``make demo``: the main job on the shipped defaults.
 
 HalfCheetah-2x3, agent 0 as the victim, linf budget eps = 0.1, 16 episodes with seed 0: no attack,
-Uniform and Gaussian noise, and cMBA (PGD, K = 30) with the shipped dynamics model.
+Uniform and Gaussian noise, and cMBA (PGD with the engine's ``default`` preset, see
+``cmba_opt/solvers/presets.py``) with the shipped dynamics model.
 Prints the table and writes ``out/demo.png``. Uses the zoo agents when shipped and random
 (untrained) actors otherwise, and says which.
 """

@@ -99,11 +99,15 @@ def test_gap_reports_every_backend_and_the_exact_set():
     task = get_task("Ant-4x2")
     team, dyn = small_models(task)
     out = run_gap(task, team, dyn, states=4, eps=0.1, norm="inf", victims="choose:1",
-                  options={"pgd": {"steps": 10}, "casadi": {"max_iter": 15}})  # fmt: skip
-    assert set(out["backends"]) == {"pgd", "casadi", "miqp"}
+                  options={"pgd": {"steps": 10}, "casadi": {"max_iter": 15}, "reference": {"restarts": 8, "steps": 20}})  # fmt: skip
+    assert set(out["backends"]) == {"pgd", "pgd:paper", "casadi", "miqp"}
+    ref = out["reference"]
+    # the reference starts from every backend's answer (and Algorithm 3's), so no backend beats it
+    assert ref["starts_from_backends"] == 5 and ref["starts"] == 8 and ref["steps"] == 20
+    assert ref["share_of_reference"] == 1.0 and ref["best_of_all"] == 1.0
     for b in out["backends"].values():
         assert b["max_gap"] >= 0 and b["max_violation"] <= 1e-9
-    assert min(b["median_gap"] for b in out["backends"].values()) == 0.0
+        assert b["share_of_reference"] <= 1.0 + 1e-12 and b["ms_per_row"] > 0
     assert len(out["exact"]["first_rows"][0]["set"]) == 1 and "greedy=exact" in out["set_agreement"]
 
 

@@ -43,7 +43,7 @@ from cmba_opt.agents.adversary import Adversary, AdversaryInSeat
 from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.sets import ConstraintSet
-from cmba_opt.solvers.pgd import INITS, UPDATES, _Direction, _init, descend
+from cmba_opt.solvers.pgd import INITS, UPDATES, Direction, descend, initial_point
 from cmba_opt.tasks import TaskSpec
 
 __all__ = ["AdversarialPolicyAttack", "AdversaryInSeat", "OPTIONS"]
@@ -110,20 +110,21 @@ class AdversarialPolicyAttack(Attack):
         o64 = torch.as_tensor(obs, dtype=torch.float64)
         sl, asl = self.task.obs_slices[self.agent], self.task.act_slices[self.agent]
 
-        def distance(y: torch.Tensor) -> torch.Tensor:
-            inp = (o64 + y).to(torch.float32)  # exactly what the evaluator feeds the agents
+        def distance(y: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+            o, t = (o64, target) if rows is None else (o64[rows], target[rows])
+            inp = (o + y).to(torch.float32)  # exactly what the evaluator feeds the agents
             if self._policy is not None:
                 act = self._policy(inp[:, sl])
             else:
                 act = self.team(inp)[:, asl]
-            return (act - target).pow(2).sum(-1)
+            return (act - t).pow(2).sum(-1)
 
         B = obs.shape[0]
         with torch.no_grad():
             d_zero = distance(torch.zeros(B, o64.shape[1], dtype=torch.float64)).double()
-        y = _init(opts["init"], cset, self._gen)
+        y = initial_point(opts["init"], cset, self._gen)
         alpha = (float(opts["step"]) * cset.eps).reshape(-1, 1)
-        direction = _Direction(opts["update"], cset.norm, y.shape)
+        direction = Direction(opts["update"], cset.norm, y.shape)
         best, best_d = descend(distance, cset, y, int(opts["steps"]), alpha, direction,
                                best=torch.zeros_like(y), best_f=d_zero.clone(), trace=trace)  # dx = 0 is a candidate
         return best, best_d, d_zero

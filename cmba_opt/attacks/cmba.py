@@ -31,16 +31,16 @@ from cmba_opt.attacks.base import Attack, AttackStep
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import FixedVictimProblem, LearnedSelectionProblem, Target, VictimSelectionProblem
 from cmba_opt.solvers import get_solver
-from cmba_opt.solvers.pgd import init_theta
+from cmba_opt.solvers.pgd import init_theta, restart_kind
+from cmba_opt.solvers.presets import BASE, PRESETS, attack_preset
 from cmba_opt.tasks import TaskSpec
 
 SELECTIONS = ("fixed", "random", "greedy", "learned", "exact")
 
 # The authors' PGD settings (their run scripts: pgd_solver=adam, pgd_lr=0.5, pgd_step=30,
-# init_type=epsilon): Adam with the absolute rate 0.5 from a random vertex eps * sign(u). With the
-# saturated tanh actors of trained teams a start at dx = 0 often has a zero gradient; the vertex
-# start and the large rate search the corners of the budget box. Options given by the user win.
-PAPER_PGD_OPTIONS: dict[str, Any] = {"update": "adam", "steps": 30, "step_abs": 0.5, "init": "sign"}
+# init_type=epsilon), kept as the ``paper`` preset; the attack's default is the ``default`` preset
+# (cmba_opt/solvers/presets.py, chosen from the frontier in docs/solvers.md).
+PAPER_PGD_OPTIONS: dict[str, Any] = PRESETS["paper"]
 
 
 def _step(sol, rows: slice, seconds_per_row: float) -> AttackStep:
@@ -88,8 +88,8 @@ class CMBAAttack(Attack):
             raise CmbaError("learned victim selection (Algorithm 3) runs on the pgd solver only")
         self.solver = get_solver(solver)
         self.solver_name = solver
-        base = PAPER_PGD_OPTIONS if solver == "pgd" else {}
-        self.solver_options = {**base, **(solver_options or {})}
+        self.preset, rest = attack_preset(solver, selection, solver_options)
+        self.solver_options = {**PRESETS[self.preset], **rest} if self.preset else rest
         self.target = target or Target.paper(task)
         self.target.check(task)
         if self.target.horizon > 1 and (solver != "pgd" or selection == "exact"):
@@ -144,11 +144,19 @@ class CMBAAttack(Attack):
         from the cell's generator, per row, so a row's answer does not depend on which other rows
         share its batch (:meth:`perturb_group`)."""
         opts = dict(self.solver_options)
-        if self.solver_name != "pgd" or opts.get("init", "zero") == "zero":
+        if self.solver_name != "pgd":
             return None, opts
-        kind = opts.pop("init")
-        u = rng.uniform(-1.0, 1.0, size=(B, self.task.obs_dim))
-        return (np.sign(u) if kind == "sign" else u) * self.eps, opts
+        full = {**BASE, **opts}
+        S = 1 if self.selection == "learned" else int(full["restarts"])
+        kinds = [full["init"]] + [restart_kind(full["restart_init"], j) for j in range(1, S)]
+        if all(k == "zero" for k in kinds):
+            return None, opts
+        starts = np.zeros((S, B, self.task.obs_dim))
+        for j, kind in enumerate(kinds):
+            if kind != "zero":
+                u = rng.uniform(-1.0, 1.0, size=(B, self.task.obs_dim))
+                starts[j] = (np.sign(u) if kind == "sign" else u) * self.eps
+        return (starts[0] if S == 1 else starts), opts
 
     def batch_key(self) -> Any:
         if self.selection == "exact":
@@ -178,7 +186,7 @@ class CMBAAttack(Attack):
         eps = np.concatenate([np.full(it[1].shape[0], it[0].eps) for it in items])
         args = (first.task, first.team, first.dynamics, obs, state)
         kw = {"eps": eps, "norm": first.norm, "target": first.target, "budget": first.budget}
-        initial = None if inits[0] is None else np.concatenate(inits)
+        initial = None if inits[0] is None else np.concatenate(inits, axis=-2)  # rows, also of (S, B, D) starts
         if first.selection == "learned":  # theta rows are independent networks: concatenate the cells'
             problem = LearnedSelectionProblem.build(*args, n_victims=first.n_victims, **kw)
             thetas = [a._theta_rows(o.shape[0], rng, ep) for a, o, _, rng, ep in items]
@@ -237,6 +245,7 @@ class CMBAAttack(Attack):
             "selection": self.selection,
             "victims": list(self.victims),
             "n_victims": self.n_victims,
+            "solver_preset": self.preset,
             "solver_options": {k: v for k, v in self.solver_options.items() if k != "theta"},
             "target": {str(i): v for i, v in zip(self.target.indices, self.target.values)},
             "horizon": self.target.horizon,

@@ -53,6 +53,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore, config_hash
 from cmba_opt.formulations.problems import Target
 from cmba_opt.formulations.sets import check_eps, parse_norm
+from cmba_opt.solvers.presets import PRESETS, attack_preset, preset_named
 from cmba_opt.tasks import get_task
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "horizons",
@@ -141,6 +142,12 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             if c["attack"] == "cmba" and horizon != 1:
                 c["horizon"] = horizon
             cell = {**base, **c}
+            if cell["attack"] != "cmba":  # solver options mean nothing to the other attacks
+                cell["solver_options"] = {}
+            else:  # the preset's options go to solver_defaults: a change of them is another cell
+                preset, rest = attack_preset(cell["solver"] or "pgd", cell["selection"] or "fixed",
+                                             cell["solver_options"] or None)  # fmt: skip
+                cell["solver_options"], cell["solver_defaults"] = rest, PRESETS[preset] if preset else {}
             key = config_hash(cell)
             if key not in seen:
                 seen.add(key)
@@ -199,10 +206,6 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
     c["dynamics"] = model_id("dynamics", cell["dynamics"], cell["task"]) if cell["attack"] == "cmba" else None
     if cell["attack"] == "adversarial-policy":  # the adversary's weights are part of the cell
         c["adversary"] = model_id("adversary", "zoo", cell["task"])
-    if cell["attack"] == "cmba":  # the defaults under the spec's options: a change of them is another cell
-        from cmba_opt.attacks.cmba import PAPER_PGD_OPTIONS
-
-        c["solver_defaults"] = PAPER_PGD_OPTIONS if (cell["solver"] or "pgd") == "pgd" else {}
     return c
 
 
@@ -245,11 +248,18 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
         attacks.append(make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"],
                                    victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
                                    dynamics=dyn, solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed",
-                                   n_victims=cell["n_victims"], solver_options=cell["solver_options"] or None,
+                                   n_victims=cell["n_victims"], solver_options=_solver_options(cell),
                                    target=cell.get("target"), horizon=cell.get("horizon", 1)))  # fmt: skip
     results = evaluate_many(task, team, attacks, episodes=[c["episodes"] for c in group],
                             seeds=[c["seed"] for c in group], max_steps=head["max_steps"])  # fmt: skip
     return [_rows(cell, res) for cell, res in zip(group, results)]
+
+
+def _solver_options(cell: dict[str, Any]) -> dict[str, Any] | None:
+    """The attack's solver options of a planned cell: its preset (from ``solver_defaults``) and overrides."""
+    if cell["attack"] != "cmba" or not cell.get("solver_defaults"):
+        return cell["solver_options"] or None
+    return {"preset": preset_named(cell["solver_defaults"]), **cell["solver_options"]}
 
 
 def _rows(cell: dict[str, Any], res) -> list[dict[str, Any]]:

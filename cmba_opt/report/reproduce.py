@@ -25,12 +25,12 @@ QUICK = {"episodes": 2, "max_steps": 30}
 
 
 def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: int, progress: bool, tasks=None,
-           batch_rows: int | None = None, run: bool = True, horizon: int = 1):  # fmt: skip
+           batch_rows: int | None = None, run: bool = True, horizon: int = 1, preset: str = "paper"):  # fmt: skip
     from cmba_opt.experiments.store import ResultStore
     from cmba_opt.experiments.sweep import run_sweep
     from cmba_opt.report.tables import summarise
 
-    spec = specs.spec(name, episodes=episodes, max_steps=max_steps, tasks=tasks, horizon=horizon)
+    spec = specs.spec(name, episodes=episodes, max_steps=max_steps, tasks=tasks, horizon=horizon, preset=preset)
     store = ResultStore(store_path)
     try:
         counts = (run_sweep(spec, store, workers=workers, progress=progress, batch_rows=batch_rows) if run
@@ -60,6 +60,7 @@ def reproduce(
     batch_rows: int | None = None,
     run: bool = True,
     horizon: int = 1,
+    preset: str = "paper",
 ) -> dict[str, Any]:
     """Run experiment ``name`` and write its files under ``out_dir``; returns the summary it writes as JSON.
 
@@ -67,9 +68,14 @@ def reproduce(
     (missing cells show as n/a), e.g. for a sweep that is still running or was stopped.
     ``horizon`` (linf-grid only): cMBA's target over T predicted steps; the report goes to
     ``linf_grid_T{T}.md`` / ``.csv`` beside the paper's one-step ``linf_grid.md``; episodes other than 16 add
-    ``_E{n}`` (:func:`_suffix`).
+    ``_E{n}`` (:func:`_suffix`). ``preset``: the cmba attack's pgd preset (``paper``, the authors'
+    settings, by default; the engine's ``default`` writes its files with the suffix ``_default``).
     """
     from cmba_opt.report import figures, tables, traces
+    from cmba_opt.solvers.presets import split_preset
+
+    preset, _ = split_preset(preset)
+    tag = "" if preset == "paper" else f"_{preset}"
 
     if name not in NAMES:
         raise CmbaError(f"unknown experiment {name!r}: choose one of {', '.join(NAMES)}")
@@ -84,13 +90,14 @@ def reproduce(
     db = Path(db or out_dir / "store.sqlite")
     E, T = (QUICK["episodes"], QUICK["max_steps"]) if quick else (episodes, 1000)
     t0 = time.perf_counter()
-    summary: dict[str, Any] = {"name": name, "episodes": E, "max_steps": T, "quick": quick, "store": str(db)}
+    summary: dict[str, Any] = {"name": name, "episodes": E, "max_steps": T, "quick": quick, "store": str(db),
+                               "solver_preset": preset}  # fmt: skip
 
     if name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
-        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, horizon)
+        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, horizon, preset)
         summary["cells"] = counts
         if name == "linf-grid":
-            stem = "linf_grid" + _suffix(horizon, E, quick)
+            stem = "linf_grid" + _suffix(horizon, E, quick) + tag
             cmba_label = "cMBA" if horizon == 1 else f"cMBA [T={horizon}]"  # as tables.label names the cells
             md, rows, wins, total = tables.grid_check(records, cmba_label)
             med = sum(r["cmba_lowest_median"] for r in rows)
@@ -99,10 +106,11 @@ def reproduce(
                     f"({E} episodes each, seed 0, linf budget); its median return is the lowest in {med} of {total}. "
                     f"In {worse} of the {total - wins} other cells the 95% bootstrap interval of cMBA's mean minus "
                     f"the lower baseline's lies above 0.\n\n")  # fmt: skip
+            head = f"cMBA solver preset: `{preset}` (cmba_opt/solvers/presets.py).\n\n" + head
             if horizon != 1:
                 head = f"cMBA with its target over a horizon of T = {horizon} predicted steps.\n\n" + head
             if E > 16 and not quick:  # the grid's own 16-episode verdict, replicated (tables.replicate_check)
-                _, grid16 = _sweep(name, db, 16, T, workers, progress, tasks, batch_rows, False, horizon)
+                _, grid16 = _sweep(name, db, 16, T, workers, progress, tasks, batch_rows, False, horizon, preset)
                 text, rep = tables.replicate_check(records, grid16, cmba_label)
                 head += text
                 summary.update(rep)
@@ -114,33 +122,34 @@ def reproduce(
             paper, eps = (TABLE1, TABLE1_EPS) if name == "table1" else (TABLE2, TABLE2_EPS)
             norm = "linf" if name == "table1" else "l1"
             clean = tables.lookup(records, "Ant-4x2", "No attack", 0.0)
-            title = f"{name.title().replace('Table', 'Table ')}: Ant-4x2, {norm} budget, mean (std) of {E} episodes"
+            title = (f"{name.title().replace('Table', 'Table ')}: Ant-4x2, {norm} budget, mean (std) of {E} episodes, "
+                     f"cMBA preset `{preset}`")  # fmt: skip
             if not run:
                 title += f" (from the store as it was; {len(records)} cells present)"
             md, rows = tables.paper_table(records, paper, eps, title, clean)
-            (out_dir / f"{name}.md").write_text(md)
-            tables.write_csv(out_dir / f"{name}.csv", rows)
+            (out_dir / f"{name}{tag}.md").write_text(md)
+            tables.write_csv(out_dir / f"{name}{tag}.csv", rows)
             summary["rows"] = rows
         elif name == "figure11":
-            figures.figure11(records, out_dir / "figure11.png", list(TABLE1_EPS))
-            tables.write_csv(out_dir / "figure11.csv", records)
-            (out_dir / "figure11.md").write_text(tables.eps_table(records, "Ant-4x2", [
+            figures.figure11(records, out_dir / f"figure11{tag}.png", list(TABLE1_EPS))
+            tables.write_csv(out_dir / f"figure11{tag}.csv", records)
+            (out_dir / f"figure11{tag}.md").write_text(tables.eps_table(records, "Ant-4x2", [
                 "No attack", "Uniform noise (agent 0)", "Gaussian noise (agent 0)", "Lin et al. (2020) (agent 0)",
                 "cMBA (agent 0)"], list(TABLE1_EPS), f"Figure 11: Ant-4x2, agent 0, linf, mean (std) of {E} episodes"))
             summary["rows"] = records
         elif name == "figure1":
             tk = tasks or specs.PAPER_TASKS
-            figures.figure1(records, out_dir / "figure1.png", tk, specs.LINF_EPS)
-            tables.write_csv(out_dir / "figure1.csv", records)
+            figures.figure1(records, out_dir / f"figure1{tag}.png", tk, specs.LINF_EPS)
+            tables.write_csv(out_dir / f"figure1{tag}.csv", records)
         else:  # best fixed agent: the linf grid's fixed cMBA cells, at the grid's episodes (16 unless quick)
             tk = tasks or specs.PAPER_TASKS
             grid_e = E if quick else 16
-            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk, batch_rows, run)
+            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk, batch_rows, run, 1, preset)
             summary["grid_cells"] = fixed_counts
             records = records + [r for r in fixed if r["attack"] == "cmba"]
-            _, rows = figures.figure4(records, out_dir / "figure4.png", tk, specs.LINF_EPS, specs.N_AGENTS)
-            tables.write_csv(out_dir / "figure4.csv", rows)
-            (out_dir / "figure4.md").write_text(tables.variant_table(
+            _, rows = figures.figure4(records, out_dir / f"figure4{tag}.png", tk, specs.LINF_EPS, specs.N_AGENTS)
+            tables.write_csv(out_dir / f"figure4{tag}.csv", rows)
+            (out_dir / f"figure4{tag}.md").write_text(tables.variant_table(
                 rows, specs.LINF_EPS, f"Figure 4: one victim per step, linf, mean (std) of {E} episodes"))
             summary["rows"] = rows
     elif name == "traces":
@@ -150,6 +159,6 @@ def reproduce(
     summary["wall_s"] = time.perf_counter() - t0
     if horizon != 1:
         summary["horizon"] = horizon
-    (out_dir / f"{name}{_suffix(horizon, E, quick) if name == 'linf-grid' else ''}.json").write_text(
+    (out_dir / f"{name}{_suffix(horizon, E, quick) if name == 'linf-grid' else ''}{tag}.json").write_text(
         json.dumps(summary, indent=1, default=str))
     return summary

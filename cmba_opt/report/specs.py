@@ -78,8 +78,10 @@ def figure11() -> list[dict[str, Any]]:
 SPECS = {"linf-grid": linf_grid, "figure11": figure11, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
 
 
-def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, horizon: int = 1) -> dict[str, Any]:
-    """The sweep spec of experiment ``name`` with ``episodes`` per cell (``horizon``: linf-grid only)."""
+def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, horizon: int = 1,
+         preset: str = "paper") -> dict[str, Any]:
+    """The sweep spec of experiment ``name`` with ``episodes`` per cell (``horizon``: linf-grid only),
+    cMBA solved with the pgd ``preset`` (the paper's settings by default: these are its experiments)."""
     if name not in SPECS:
         raise CmbaError(f"no sweep spec for {name!r}: choose one of {', '.join(SPECS)}")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -91,4 +93,4 @@ def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, ho
         grid = linf_grid(tasks if tasks is not None else PAPER_TASKS, horizon)
     else:
         grid = build(tasks) if tasks is not None and name in ("figure1", "figure4") else build()
-    return {"sweep": {"episodes": episodes, "max_steps": max_steps}, "grid": grid}
+    return {"sweep": {"episodes": episodes, "max_steps": max_steps, "solver_options": preset}, "grid": grid}

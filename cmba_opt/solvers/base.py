@@ -61,6 +61,7 @@ class Solver(ABC):
     norms: ClassVar[frozenset] = frozenset({1, 2, "inf"})
     options: ClassVar[dict[str, Any]] = {}
     multi_step: ClassVar[bool] = False  # solves targets with a horizon T > 1 (the objective through T model steps)
+    multi_start: ClassVar[bool] = False  # takes several starts at once: ``initial`` of shape (S, B, D)
 
     @classmethod
     def is_installed(cls) -> bool:
@@ -84,8 +85,10 @@ class Solver(ABC):
                             f"{problem.target.horizon}); use solver 'pgd' for a horizon > 1")  # fmt: skip
         if initial is not None:
             initial = np.asarray(initial, dtype=np.float64)
-            if initial.shape != problem.obs.shape:
-                raise CmbaError(f"initial point has shape {initial.shape}, expected {problem.obs.shape}")
+            multi = self.multi_start and initial.ndim == 3 and initial.shape[0] >= 1
+            if initial.shape[-2:] != problem.obs.shape or not (initial.ndim == 2 or multi):
+                want = f"{problem.obs.shape}" + (f" or (S, *{problem.obs.shape}) for S starts" if self.multi_start else "")
+                raise CmbaError(f"initial point has shape {initial.shape}, expected {want}")
         opts = {**self.options, **options}
         t0 = time.perf_counter()
         raw = self._solve(problem, initial, opts)

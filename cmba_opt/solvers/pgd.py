@@ -40,12 +40,17 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import AttackProblem, LearnedSelectionProblem, VictimSelectionProblem
 from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.solvers.base import MAX_ITER, Solver
+from cmba_opt.solvers.presets import BASE
 
 UPDATES = ("adam", "steepest", "gd")
 INITS = ("zero", "random", "sign")
+RESTART_INITS = ("random", "sign", "mixed")
+SCHEDULES = ("constant", "cosine")
 
 
-def _init(kind: str, cset: ConstraintSet, gen: torch.Generator) -> torch.Tensor:
+def initial_point(kind: str, cset: ConstraintSet, gen: torch.Generator) -> torch.Tensor:
+    """A feasible start for every row: ``zero``, ``random`` (uniform in the linf ball), ``sign``
+    (a vertex ``eps * sign(u)`` of the linf ball), each projected onto the set."""
     R, D = cset.lo.shape
     if kind == "zero":
         y = torch.zeros(R, D, dtype=torch.float64)
@@ -55,8 +60,35 @@ def _init(kind: str, cset: ConstraintSet, gen: torch.Generator) -> torch.Tensor:
     return cset.project(y)
 
 
-class _Direction:
-    """The update rule ``D(g)`` with its state (Adam moments)."""
+def restart_kind(restart_init: str, j: int) -> str:
+    """The start kind of the ``j``-th extra start (``j >= 1``): ``mixed`` alternates vertices and
+    uniform points."""
+    if restart_init == "mixed":
+        return "sign" if j % 2 else "random"
+    return restart_init
+
+
+def step_scale(schedule: str, k: int, K: int) -> float:
+    """``alpha_k / alpha``: 1 (``constant``) or ``(1 + cos(pi k / K)) / 2`` (``cosine``: from 1 at the
+    first step to 0 at the last)."""
+    if schedule == "cosine" and K > 0:
+        return 0.5 * (1.0 + math.cos(math.pi * k / K))
+    return 1.0
+
+
+def screen_starts(best_f: torch.Tensor, B: int, keep: int) -> torch.Tensor:
+    """A ``(S * B,)`` bool mask of the ``keep`` starts with the lowest ``best_f`` of each problem row
+    (rows laid out as ``start * B + row``)."""
+    f = best_f.reshape(-1, B)
+    k = min(int(keep), f.shape[0])
+    top = f.topk(k, dim=0, largest=False).indices  # (k, B)
+    mask = torch.zeros_like(f, dtype=torch.bool)
+    mask.scatter_(0, top, True)
+    return mask.reshape(-1)
+
+
+class Direction:
+    """The update rule ``D(g)`` with its state (Adam moments), per row (see module docstring)."""
 
     def __init__(self, rule: str, norm, shape, betas=(0.9, 0.999)) -> None:
         self.rule, self.norm, self.b1, self.b2 = rule, norm, *betas
@@ -64,7 +96,17 @@ class _Direction:
         self.v = torch.zeros(shape, dtype=torch.float64)
         self.k = 0
 
-    def __call__(self, g: torch.Tensor) -> torch.Tensor:
+    def stalled(self, g: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``(R,)``: the rows that never move again, whatever the later gradients at the same point:
+        a zero gradient under ``steepest`` / ``gd``; under Adam, a zero gradient at every step so far
+        (its moments are 0, and at the same point the gradient stays 0)."""
+        if self.rule != "adam":
+            return ~(g != 0).any(-1)
+        m = self.m if rows is None else self.m[rows]
+        return ~(m != 0).any(-1)
+
+    def __call__(self, g: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``D(g)`` for the rows ``rows`` of the state (all rows when None)."""
         if self.rule == "gd":
             return g
         if self.rule == "steepest":
@@ -75,39 +117,91 @@ class _Direction:
                 return torch.zeros_like(g).scatter_(-1, top, torch.sign(g.gather(-1, top)))
             return g / torch.linalg.vector_norm(g, dim=-1, keepdim=True).clamp_min(1e-30)
         self.k += 1
-        self.m = self.b1 * self.m + (1 - self.b1) * g
-        self.v = self.b2 * self.v + (1 - self.b2) * g * g
-        m_hat = self.m / (1 - self.b1**self.k)
-        v_hat = self.v / (1 - self.b2**self.k)
+        m_old, v_old = (self.m, self.v) if rows is None else (self.m[rows], self.v[rows])
+        m = self.b1 * m_old + (1 - self.b1) * g
+        v = self.b2 * v_old + (1 - self.b2) * g * g
+        if rows is None:
+            self.m, self.v = m, v
+        else:
+            self.m[rows], self.v[rows] = m, v
+        m_hat = m / (1 - self.b1**self.k)
+        v_hat = v / (1 - self.b2**self.k)
         return m_hat / (v_hat.sqrt() + 1e-12)
 
 
-def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, direction: _Direction, *,
+def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, direction: Direction, *,
             best: torch.Tensor | None = None, best_f: torch.Tensor | None = None,
-            trace: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-    """``K`` projected steps ``y_{k+1} = proj_C(y_k - alpha * D(grad f(y_k)))`` from the feasible ``y``.
+            trace: list | None = None, schedule: str = "constant", patience: int = 0,
+            iterations: torch.Tensor | None = None,
+            halving: tuple[int, int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """``K`` projected steps ``y_{k+1} = proj_C(y_k - alpha_k * D(grad f(y_k)))`` from the feasible ``y``.
 
-    ``objective`` maps float64 iterates ``(R, D)`` to ``(R,)`` values (it casts as its model needs;
-    the gradient flows through the cast). Coordinates the set cannot move get no step. Every
-    iterate's value is measured and the best iterate per row is returned with its value; ``best`` /
-    ``best_f`` seed the incumbent (e.g. ``dx = 0``). ``trace``, a list, receives every iterate.
+    ``objective(y_rows, rows)`` maps float64 iterates of the rows ``rows`` of ``y`` (``None``: all
+    rows) to their values (it casts as its model needs; the gradient flows through the cast).
+    ``alpha_k = alpha * step_scale(schedule, k, K)``. Coordinates the set cannot move get no step.
+    Every iterate's value is measured and the best iterate per row is returned with its value;
+    ``best`` / ``best_f`` seed the incumbent (e.g. ``dx = 0``). ``trace``, a list, receives every
+    iterate.
+
+    A row stops early (its later iterates are not computed) when it cannot move again
+    (:meth:`Direction.stalled`: a zero gradient that no momentum carries past), which changes no
+    answer; and, with ``patience > 0``, once its best value has not improved for
+    ``patience`` consecutive steps (not when ``trace`` is given). ``iterations``, a ``(R,)`` int tensor, receives each row's
+    number of gradient steps.
+
+    ``halving = (k_s, keep, B)`` screens the starts: the rows are ``S`` blocks of ``B`` (row
+    ``j * B + b`` is start ``j`` of problem row ``b``); after ``k_s`` steps only the ``keep`` starts
+    with the lowest best value of each problem row go on (successive halving, one round).
     """
+    R = y.shape[0]
     free = cset.hi > cset.lo  # coordinates that can move (victims, box not degenerate)
     if best is None or best_f is None:
-        best, best_f = y.clone(), torch.full((y.shape[0],), math.inf, dtype=torch.float64)
+        best, best_f = y.clone(), torch.full((R,), math.inf, dtype=torch.float64)
+    alpha_rows = alpha if torch.is_tensor(alpha) else None
+    stall = torch.zeros(R, dtype=torch.int64)
+    y = y.detach().clone()
+    active: torch.Tensor | None = None  # None: every row is still running
     for k in range(K + 1):
         if trace is not None:
-            trace.append(y.detach().clone())
-        yk = y.detach().requires_grad_(k < K)
-        f = objective(yk)
+            trace.append(y.clone())
+        ya = y if active is None else y[active]
+        yk = ya.detach().requires_grad_(k < K)
+        f = objective(yk, active)
         fd = f.detach().double()
-        better = fd < best_f
-        best_f = torch.where(better, fd, best_f)
-        best[better] = y[better]
+        cur = best_f if active is None else best_f[active]
+        better = fd < cur
+        idx = torch.nonzero(better).squeeze(-1) if active is None else active[better]
+        best_f[idx] = fd[better]
+        best[idx] = ya.detach()[better]
         if k == K:
             break
         (g,) = torch.autograd.grad(f.sum(), yk)
-        y = cset.project(y.detach() - alpha * direction(torch.where(free, g.double(), 0.0)))
+        if halving is not None and k == halving[0] and k > 0:  # only the best starts go on
+            rows = torch.arange(R) if active is None else active
+            pos = screen_starts(best_f, halving[2], halving[1])[rows]
+            active, ya, g, better = rows[pos], ya[pos], g[pos], better[pos]
+            if active.numel() == 0:
+                break
+        g = torch.where(free if active is None else free[active], g.double(), 0.0)
+        a = alpha if alpha_rows is None else (alpha_rows if active is None else alpha_rows[active])
+        sub = cset if active is None else cset.subset(active)
+        step = step_scale(schedule, k, K) * a * direction(g, active)
+        y_new = sub.project(ya.detach() - step)
+        rows = torch.arange(R) if active is None else active
+        y[rows] = y_new
+        if iterations is not None:
+            iterations[rows] += 1
+        keep = torch.ones(rows.numel(), dtype=torch.bool)
+        if trace is not None:  # a trace records every iterate of every row: no early stop
+            continue
+        keep &= ~direction.stalled(g, rows if active is not None else None)
+        if patience > 0:
+            stall[rows] = torch.where(better, 0, stall[rows] + 1)
+            keep &= stall[rows] < patience
+        if not bool(keep.all()):
+            active = rows[keep]
+            if active.numel() == 0:
+                break
     return best, best_f
 
 
@@ -150,33 +244,32 @@ class PGDSolver(Solver):
     name: ClassVar[str] = "pgd"
     problems: ClassVar[frozenset[str]] = frozenset({"fixed", "selection", "learned"})
     multi_step: ClassVar[bool] = True  # the objective is a torch function; its horizon is autograd's business
-    options: ClassVar[dict[str, Any]] = {
-        "steps": 30,
-        "update": "adam",
-        "step": 0.1,
-        "step_abs": None,
-        "lr": 1e-2,
-        "init": "zero",
-        "restarts": 1,
-        "seed": 0,
-        "theta": None,
-        "theta_lr": 1e-3,
-    }
+    options: ClassVar[dict[str, Any]] = BASE  # the neutral options; presets (paper, default, reference) in presets.py
+    multi_start: ClassVar[bool] = True  # ``initial`` may hold several starts, (S, B, D)
 
     def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
         if opts["update"] not in UPDATES:
             raise CmbaError(f"pgd option update={opts['update']!r} is not one of {UPDATES}")
         if opts["init"] not in INITS:
             raise CmbaError(f"pgd option init={opts['init']!r} is not one of {INITS}")
-        K, restarts = int(opts["steps"]), int(opts["restarts"])
-        if K < 0 or restarts < 1:
-            raise CmbaError(f"pgd needs steps >= 0 and restarts >= 1, got steps={K}, restarts={restarts}")
+        if opts["restart_init"] not in RESTART_INITS:
+            raise CmbaError(f"pgd option restart_init={opts['restart_init']!r} is not one of {RESTART_INITS}")
+        if opts["schedule"] not in SCHEDULES:
+            raise CmbaError(f"pgd option schedule={opts['schedule']!r} is not one of {SCHEDULES}")
+        K, restarts, patience = int(opts["steps"]), int(opts["restarts"]), int(opts["patience"])
+        if K < 0 or restarts < 1 or patience < 0:
+            raise CmbaError(f"pgd needs steps >= 0, restarts >= 1 and patience >= 0, got steps={K}, "
+                            f"restarts={restarts}, patience={patience}")  # fmt: skip
         gen = torch.Generator().manual_seed(int(opts["seed"]))
         if isinstance(problem, LearnedSelectionProblem):
-            if restarts != 1:
+            if restarts != 1 or (initial is not None and initial.ndim == 3 and initial.shape[0] != 1):
                 raise CmbaError("pgd on the learned-selection problem (7) takes no restarts (theta carries the state)")
+            if initial is not None and initial.ndim == 3:
+                initial = initial[0]
             return self._learned(problem, initial, opts, gen)
         B, n = problem.batch, problem.task.n_agents
+        given = [] if initial is None else list(initial if initial.ndim == 3 else initial[None])
+        restarts = max(restarts, len(given))  # the given starts first, then drawn ones up to `restarts`
         if isinstance(problem, VictimSelectionProblem):
             subsets = problem.subsets()
         else:
@@ -198,13 +291,18 @@ class PGDSolver(Solver):
         for j in range(C * restarts):
             block = torch.arange(j * B, (j + 1) * B)
             sub = cset.subset(block)
-            if j % restarts == 0:  # the first start of each subset: the given point or `init`
-                y0[block] = sub.project(torch.as_tensor(initial)) if initial is not None else _init(opts["init"], sub, gen)
+            r = j % restarts
+            if r < len(given):
+                y0[block] = sub.project(torch.as_tensor(given[r]))
             else:
-                y0[block] = _init("random", sub, gen)
-        direction = _Direction(opts["update"], cset.norm, y0.shape)
-        best, best_f = descend(lambda y: problem.objective(y.to(torch.float32), rows), cset, y0, K,
-                               self._alpha(opts, cset), direction)  # fmt: skip
+                y0[block] = initial_point(opts["init"] if r == 0 else restart_kind(opts["restart_init"], r), sub, gen)
+        direction = Direction(opts["update"], cset.norm, y0.shape)
+        steps_done = torch.zeros(C * restarts * B, dtype=torch.int64)
+        screen = int(opts["screen"])
+        halving = (screen, int(opts["keep"]), B) if 0 < screen < K and opts["keep"] < C * restarts else None
+        best, best_f = descend(lambda y, idx: problem.objective(y.to(torch.float32), rows if idx is None else rows[idx]),
+                               cset, y0, K, self._alpha(opts, cset), direction, schedule=opts["schedule"],
+                               patience=patience, iterations=steps_done, halving=halving)  # fmt: skip
         # dx = 0 is always feasible: never return a point worse than no attack (random or sign starts can be)
         with torch.no_grad():
             f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim)).double()[rows]
@@ -215,7 +313,7 @@ class PGDSolver(Solver):
         pick = f.argmin(0)
         dx = best.reshape(C * restarts, B, -1)[pick, torch.arange(B)]
         victims = mask.reshape(C * restarts, B, n)[pick.numpy(), np.arange(B)]
-        extra = {}
+        extra = {"gradient_steps": steps_done.reshape(C * restarts, B).sum(0).numpy()}  # over all starts
         if C > 1:
             extra["subset_objective"] = f.reshape(C, restarts, B).amin(1).T.numpy()  # (B, C)
             extra["subsets"] = subsets
@@ -246,9 +344,9 @@ class PGDSolver(Solver):
         # the fused kernel: one pass over theta per step (B x 46K weights for Ant; 6x the default loop)
         theta_opt = torch.optim.Adam(W.parameters(), lr=float(opts["theta_lr"]), fused=True)
         s = torch.as_tensor(problem.state, dtype=torch.float32)
-        y = _init(opts["init"], cset, gen) if initial is None else cset.project(torch.as_tensor(initial))
+        y = initial_point(opts["init"], cset, gen) if initial is None else cset.project(torch.as_tensor(initial))
         alpha = self._alpha(opts, cset)
-        direction = _Direction(opts["update"], cset.norm, y.shape)
+        direction = Direction(opts["update"], cset.norm, y.shape)
         dims = torch.as_tensor(problem.task.obs_dims)
         free = cset.hi > cset.lo
         best_f = torch.full((B,), math.inf, dtype=torch.float64)

@@ -1,0 +1,122 @@
+"""Named option sets of the ``pgd`` backend (presets are data, recorded in every cell's config).
+
+A preset is applied on top of :data:`BASE`, the options every other option is measured against
+(one start, constant step, no screening, no early stop); user options are applied on top of the
+preset. Solver options may be written as a preset name (``"paper"``), as a dict of options (on top
+of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
+
+- ``paper``: the authors' run scripts (``pgd_solver=adam, pgd_lr=0.5, pgd_step=30,
+  init_type=epsilon``): Adam with the absolute rate 0.5 from a random vertex ``eps * sign(u)``,
+  K = 30 steps of eq. (3). Every paper table in ``docs/experiments.md`` before the solver issue
+  was computed with it.
+- ``default``: the engine's default for the cmba attack, chosen from the frontier of
+  ``benchmarks/solvers.py`` (``docs/solvers.md``): 32 starts (vertices and uniform points) are
+  screened by one step each, the best two go on for 29 more Adam steps with a cosine-decayed rate
+  (``alpha = eps`` at the start). Trained
+  tanh actors saturate, so most starts have a zero gradient and stop at once (that costs nothing),
+  and on the rest the starts matter far more than the steps.
+- ``reference``: the yardstick of ``cmba gap``, whose only job is to be hard to beat: 128 starts
+  (vertices and uniform points, and the other backends' answers where the caller passes them)
+  x 200 cosine-decayed steepest steps, the best iterate kept, rows stop when they cannot move
+  or have not improved for 40 steps.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cmba_opt.errors import CmbaError
+
+BASE: dict[str, Any] = {
+    "steps": 30,
+    "update": "adam",
+    "step": 0.1,
+    "step_abs": None,
+    "lr": 1e-2,
+    "init": "zero",
+    "restarts": 1,
+    "restart_init": "random",
+    "schedule": "constant",
+    "patience": 0,
+    "screen": 0,
+    "keep": 1,
+    "seed": 0,
+    "theta": None,
+    "theta_lr": 1e-3,
+}
+
+# The exact key set of the paper's settings as cells recorded them before presets existed: the
+# results store's config hashes of those cells depend on it, so it must not change.
+PAPER: dict[str, Any] = {"update": "adam", "steps": 30, "step_abs": 0.5, "init": "sign"}
+
+DEFAULT: dict[str, Any] = {
+    "update": "adam",
+    "step": 1.0,
+    "steps": 30,
+    "restarts": 32,
+    "init": "sign",
+    "restart_init": "mixed",
+    "schedule": "cosine",
+    "screen": 1,
+    "keep": 2,
+}
+
+REFERENCE: dict[str, Any] = {
+    "update": "steepest",
+    "step": 0.5,
+    "steps": 200,
+    "restarts": 128,
+    "init": "sign",
+    "restart_init": "mixed",
+    "schedule": "cosine",
+    "patience": 40,
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "reference": REFERENCE}
+
+
+def split_preset(options: str | dict[str, Any] | None) -> tuple[str, dict[str, Any]]:
+    """``(preset name, overrides)`` of solver options written as a name, a dict, or a dict with ``"preset"``."""
+    if options is None:
+        return "default", {}
+    if isinstance(options, str):
+        name, rest = options, {}
+    elif isinstance(options, dict):
+        rest = dict(options)
+        name = rest.pop("preset", "default")
+    else:
+        raise CmbaError(f"solver options must be a preset name or a JSON object, got {type(options).__name__}")
+    if name not in PRESETS:
+        raise CmbaError(f"unknown solver preset {name!r}: choose one of {', '.join(PRESETS)}")
+    return str(name), rest
+
+
+def pgd_options(options: str | dict[str, Any] | None) -> dict[str, Any]:
+    """The complete ``pgd`` options of ``options``: :data:`BASE`, then the preset, then the overrides."""
+    name, rest = split_preset(options)
+    return {**BASE, **PRESETS[name], **rest}
+
+
+def preset_named(defaults: dict[str, Any]) -> str:
+    """The name of the preset whose options are ``defaults`` (a cell's recorded ``solver_defaults``)."""
+    for name, opts in PRESETS.items():
+        if opts == defaults:
+            return name
+    raise CmbaError(f"solver defaults {defaults} are no preset of this version ({', '.join(PRESETS)}); "
+                    "the cell was planned by another version: plan the sweep again")  # fmt: skip
+
+
+def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | None) -> tuple[str | None, dict[str, Any]]:
+    """``(preset, overrides)`` a cmba attack runs with: the named preset (``default`` when none is
+    named) for ``pgd``, none for the other backends. Learned selection (Algorithm 3, problem (7))
+    runs one start whose ``theta`` carries over the timesteps, so the multi-start ``default`` does
+    not apply there: it keeps the ``paper`` settings unless a preset is named."""
+    named = isinstance(options, str) or (isinstance(options, dict) and "preset" in options)
+    name, rest = split_preset(options)
+    if solver != "pgd":
+        if named:
+            raise CmbaError(f"solver presets ({', '.join(PRESETS)}) are options of pgd, not of {solver!r}")
+        return None, rest
+    if selection == "learned" and not named:
+        name = "paper"
+    return name, rest
