@@ -81,7 +81,7 @@ SETTINGS: dict[str, object] = {
     "adam-zero-30 (solver base)": {"preset": "default", **{k: BASE[k] for k in ("update", "step", "steps", "init",
                                    "restarts", "restart_init", "schedule", "screen", "keep")}},
     "steepest 16x8 const": {"update": "steepest", "step": 0.5, "steps": 8, "restarts": 16, "restart_init": "random",
-                            "init": "sign", "schedule": "constant", "screen": 0},
+                            "init": "sign", "schedule": "constant", "screen": None},
     "steepest 32x20 cos, screen 1 keep 2": {"update": "steepest", "step": 0.5, "steps": 20, "restarts": 32,
                                             "init": "sign", "restart_init": "mixed", "schedule": "cosine",
                                             "screen": 1, "keep": 2},
@@ -89,7 +89,9 @@ SETTINGS: dict[str, object] = {
     "adam 16x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 16},
     "adam 64x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 64},
     "adam 32x30 cos, screen 1 keep 1": {"preset": "default", "keep": 1},
-    "adam 32x30 cos, patience 5": {"preset": "default", "screen": 0, "patience": 5},
+    "adam 32x30 cos, patience 5": {"preset": "default", "screen": None, "patience": 5},
+    "adam 32x30 cos, screen 0 keep 2": {"preset": "default", "screen": 0},
+    "adam 32x30 cos, screen 0 keep 4": {"preset": "default", "screen": 0, "keep": 4},
     "default + warm": "default",
 }
 

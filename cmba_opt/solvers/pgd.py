@@ -150,8 +150,9 @@ def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, dire
     number of gradient steps.
 
     ``halving = (k_s, keep, B)`` screens the starts: the rows are ``S`` blocks of ``B`` (row
-    ``j * B + b`` is start ``j`` of problem row ``b``); after ``k_s`` steps only the ``keep`` starts
-    with the lowest best value of each problem row go on (successive halving, one round).
+    ``j * B + b`` is start ``j`` of problem row ``b``); after ``k_s`` steps (``k_s = 0``: by the
+    start values, before any gradient) only the ``keep`` starts with the lowest best value of each
+    problem row go on (successive halving, one round).
     """
     R = y.shape[0]
     free = cset.hi > cset.lo  # coordinates that can move (victims, box not degenerate)
@@ -165,7 +166,8 @@ def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, dire
         if trace is not None:
             trace.append(y.clone())
         ya = y if active is None else y[active]
-        yk = ya.detach().requires_grad_(k < K)
+        screen_now = halving is not None and k == halving[0]
+        yk = ya.detach().requires_grad_(k < K and not (screen_now and k == 0))
         f = objective(yk, active)
         fd = f.detach().double()
         cur = best_f if active is None else best_f[active]
@@ -175,8 +177,14 @@ def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, dire
         best[idx] = ya.detach()[better]
         if k == K:
             break
+        if screen_now and k == 0:  # screened by the start values: gradients of the survivors only
+            rows = torch.arange(R) if active is None else active
+            pos = screen_starts(best_f, halving[2], halving[1])[rows]
+            active, ya, better = rows[pos], ya[pos], better[pos]
+            yk = ya.detach().requires_grad_(True)
+            f = objective(yk, active)
         (g,) = torch.autograd.grad(f.sum(), yk)
-        if halving is not None and k == halving[0] and k > 0:  # only the best starts go on
+        if screen_now and k > 0:  # only the best starts go on
             rows = torch.arange(R) if active is None else active
             pos = screen_starts(best_f, halving[2], halving[1])[rows]
             active, ya, g, better = rows[pos], ya[pos], g[pos], better[pos]
@@ -298,8 +306,13 @@ class PGDSolver(Solver):
                 y0[block] = initial_point(opts["init"] if r == 0 else restart_kind(opts["restart_init"], r), sub, gen)
         direction = Direction(opts["update"], cset.norm, y0.shape)
         steps_done = torch.zeros(C * restarts * B, dtype=torch.int64)
-        screen = int(opts["screen"])
-        halving = (screen, int(opts["keep"]), B) if 0 < screen < K and opts["keep"] < C * restarts else None
+        screen = opts["screen"]
+        if screen is not None and not 0 <= int(screen):
+            raise CmbaError(f"pgd option screen must be None (no screening) or >= 0, got {screen!r}")
+        keep = int(opts["keep"])
+        if keep < 1:
+            raise CmbaError(f"pgd option keep must be >= 1, got {keep}")
+        halving = (int(screen), keep, B) if screen is not None and int(screen) < K and keep < C * restarts else None
         best, best_f = descend(lambda y, idx: problem.objective(y.to(torch.float32), rows if idx is None else rows[idx]),
                                cset, y0, K, self._alpha(opts, cset), direction, schedule=opts["schedule"],
                                patience=patience, iterations=steps_done, halving=halving)  # fmt: skip

@@ -1,7 +1,7 @@
 """Named option sets of the ``pgd`` backend (presets are data, recorded in every cell's config).
 
 A preset is applied on top of :data:`BASE`, the options every other option is measured against
-(one start, constant step, no screening, no early stop); user options are applied on top of the
+(one start, constant step, no screening (``screen = None``), no ``patience``); user options are applied on top of the
 preset. Solver options may be written as a preset name (``"paper"``), as a dict of options (on top
 of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
 
@@ -38,7 +38,7 @@ BASE: dict[str, Any] = {
     "restart_init": "random",
     "schedule": "constant",
     "patience": 0,
-    "screen": 0,
+    "screen": None,
     "keep": 1,
     "seed": 0,
     "theta": None,

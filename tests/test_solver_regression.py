@@ -1,0 +1,69 @@
+"""Regression test on optimality gaps: the default solver keeps its share of the reference decrease.
+
+The fixture (``tests/data/reference_objectives.*``, written by ``make_reference_fixture.py`` beside
+it) holds real states of every paper task on which the reference solve decreases problem (1)
+(linf, eps 0.1, victim agent 0, the paper's target), with ``f_0`` and the reference's objective
+``f_ref``. The engine's ``default`` preset must reach ``SHARE`` of the total reference decrease,
+``sum (f_0 - f) / sum (f_0 - f_ref)``, on every task. A weakened solver (one start, the solver's
+neutral options) must fail the same check: that is what shows the test can fail.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from cmba_opt.agents import load_agents
+from cmba_opt.dynamics import load_dynamics
+from cmba_opt.experiments.gap import decrease_shares
+from cmba_opt.experiments.sweep import model_id
+from cmba_opt.formulations.problems import FixedVictimProblem
+from cmba_opt.solvers import get_solver
+from cmba_opt.solvers.presets import pgd_options
+from cmba_opt.tasks import PAPER_TASKS, get_task
+
+FIXTURE = Path(__file__).parent / "data" / "reference_objectives"
+# The agreed floor: on these states (every one moves) the default reaches 0.97-1.00 of the
+# reference; 0.9 leaves room for float32 rounding on other CPUs and fails any solver that loses a
+# tenth of the decrease (one zero start reaches 0.57-0.82 of it, the paper settings 0.48-0.87).
+SHARE = 0.9
+WEAKENED = {"restarts": 1, "screen": None, "init": "zero"}  # the default's rule from one zero start
+
+
+@pytest.fixture(scope="module")
+def fixture():
+    meta = json.loads(FIXTURE.with_suffix(".json").read_text())
+    return meta, load_file(str(FIXTURE.with_suffix(".safetensors")))
+
+
+def _share(fixture, name: str, options) -> float:
+    meta, data = fixture
+    task = get_task(name)
+    for kind in ("agents", "dynamics"):
+        if model_id(kind, "zoo", name) != meta["tasks"][name][kind]:
+            pytest.fail(f"the zoo {kind} of {name} changed since the fixture was made: "
+                        "run python tests/data/make_reference_fixture.py")  # fmt: skip
+    team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
+    obs, st = data[f"{name}/obs"], data[f"{name}/state"]
+    prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=meta["eps"], norm=meta["norm"],
+                                    victims=tuple(meta["victims"]))  # fmt: skip
+    f0 = prob.clean_value()
+    np.testing.assert_allclose(f0, data[f"{name}/f0"], rtol=1e-5)  # the same problem as when it was made
+    sol = get_solver("pgd").solve(prob, **pgd_options(options))
+    return decrease_shares(f0, sol.objective, np.minimum(data[f"{name}/f_ref"], sol.objective))["share_of_reference"]
+
+
+@pytest.mark.parametrize("name", PAPER_TASKS)
+def test_default_keeps_its_share_of_the_reference_decrease(fixture, name):
+    share = _share(fixture, name, "default")
+    assert share >= SHARE, f"{name}: the default solver reaches {share:.3f} of the reference decrease (< {SHARE})"
+
+
+@pytest.mark.parametrize("name", PAPER_TASKS)
+def test_a_weakened_solver_fails_the_check(fixture, name):
+    assert _share(fixture, name, {"preset": "default", **WEAKENED}) < SHARE
+    assert _share(fixture, name, "paper") < SHARE  # the paper's settings are weaker too
