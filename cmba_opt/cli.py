@@ -15,8 +15,9 @@ from cmba_opt.errors import CmbaError
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit code 2
-        raise CmbaError(f"{self.prog.split()[-1]}: {message}")
+    def error(self, message: str) -> None:  # one line, exit code 2 (main prints the "cmba: error:" prefix)
+        words = self.prog.split()
+        raise CmbaError(f"{message} (see {' '.join(['cmba', *words[1:]])} --help)")
 
 
 def _victims(text: str) -> tuple[int, ...]:
@@ -211,6 +212,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def cmd_train_dynamics(args: argparse.Namespace) -> int:
     from cmba_opt.dynamics.data import load_transitions
     from cmba_opt.dynamics.fit import FitConfig, fit
+    from cmba_opt.nn import portable_path
     from cmba_opt.tasks import get_task
 
     task = get_task(args.task)
@@ -219,7 +221,7 @@ def cmd_train_dynamics(args: argparse.Namespace) -> int:
     cfg = FitConfig(epochs=args.epochs, batch=args.batch, test_size=args.test_size, seed=args.seed,
                     predict_delta=not args.absolute, target_weight=args.target_weight,
                     lr_decay=args.lr_decay, init=args.init, **({"lrs": tuple(args.lrs)} if args.lrs else {}))  # fmt: skip
-    info = {"dirs": [str(d) for d in dirs], "samples": int(len(data["s"])), "limit_per_dir": args.limit}
+    info = {"dirs": [portable_path(d) for d in dirs], "samples": int(len(data["s"])), "limit_per_dir": args.limit}
     model = fit(task, data, Path(args.out), cfg, resume=args.resume, progress=not args.no_progress, data_info=info)
     print(json.dumps({"task": task.name, "selected": model.meta.get("selected"), **model.meta["holdout_errors"]}))
     return 0

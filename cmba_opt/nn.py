@@ -13,6 +13,7 @@ the sidecar against what the caller expects.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -137,6 +138,26 @@ def weights_path(path: str | Path) -> Path:
     return Path(path).with_suffix(".safetensors")
 
 
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def portable_path(path: str | Path) -> str:
+    """A path as a sidecar records it: relative to the working directory when inside it, else its
+    last two components (``data/HalfCheetah-2x3/train`` -> ``HalfCheetah-2x3/train``), never the
+    absolute path of the machine that made the file."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(Path(*p.parts[-2:])) if len(p.parts) >= 2 else p.name
+
+
 def save_models(
     path: str | Path, models: dict[str, MLP], meta: dict[str, Any], dtype: torch.dtype = torch.float32
 ) -> Path:
@@ -156,6 +177,7 @@ def save_models(
         "dtype": str(dtype).replace("torch.", ""),
         "models": {name: m.config() for name, m in models.items()},
         **meta,
+        "weights_sha256": file_sha256(wpath),  # after meta (a model's meta may carry an old one); checked on load
     }
     sidecar_path(path).write_text(json.dumps(sidecar, indent=1, sort_keys=True))
     return wpath
@@ -183,7 +205,15 @@ def load_models(path: str | Path, expect: dict[str, Any] | None = None) -> tuple
     wpath = weights_path(path)
     if not wpath.exists():
         raise CmbaError(f"weights file {wpath} is missing (its sidecar {sidecar_path(path)} exists)")
-    tensors = load_file(str(wpath))
+    want = meta.get("weights_sha256")
+    if want is not None and file_sha256(wpath) != want:
+        raise CmbaError(f"weights file {wpath} does not match the SHA-256 in its sidecar: the file is corrupted "
+                        "or was changed; restore it (or retrain and save it again)")  # fmt: skip
+    try:
+        tensors = load_file(str(wpath))
+    except Exception as exc:  # safetensors raises its own error type for a truncated or garbled file
+        raise CmbaError(f"weights file {wpath} is not a readable safetensors file "
+                        f"({str(exc).splitlines()[0]}): it is truncated or corrupted") from None  # fmt: skip
     models = {}
     for name, cfg in meta["models"].items():
         model = MLP(cfg["in_dim"], cfg["out_dim"], cfg["hidden"], cfg["activation"], cfg["output_activation"])

@@ -119,7 +119,7 @@ class TaskSpec:
         return np.repeat(np.arange(self.n_agents), self.obs_dims)
 
     def check_victims(self, victims: tuple[int, ...] | list[int]) -> tuple[int, ...]:
-        """Validate agent indices; returns them sorted and de-duplicated."""
+        """Validate agent indices (in range, each once); returns them sorted."""
         out = []
         for v in victims:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
@@ -131,7 +131,10 @@ class TaskSpec:
             out.append(int(v))
         if not out:
             raise CmbaError(f"no victim given: name at least one agent index in 0..{self.n_agents - 1}")
-        return tuple(sorted(set(out)))
+        twice = sorted({v for v in out if out.count(v) > 1})
+        if twice:
+            raise CmbaError(f"victim {twice[0]} is named twice in {tuple(out)}: name each victim once")
+        return tuple(sorted(out))
 
     def make_env(self, render_mode: str | None = None):
         """A fresh MaMuJoCo parallel environment for this task (PettingZoo parallel API)."""

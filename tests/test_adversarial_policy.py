@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from cmba_opt.agents import load_agents
-from cmba_opt.agents.adversary import AdversaryInSeat, file_sha256, load_adversary, save_adversary, train
+from cmba_opt.agents.adversary import AdversaryInSeat, load_adversary, save_adversary, train
 from cmba_opt.agents.maddpg import TrainConfig
 from cmba_opt.agents.replay import ReplayBuffer
 from cmba_opt.agents.team import make_actor
@@ -21,6 +21,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
 from cmba_opt.experiments.store import ResultStore
 from cmba_opt.formulations.sets import ConstraintSet
+from cmba_opt.nn import file_sha256
 from cmba_opt.tasks import get_task
 from tests.tolerances import F32_LAYER
 

@@ -70,7 +70,9 @@ def test_bad_victims_and_obsk():
         t.check_victims((-1,))
     with pytest.raises(CmbaError, match="agent_obsk"):
         get_task("Ant-4x2", agent_obsk=-1)
-    assert t.check_victims((2, 0, 2)) == (0, 2)
+    assert t.check_victims((2, 0)) == (0, 2)
+    with pytest.raises(CmbaError, match="victim 2 is named twice"):
+        t.check_victims((2, 0, 2))
 
 
 def test_shipped_bounds_cover_random_rollouts(paper_task):

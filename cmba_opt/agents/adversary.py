@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import json
 import sys
 from dataclasses import dataclass, field
@@ -55,7 +54,7 @@ from cmba_opt.agents.maddpg import train as _train
 from cmba_opt.agents.team import Team, make_actor
 from cmba_opt.agents.zoo import ZOO_DIR
 from cmba_opt.errors import CmbaError
-from cmba_opt.nn import MLP, load_models, save_models, weights_path
+from cmba_opt.nn import MLP, file_sha256, load_models, save_models, weights_path
 from cmba_opt.tasks import TaskSpec, get_task
 
 STEM = "adversary"
@@ -65,14 +64,6 @@ KIND = "adversary"
 def default_config() -> TrainConfig:
     """The adversary's training config: the trainer's defaults (256x256 actor and critics, TD3)."""
     return TrainConfig()
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with Path(path).open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------- the adversary as data

@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 
 from cmba_opt.dynamics.model import PAPER_HIDDEN, DynamicsModel
 from cmba_opt.dynamics.report import prediction_errors
+from cmba_opt.nn import portable_path
 from cmba_opt.tasks import TaskSpec
 
 LR_GRID = (1e-5, 5e-5, 1e-4, 5e-4, 1e-3, 5e-3)
@@ -171,7 +172,8 @@ def fit(
         "data": data_info or {},
         "train_samples": int(len(train_idx)),
         "test_samples": int(len(test_idx)),
-        "fit": {**asdict(cfg), "lr": lr, "lr_sweep": {str(k): v for k, v in sweep.items()}},
+        "fit": {**asdict(cfg), "init": portable_path(cfg.init) if cfg.init else None, "lr": lr,
+                "lr_sweep": {str(k): v for k, v in sweep.items()}},
     }
     if cfg.lr_decay not in ("none", "cosine"):
         raise ValueError(f"lr_decay {cfg.lr_decay!r} is not 'none' or 'cosine'")

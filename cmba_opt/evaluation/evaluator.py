@@ -162,9 +162,21 @@ class _Cell:
         self.envs = [self.task.make_env("rgb_array" if self.render_at and k == 0 else None) for k in range(self.E)]
         for k, env in enumerate(self.envs):
             o, _ = env.reset(seed=int(self.env_seeds[k]))
-            self.obs[k] = _stack_obs(self.task, o)
-            self.state[k] = env.state()
+            self._take(k, 0, o)
         self.attack.reset(self.E, self.rng)
+
+    def _take(self, k: int, t: int, o) -> None:
+        """Read episode ``k``'s observation and state after step ``t``; a non-finite value (the
+        simulation diverged, or a broken environment) is an error that names the episode and step,
+        before any attack sees it."""
+        obs, state = _stack_obs(self.task, o), np.asarray(self.envs[k].state(), dtype=np.float64)
+        for what, x in (("observation", obs), ("global state", state)):
+            bad = np.flatnonzero(~np.isfinite(x))
+            if bad.size:
+                raise CmbaError(f"{self.task.name}, episode {k} (env seed {self.env_seeds[k]}), step {t}: the environment "
+                                f"returned a non-finite {what} ({x[bad[0]]} at index {int(bad[0])}); the episode cannot "
+                                "be attacked or scored: check the environment (or its MuJoCo model) for divergence")  # fmt: skip
+        self.obs[k], self.state[k] = obs, state
 
     def close(self) -> None:
         for env in self.envs:
@@ -226,8 +238,7 @@ class _Cell:
                 tr["dx"][k].append(dx[j])
                 tr["action"][k].append(actions[j])
                 tr["reward"][k].append(np.asarray(reward))
-            self.obs[k] = _stack_obs(task, o)
-            self.state[k] = self.envs[k].state()
+            self._take(k, t + 1, o)
             if any(term.values()) or any(trunc.values()):
                 self.active[k] = False
                 if self.record:

@@ -4,7 +4,10 @@ A cell of a sweep (one task, attack, solver, selection, eps, norm, victim set, s
 identified by ``config_hash``, the SHA-256 of its canonical JSON. Rows are keyed by
 ``(config_hash, episode)`` and a cell's episodes are written in one transaction after the cell
 finishes, so a killed sweep never leaves half a cell, and a rerun computes only the cells that are
-missing: nothing is lost and nothing is doubled.
+missing: nothing is lost and nothing is doubled. Two sweeps may write one store at once: SQLite
+serialises their transactions (a busy timeout of :data:`BUSY_TIMEOUT_S`), and a cell both computed
+is kept once (``INSERT OR IGNORE`` on the key). The file records its schema version
+(``PRAGMA user_version``); a store written by a newer version is refused, not misread.
 """
 
 from __future__ import annotations
@@ -16,6 +19,11 @@ import sqlite3
 import time
 from pathlib import Path
 from typing import Any
+
+from cmba_opt.errors import CmbaError
+
+SCHEMA_VERSION = 1  # PRAGMA user_version of the file; a store of a newer version is refused
+BUSY_TIMEOUT_S = 300.0
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS episodes (
@@ -49,8 +57,19 @@ class ResultStore:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.conn = sqlite3.connect(self.path)
+        try:
+            # a busy timeout: two sweeps writing one store wait for each other's transactions
+            self.conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S)
+            (version,) = self.conn.execute("PRAGMA user_version").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise CmbaError(f"results store {self.path} is not an SQLite database ({exc}): give another --db") from None
+        if version > SCHEMA_VERSION:
+            self.conn.close()
+            raise CmbaError(f"results store {self.path} was written by a newer cmba-opt (schema {version}, this one "
+                            f"reads {SCHEMA_VERSION}): upgrade cmba-opt, or give another --db")  # fmt: skip
         self.conn.execute(SCHEMA)
+        if version < SCHEMA_VERSION:
+            self.conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         self.conn.commit()
 
     def close(self) -> None:

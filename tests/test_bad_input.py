@@ -1,0 +1,203 @@
+"""The bad-input matrix: every mistake a user can make gets one line ``cmba: error: ...`` naming
+what was wrong and what to do, exit status 2, and nothing partial in the results store.
+
+One table for the CLI (run in-process through ``cmba_opt.cli.main``), one for the Python API, and
+the cases that need files (corrupted, truncated, foreign or missing checkpoints, a store of a newer
+schema) or a broken environment (a NaN in an observation).
+"""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+
+import numpy as np
+import pytest
+
+from cmba_opt.agents.zoo import ZOO_DIR
+from cmba_opt.cli import main
+from cmba_opt.errors import CmbaError
+from cmba_opt.experiments.store import SCHEMA_VERSION, ResultStore
+
+EVAL = ["evaluate", "--task", "HalfCheetah-2x3", "--episodes", "1", "--max-steps", "3", "--no-progress", "--json"]
+CMBA = [*EVAL, "--attack", "cmba"]
+
+CLI_CASES = [
+    ("unknown task", ["evaluate", "--task", "Nope-1x1", "--episodes", "1"], "unknown task 'Nope-1x1'"),
+    ("malformed task", ["evaluate", "--task", "HalfCheetah2x3", "--episodes", "1"], "not of the form Scenario-NxM"),
+    ("eps negative", [*EVAL, "--eps", "-0.1"], "eps must be a finite number >= 0, got -0.1"),
+    ("eps nan", [*EVAL, "--eps", "nan"], "eps must be a finite number >= 0, got nan"),
+    ("eps inf", [*EVAL, "--eps", "inf"], "eps must be a finite number >= 0, got inf"),
+    ("norm 3", [*EVAL, "--norm", "3"], "norm '3' is not supported: use 1, 2 or inf"),
+    ("victim out of range", [*EVAL, "--victims", "5"], "victim index 5 is out of range"),
+    ("victim duplicated", [*EVAL, "--victims", "0,0"], "victim 0 is named twice"),
+    ("victims empty", [*EVAL, "--victims", ""], "no victim given"),
+    ("n-victims > team", [*CMBA, "--selection", "greedy", "--n-victims", "3"], "n_victims must be in 1..2"),
+    ("unknown solver", [*CMBA, "--solver", "nope"], "unknown solver 'nope'"),
+    ("unknown solver option", [*CMBA, "--solver-options", '{"stepz": 1}'], "solver 'pgd' has no option 'stepz'"),
+    ("unknown preset", [*CMBA, "--solver-options", '{"preset": "fast"}'], "unknown solver preset 'fast'"),
+    ("bad JSON", [*CMBA, "--solver-options", "{bad json"], "--solver-options is neither a preset"),
+    ("unknown flag", [*EVAL, "--bogus", "1"], "unrecognized arguments: --bogus 1"),
+    ("unknown attack", [*EVAL, "--attack", "nope"], "unknown attack 'nope'"),
+    ("gap: unknown backend preset", ["gap", "--task", "HalfCheetah-2x3", "--states", "2", "--backends", "pgd:fast"],
+     "unknown preset 'fast'"),
+    ("gap: preset on casadi", ["gap", "--task", "HalfCheetah-2x3", "--states", "2", "--backends", "casadi:paper"],
+     "only pgd takes a preset"),
+]
+
+
+def _one_error_line(capsys, argv) -> str:
+    rc = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2, f"exit status {rc} for {argv}"
+    assert len(err) == 1 and err[0].startswith("cmba: error: "), err
+    assert "cmba: error: cmba" not in err[0] and "Traceback" not in err[0]
+    return err[0]
+
+
+@pytest.mark.parametrize("name,argv,match", CLI_CASES, ids=[c[0] for c in CLI_CASES])
+def test_cli_bad_input_is_one_line_and_exit_2(capsys, name, argv, match):
+    assert match in _one_error_line(capsys, argv)
+
+
+def _api_cases():
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.formulations.sets import parse_norm
+    from cmba_opt.solvers import get_solver
+    from cmba_opt.solvers.presets import pgd_options
+    from cmba_opt.tasks import get_task
+
+    hc = get_task("HalfCheetah-2x3")
+    return [
+        ("unknown task", lambda: get_task("Nope-1x1"), "unknown task"),
+        ("malformed task", lambda: get_task("HalfCheetah"), "Scenario-NxM"),
+        ("eps nan", lambda: make_attack("uniform", hc, eps=float("nan")), "eps must be"),
+        ("eps negative", lambda: make_attack("gaussian", hc, eps=-1.0), "eps must be"),
+        ("norm 3", lambda: parse_norm(3), "not supported"),
+        ("victim out of range", lambda: hc.check_victims((2,)), "out of range"),
+        ("victim duplicated", lambda: hc.check_victims((1, 1)), "named twice"),
+        ("victims empty", lambda: hc.check_victims(()), "no victim given"),
+        ("unknown solver", lambda: get_solver("nope"), "unknown solver"),
+        ("unknown preset", lambda: pgd_options("fast"), "unknown solver preset"),
+    ]
+
+
+@pytest.mark.parametrize("i", range(10))
+def test_python_api_bad_input_raises_cmba_error(i):
+    name, call, match = _api_cases()[i]
+    with pytest.raises(CmbaError, match=match):
+        call()
+
+
+@pytest.fixture
+def team_copy(tmp_path):
+    src = ZOO_DIR / "HalfCheetah-2x3"
+    for f in ("agents.safetensors", "agents.json"):
+        shutil.copy(src / f, tmp_path / f)
+    return tmp_path / "agents"
+
+
+def test_corrupted_truncated_foreign_and_missing_checkpoints(capsys, tmp_path, team_copy):
+    w = team_copy.with_suffix(".safetensors")
+    good = w.read_bytes()
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 0xFF  # one byte in the weights: still a valid file, a different model
+    w.write_bytes(bytes(flipped))
+    assert "does not match the SHA-256 in its sidecar" in _one_error_line(capsys, [*EVAL, "--agents", str(team_copy)])
+    w.write_bytes(good[:5000])
+    line = _one_error_line(capsys, [*EVAL, "--agents", str(team_copy)])
+    assert "does not match the SHA-256" in line  # the checksum sees it first
+    sidecar = team_copy.with_suffix(".json")
+    text = sidecar.read_text()
+    sidecar.write_text(text.replace('"weights_sha256"', '"old_sha256"'))  # a sidecar without a checksum
+    assert "not a readable safetensors file" in _one_error_line(capsys, [*EVAL, "--agents", str(team_copy)])
+    w.write_bytes(good)
+    sidecar.write_text(text)
+    assert "agent_obsk" in _one_error_line(capsys, [*EVAL, "--obsk", "0", "--agents", str(team_copy)])
+    foreign = tmp_path / "ant"
+    foreign.mkdir()
+    for f in ("agents.safetensors", "agents.json"):
+        shutil.copy(ZOO_DIR / "Ant-4x2" / f, foreign / f)
+    assert "made for task='Ant-4x2'" in _one_error_line(capsys, [*EVAL, "--agents", str(foreign / "agents")])
+    sidecar.unlink()
+    assert "no sidecar" in _one_error_line(capsys, [*EVAL, "--agents", str(team_copy)])
+
+
+def test_every_shipped_file_is_checked_by_its_checksum():
+    import json
+
+    from cmba_opt.nn import file_sha256
+
+    sidecars = sorted(ZOO_DIR.glob("*/*.json"))
+    assert len(sidecars) >= 12
+    for side in sidecars:
+        meta = json.loads(side.read_text())
+        assert meta["weights_sha256"] == file_sha256(side.with_suffix(".safetensors")), side
+        assert "/work/" not in side.read_text(), f"{side} records an absolute path of the machine that made it"
+
+
+SPEC = """
+[sweep]
+episodes = 1
+max_steps = 5
+agents = "random"
+
+[[grid]]
+tasks = ["HalfCheetah-2x3"]
+attacks = ["uniform"]
+eps = [0.1]
+"""
+
+
+def test_sweep_bad_spec_and_newer_store_lose_nothing(capsys, tmp_path):
+    db = tmp_path / "r.sqlite"
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC)
+    assert main(["sweep", str(spec), "--db", str(db), "--workers", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    before = ResultStore(db).rows()
+    assert len(before) == 1
+    spec.write_text(SPEC.replace("eps = [0.1]", "eps = [0.1]\nepsilons = [0.2]"))
+    assert "unknown [[grid]] key 'epsilons'" in _one_error_line(capsys, ["sweep", str(spec), "--db", str(db), "--workers", "1"])
+    assert ResultStore(db).rows() == before
+    con = sqlite3.connect(db)
+    con.execute(f"PRAGMA user_version = {SCHEMA_VERSION + 1}")
+    con.commit()
+    con.close()
+    spec.write_text(SPEC.replace("eps = [0.1]", "eps = [0.2]"))
+    line = _one_error_line(capsys, ["sweep", str(spec), "--db", str(db), "--workers", "1"])
+    assert "written by a newer cmba-opt" in line
+    con = sqlite3.connect(db)
+    assert con.execute("SELECT COUNT(*) FROM episodes").fetchone()[0] == 1
+    con.close()
+
+
+def test_a_non_finite_observation_names_the_episode_and_step(monkeypatch):
+    from cmba_opt.agents import Team
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.evaluation import evaluate
+    from cmba_opt.tasks import TaskSpec, get_task
+
+    real = TaskSpec.make_env
+
+    def broken(self, render_mode=None):
+        env = real(self, render_mode)
+        step, count = env.step, {"n": 0}
+
+        def nan_step(actions):
+            o, r, term, trunc, info = step(actions)
+            count["n"] += 1
+            if count["n"] == 3:
+                first = next(iter(o))
+                o = {**o, first: np.full_like(o[first], np.nan)}
+            return o, r, term, trunc, info
+
+        env.step = nan_step
+        return env
+
+    monkeypatch.setattr(TaskSpec, "make_env", broken)
+    task = get_task("HalfCheetah-2x3")
+    team = Team.random(task)
+    for attack in (make_attack("uniform", task, eps=0.1), None):
+        with pytest.raises(CmbaError, match=r"episode 0 \(env seed \d+\), step 3: the environment returned a non-finite observation"):
+            evaluate(task, team, attack, episodes=1, max_steps=10)
