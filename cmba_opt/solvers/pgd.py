@@ -13,10 +13,17 @@ Step sizes are relative to the budget, ``alpha = step * eps`` (foolbox conventio
 and except when ``step_abs`` is given: then ``alpha = step_abs`` in every row (the authors' code ran
 Adam with the absolute rate 0.5, which with linf budgets of 0.025-0.2 jumps between vertices).
 ``init`` is ``zero``, ``random`` (uniform in the linf ball, projected) or ``sign``
-(``eps * sign(noise)``, projected); ``restarts > 1`` adds random starts. Every iterate is
-feasible (the exact projection of :class:`ConstraintSet` after every step), every iterate's
-objective is measured, and the best iterate is returned, not the last; ``dx = 0`` is always a
-candidate, so the answer is never worse than no attack.
+(``eps * sign(noise)``, projected); ``restarts > 1`` adds starts of kind ``restart_init``
+(``random``, ``sign`` or ``mixed``: alternating), and ``initial`` of shape ``(S, B, D)`` gives
+``S`` starts (other backends' answers, or starts drawn by the caller). ``schedule = "cosine"``
+decays the step, ``alpha_k = alpha (1 + cos(pi k / K)) / 2``. ``screen = k_s`` with ``keep``
+runs every start for ``k_s`` steps (0: by its start value) and only the ``keep`` best of each row
+after that. A row stops as soon as it cannot move again (a zero gradient that no momentum carries
+past), which changes no answer, and after ``patience`` steps without improvement when ``patience
+> 0``. The presets (``paper``, ``default``, ``reference``) are in :mod:`cmba_opt.solvers.presets`.
+Every iterate is feasible (the exact projection of :class:`ConstraintSet` after every step),
+every iterate's objective is measured, and the best iterate is returned, not the last; ``dx = 0``
+is always a candidate, so the answer is never worse than no attack.
 
 Problem (5) is solved the way the paper's *greedy* variant does: Algorithm 1 on every victim subset
 of size ``n_a``, all subsets in one batch, keeping the subset with the lowest objective.
