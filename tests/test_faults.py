@@ -67,10 +67,22 @@ def test_sweep_killed_at_random_many_times_loses_and_doubles_nothing(tmp_path):
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC)
     total = len(cells(load_spec(spec)))
-    db = tmp_path / "r.sqlite"
+    fresh = ResultStore(tmp_path / "fresh.sqlite")
+    run_sweep(load_spec(spec), fresh, workers=1, progress=False, batch_rows=ONE_CELL)
+    want = _key(fresh.rows())
+    assert len(want) == ONE_CELL * total
+
+    def resume_and_check(db) -> None:
+        counts = run_sweep(load_spec(spec), ResultStore(db), workers=1, progress=False, batch_rows=ONE_CELL)
+        assert counts["failed"] == 0 and counts["run"] + counts["skipped"] == total
+        rows = ResultStore(db).rows()
+        assert len(rows) == ONE_CELL * total == len({(r["config_hash"], r["episode"]) for r in rows})
+        assert _key(rows) == want  # the numbers of an uninterrupted run
+
     rng = random.Random(0)
-    kills, seen = 0, []
+    kills, stores = 0, [tmp_path / "r0.sqlite"]
     while kills < KILLS:
+        db = stores[-1]
         proc = subprocess.Popen(_cmd(spec, db), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 start_new_session=True)  # fmt: skip
         time.sleep(rng.uniform(0.5, 3.0))  # start-up (imports), a solve, or a store write
@@ -78,15 +90,10 @@ def test_sweep_killed_at_random_many_times_loses_and_doubles_nothing(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
             kills += 1
         proc.wait()
-        seen.append(_whole_cells(db)[1])  # after every kill: whole cells only
-        assert seen[-1] < total, f"the sweep finished after {kills} kills: make it longer"
-    counts = run_sweep(load_spec(spec), ResultStore(db), workers=1, progress=False, batch_rows=ONE_CELL)
-    assert counts["failed"] == 0 and counts["run"] + counts["skipped"] == total
-    resumed = ResultStore(db).rows()
-    assert len(resumed) == ONE_CELL * total == len({(r["config_hash"], r["episode"]) for r in resumed})
-    fresh = ResultStore(tmp_path / "fresh.sqlite")
-    run_sweep(load_spec(spec), fresh, workers=1, progress=False, batch_rows=ONE_CELL)
-    assert _key(fresh.rows()) == _key(resumed)
+        if _whole_cells(db)[1] == total:  # a fast machine finished this store between kills: start another
+            resume_and_check(db)
+            stores.append(tmp_path / f"r{len(stores)}.sqlite")
+    resume_and_check(stores[-1])
 
 
 def test_two_sweeps_writing_one_store_at_once_lose_no_rows(tmp_path):
