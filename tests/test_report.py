@@ -160,3 +160,20 @@ def test_quick_figure4_has_every_selection_variant(tmp_path):
     md = (tmp_path / "figure4.md").read_text().splitlines()
     assert len([x for x in md if x.startswith("| HalfCheetah-2x3 |")]) == 4  # one line per variant
     assert all(line.count("eps ") == 3 and "n/a" not in line for line in md if line.startswith("| HalfCheetah"))
+
+
+def test_paired_interval_removes_the_shared_episode_noise_and_covers_the_shift():
+    from cmba_opt.report.tables import mean_difference_ci, paired_difference_ci
+
+    rng = np.random.default_rng(5)
+    cover = 0
+    for _ in range(40):
+        episode = rng.normal(4000.0, 800.0, 64)  # the same reset seeds: a shared per-episode level
+        a, b = episode - 100.0 + rng.normal(0, 30, 64), episode + rng.normal(0, 30, 64)
+        d, lo, hi = paired_difference_ci(a, b)
+        _, ulo, uhi = mean_difference_ci(a, b)
+        assert lo < d < hi < 0 and (hi - lo) < 0.2 * (uhi - ulo)  # resolved; unpaired it is not
+        cover += lo <= -100.0 <= hi
+    assert cover >= 34
+    with pytest.raises(ValueError, match="same episodes"):
+        paired_difference_ci(a, b[:10])

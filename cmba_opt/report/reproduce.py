@@ -114,6 +114,16 @@ def reproduce(
                 text, rep = tables.replicate_check(records, grid16, cmba_label)
                 head += text
                 summary.update(rep)
+            if preset != "paper" and not quick:  # beside the paper-settings grid: paired, the same reset seeds
+                _, paper_recs = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, False, horizon, "paper")
+                cmp_md, cmp_rows = tables.preset_comparison(records, paper_recs, preset, cmba_label)
+                lower = sum(r["verdict"] == "lower" for r in cmp_rows)
+                higher = sum(r["verdict"] == "higher" for r in cmp_rows)
+                md += (f"\n## cMBA `{preset}` against cMBA `paper` ({E} episodes, the same reset seeds)\n\n"
+                       f"The `{preset}` preset's return is significantly lower in **{lower} of {len(cmp_rows)}** cells "
+                       f"and significantly higher in {higher} (paired 95% bootstrap interval of the episode "
+                       f"differences).\n\n" + cmp_md)  # fmt: skip
+                summary.update({"preset_lower": lower, "preset_higher": higher, "preset_cells": len(cmp_rows)})
             (out_dir / f"{stem}.md").write_text(head + md)
             tables.write_csv(out_dir / f"{stem}.csv", rows)
             summary.update({"cmba_lowest": wins, "cmba_lowest_median": med, "cells_compared": total,

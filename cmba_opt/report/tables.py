@@ -181,6 +181,46 @@ def grid_check(records: list[dict[str, Any]], cmba: str = "cMBA") -> tuple[str, 
     return "\n".join(lines) + "\n", rows, wins, total
 
 
+def paired_difference_ci(a: list[float], b: list[float], level: float = 0.95, draws: int = 4000,
+                         seed: int = 0) -> tuple[float, float, float]:  # fmt: skip
+    """``mean(a_k - b_k)`` over paired episodes ``k`` (the same reset seeds in both cells) and its
+    percentile-bootstrap ``level`` interval (episode indices resampled with replacement, the pairs
+    kept together; a fixed seed so a report is reproducible)."""
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"paired cells need the same episodes, got {x.size} and {y.size}")
+    d = x - y
+    idx = np.random.default_rng(seed).integers(0, d.size, (draws, d.size))
+    lo, hi = np.quantile(d[idx].mean(1), [(1 - level) / 2, (1 + level) / 2])
+    return float(d.mean()), float(lo), float(hi)
+
+
+def preset_comparison(records: list[dict[str, Any]], paper: list[dict[str, Any]], preset: str,
+                      cmba: str = "cMBA") -> tuple[str, list[dict[str, Any]]]:  # fmt: skip
+    """cMBA under ``preset`` against cMBA under the paper's settings, cell by cell: each mean and
+    the paired difference of episode returns over the same reset seeds with its 95% interval
+    (:func:`paired_difference_ci`). Negative: the preset lowers the team's return more."""
+    from cmba_opt.report.specs import LINF_EPS, N_AGENTS
+
+    lines = [f"| task | victim | eps | cMBA `paper` mean (std) | cMBA `{preset}` mean (std) | "
+             f"`{preset}` - `paper`, paired [95% CI] | resolved |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    rows = []
+    for task, eps_list in LINF_EPS.items():
+        for i in range(N_AGENTS[task]):
+            for e in eps_list:
+                a = lookup(records, task, f"{cmba} (agent {i})", e)
+                b = lookup(paper, task, f"{cmba} (agent {i})", e)
+                if a is None or b is None or a["episodes"] != b["episodes"]:
+                    continue
+                d, lo, hi = paired_difference_ci(a["returns"], b["returns"])
+                verdict = "lower" if hi < 0 else ("higher" if lo > 0 else "no")
+                lines.append(f"| {task} | {i} | {e:g} | {fmt(b['mean'], b['std'])} | {fmt(a['mean'], a['std'])} | "
+                             f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}] | {verdict} |")  # fmt: skip
+                rows.append({"task": task, "victim": i, "eps": e, "paper_mean": b["mean"], "preset_mean": a["mean"],
+                             "paired_diff": d, "ci_low": lo, "ci_high": hi, "verdict": verdict})  # fmt: skip
+    return "\n".join(lines) + "\n", rows
+
+
 def first_episodes(records: list[dict[str, Any]], n: int) -> list[dict[str, Any]]:
     """``records`` cut to each cell's first ``n`` episodes (mean, std and median recomputed).
 
