@@ -331,6 +331,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(json.dumps({"db": str(args.db), **counts, "episodes_in_store": store.count()}))
         if args.csv:
             store.export_csv(args.csv)
+        if counts["failed"]:
+            raise CmbaError(f"{counts['failed']} cell(s) failed, each listed above with its reason; the "
+                            f"{counts['run'] + counts['skipped']} others are in {args.db}: fix the cause and run "
+                            "the sweep again (it computes only the missing cells)")  # fmt: skip
     finally:
         store.close()
     return 0

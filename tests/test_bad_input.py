@@ -172,11 +172,8 @@ def test_sweep_bad_spec_and_newer_store_lose_nothing(capsys, tmp_path):
     con.close()
 
 
-def test_a_non_finite_observation_names_the_episode_and_step(monkeypatch):
-    from cmba_opt.agents import Team
-    from cmba_opt.attacks import make_attack
-    from cmba_opt.evaluation import evaluate
-    from cmba_opt.tasks import TaskSpec, get_task
+def _nan_env_at_step_3(monkeypatch):
+    from cmba_opt.tasks import TaskSpec
 
     real = TaskSpec.make_env
 
@@ -196,8 +193,30 @@ def test_a_non_finite_observation_names_the_episode_and_step(monkeypatch):
         return env
 
     monkeypatch.setattr(TaskSpec, "make_env", broken)
+
+
+def test_a_non_finite_observation_names_the_episode_and_step(monkeypatch):
+    from cmba_opt.agents import Team
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.evaluation import evaluate
+    from cmba_opt.tasks import get_task
+
+    _nan_env_at_step_3(monkeypatch)
     task = get_task("HalfCheetah-2x3")
     team = Team.random(task)
     for attack in (make_attack("uniform", task, eps=0.1), None):
         with pytest.raises(CmbaError, match=r"episode 0 \(env seed \d+\), step 3: the environment returned a non-finite observation"):
             evaluate(task, team, attack, episodes=1, max_steps=10)
+
+
+def test_a_sweep_whose_environment_breaks_keeps_no_partial_cell(monkeypatch, capsys, tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC)
+    db = tmp_path / "r.sqlite"
+    _nan_env_at_step_3(monkeypatch)
+    rc = main(["sweep", str(spec), "--db", str(db), "--workers", "1", "--no-progress"])
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("cmba: error: 1 cell(s) failed")
+    assert "episode 0 (env seed" in cap.out and "step 3" in cap.out  # the failed cell's reason
+    assert ResultStore(db).count() == 0  # nothing partial
