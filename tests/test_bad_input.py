@@ -172,40 +172,48 @@ def test_sweep_bad_spec_and_newer_store_lose_nothing(capsys, tmp_path):
     con.close()
 
 
-def _nan_env_at_step_3(monkeypatch):
+def _nan_env_at_step_3(monkeypatch, where: str = "observation"):
+    """Environments whose observation (NaN) or global state (inf) breaks at their third step."""
     from cmba_opt.tasks import TaskSpec
 
     real = TaskSpec.make_env
 
     def broken(self, render_mode=None):
         env = real(self, render_mode)
-        step, count = env.step, {"n": 0}
+        step, state, count = env.step, env.state, {"n": 0}
 
-        def nan_step(actions):
+        def bad_step(actions):
             o, r, term, trunc, info = step(actions)
             count["n"] += 1
-            if count["n"] == 3:
+            if count["n"] == 3 and where == "observation":
                 first = next(iter(o))
                 o = {**o, first: np.full_like(o[first], np.nan)}
             return o, r, term, trunc, info
 
-        env.step = nan_step
+        def bad_state():
+            s = np.array(state(), dtype=np.float64)
+            if count["n"] == 3 and where == "global state":
+                s[1] = np.inf
+            return s
+
+        env.step, env.state = bad_step, bad_state
         return env
 
     monkeypatch.setattr(TaskSpec, "make_env", broken)
 
 
-def test_a_non_finite_observation_names_the_episode_and_step(monkeypatch):
+@pytest.mark.parametrize("where", ["observation", "global state"])
+def test_a_non_finite_observation_or_state_names_the_episode_and_step(monkeypatch, where):
     from cmba_opt.agents import Team
     from cmba_opt.attacks import make_attack
     from cmba_opt.evaluation import evaluate
     from cmba_opt.tasks import get_task
 
-    _nan_env_at_step_3(monkeypatch)
+    _nan_env_at_step_3(monkeypatch, where)
     task = get_task("HalfCheetah-2x3")
     team = Team.random(task)
     for attack in (make_attack("uniform", task, eps=0.1), None):
-        with pytest.raises(CmbaError, match=r"episode 0 \(env seed \d+\), step 3: the environment returned a non-finite observation"):
+        with pytest.raises(CmbaError, match=rf"episode 0 \(env seed \d+\), step 3: the environment returned a non-finite {where}"):
             evaluate(task, team, attack, episodes=1, max_steps=10)
 
 
