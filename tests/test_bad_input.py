@@ -37,6 +37,8 @@ CLI_CASES = [
     ("unknown solver option", [*CMBA, "--solver-options", '{"stepz": 1}'], "solver 'pgd' has no option 'stepz'"),
     ("unknown preset", [*CMBA, "--solver-options", '{"preset": "fast"}'], "unknown solver preset 'fast'"),
     ("bad JSON", [*CMBA, "--solver-options", "{bad json"], "--solver-options is neither a preset"),
+    ("multi-start preset for learned selection", [*CMBA, "--selection", "learned", "--solver-options", "reference"],
+     "learned selection (Algorithm 3) runs one start"),
     ("unknown flag", [*EVAL, "--bogus", "1"], "unrecognized arguments: --bogus 1"),
     ("unknown attack", [*EVAL, "--attack", "nope"], "unknown attack 'nope'"),
     ("gap: unknown backend preset", ["gap", "--task", "HalfCheetah-2x3", "--states", "2", "--backends", "pgd:fast"],

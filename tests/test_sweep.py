@@ -12,7 +12,7 @@ import time
 import pytest
 
 from cmba_opt.errors import CmbaError
-from cmba_opt.experiments.store import ResultStore
+from cmba_opt.experiments.store import ResultStore, config_hash
 from cmba_opt.experiments.sweep import cells, load_spec, run_sweep
 
 SPEC = """
@@ -204,3 +204,17 @@ def test_csv_export_names_each_cells_target_and_horizon(tmp_path):
         got = sorted((r["attack"], r["target"], r["horizon"], r["cell_episodes"]) for r in csv.DictReader(f))
     assert got == [("cmba", "1=3.14", "1", "2"), ("cmba", "1=3.14", "3", "2"), ("cmba", "paper", "1", "2"),
                    ("cmba", "paper", "3", "2"), ("uniform", "", "", "2")]  # fmt: skip
+
+
+def test_presets_in_a_spec_keep_the_paper_cells_and_learned_selection_single_start():
+    from cmba_opt.report.specs import spec
+    from cmba_opt.solvers.presets import DEFAULT, PAPER
+
+    paper = {config_hash(c) for c in cells(spec("table1"))}
+    for c in cells(spec("table1", preset="default")):
+        if c["attack"] != "cmba":
+            assert c["solver_options"] == {} and config_hash(c) in paper  # baselines: the same cells
+        elif c["selection"] == "learned":  # Algorithm 3 keeps the paper's single start: the same cells
+            assert c["solver_defaults"] == PAPER and config_hash(c) in paper
+        else:
+            assert c["solver_defaults"] == DEFAULT and config_hash(c) not in paper

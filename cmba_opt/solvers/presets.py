@@ -110,13 +110,18 @@ def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | N
     """``(preset, overrides)`` a cmba attack runs with: the named preset (``default`` when none is
     named) for ``pgd``, none for the other backends. Learned selection (Algorithm 3, problem (7))
     runs one start whose ``theta`` carries over the timesteps, so the multi-start ``default`` does
-    not apply there: it keeps the ``paper`` settings unless a preset is named."""
+    not apply there: its default (named or not) is the ``paper`` settings, and a multi-start preset
+    named for it is an error."""
     named = isinstance(options, str) or (isinstance(options, dict) and "preset" in options)
     name, rest = split_preset(options)
     if solver != "pgd":
         if named:
             raise CmbaError(f"solver presets ({', '.join(PRESETS)}) are options of pgd, not of {solver!r}")
         return None, rest
-    if selection == "learned" and not named:
-        name = "paper"
+    if selection == "learned":
+        if name == "default" or not named:
+            name = "paper"  # the engine's default for Algorithm 3 is the paper's single-start setting
+        elif int(PRESETS[name].get("restarts", 1)) > 1:
+            raise CmbaError(f"the {name!r} preset runs {PRESETS[name]['restarts']} starts, but learned selection "
+                            "(Algorithm 3) runs one start whose theta carries over: use 'paper' or 'default'")  # fmt: skip
     return name, rest
