@@ -89,6 +89,8 @@ SETTINGS: dict[str, object] = {
     "adam 16x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 16},
     "adam 64x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 64},
     "adam 32x30 cos, screen 1 keep 1": {"preset": "default", "keep": 1},
+    "adam 32x30 cos, screen 1 keep 4": {"preset": "default", "keep": 4},
+    "adam 32x40 cos, screen 1 keep 2": {"preset": "default", "steps": 40},
     "adam 32x30 cos, patience 5": {"preset": "default", "screen": None, "patience": 5},
     "adam 32x30 cos, screen 0 keep 2": {"preset": "default", "screen": 0},
     "adam 32x30 cos, screen 0 keep 4": {"preset": "default", "screen": 0, "keep": 4},
