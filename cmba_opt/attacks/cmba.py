@@ -37,10 +37,8 @@ from cmba_opt.tasks import TaskSpec
 
 SELECTIONS = ("fixed", "random", "greedy", "learned", "exact")
 
-# The authors' PGD settings (their run scripts: pgd_solver=adam, pgd_lr=0.5, pgd_step=30,
-# init_type=epsilon), kept as the ``paper`` preset; the attack's default is the ``default`` preset
-# (cmba_opt/solvers/presets.py, chosen from the frontier in docs/solvers.md).
-PAPER_PGD_OPTIONS: dict[str, Any] = PRESETS["paper"]
+# The pgd options come from the presets of cmba_opt/solvers/presets.py: ``paper`` (the authors'
+# settings) and ``default`` (the attack's default, chosen from the frontier in docs/solvers.md).
 
 
 def _step(sol, rows: slice, seconds_per_row: float) -> AttackStep:
