@@ -129,6 +129,8 @@ def frontier(args) -> None:
             grids += [("inf", e) for e in LINF_EPS[name]]
         if "1" in args.norms.split(",") and name == "Ant-4x2":
             grids += [(1, e) for e in TABLE2_EPS]
+        if args.eps:
+            grids = [(n, e) for n, e in grids if e in [float(x) for x in args.eps.split(",")]]
         for norm, eps in grids:
             prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=eps, norm=norm, victims=(0,))
             prev = FixedVictimProblem.build(task, team, dyn, obs_p, st_p, eps=eps, norm=norm, victims=(0,))
@@ -165,6 +167,7 @@ def main() -> None:
     ap.add_argument("--frontier", action="store_true", help="share of the reference decrease against ms per row")
     ap.add_argument("--states", type=int, default=48)
     ap.add_argument("--norms", default="inf,1")
+    ap.add_argument("--eps", default=None, help="only these budgets of the grids, e.g. 0.05,0.1")
     ap.add_argument("--settings", default=None, help="names of SETTINGS separated by ';' (default: all)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

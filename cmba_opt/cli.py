@@ -366,7 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="run episodes under an attack and report returns and budget use")
     e.add_argument("--task", required=True)
-    e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint (default zoo)")
+    e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint | DIR of TorchScript "
+                   "agent_{i}.pt | PATTERN with {i} | package.module:function (default zoo)")
     e.add_argument("--attack", default="none", help="none | uniform | gaussian | uniform-raw | gaussian-raw | cmba | adversarial-policy")
     e.add_argument("--solver", default="pgd", help="cmba solver backend: pgd | casadi | miqp (default pgd)")
     e.add_argument("--selection", default="fixed", help="cmba victim selection: fixed | random | greedy | learned | exact")

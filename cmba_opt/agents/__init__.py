@@ -4,23 +4,29 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from cmba_opt.agents.outside import export_torchscript, is_outside_spec, load_outside
 from cmba_opt.agents.team import Team, make_actor
 from cmba_opt.agents.zoo import ZOO_DIR, zoo_path
 from cmba_opt.errors import CmbaError
 from cmba_opt.tasks import TaskSpec
 
-__all__ = ["Team", "make_actor", "load_agents", "ZOO_DIR", "zoo_path"]
+__all__ = ["Team", "make_actor", "load_agents", "export_torchscript", "ZOO_DIR", "zoo_path"]
 
 
 def load_agents(spec: str, task: TaskSpec, seed: int = 0) -> Team:
-    """``random`` (untrained actors, weights from ``seed``), ``zoo`` (shipped) or a checkpoint path."""
+    """``random`` (untrained actors, weights from ``seed``), ``zoo`` (shipped), a checkpoint path, or a
+    team trained elsewhere: a TorchScript directory or ``{i}`` pattern, or a factory
+    ``package.module:function`` (:mod:`cmba_opt.agents.outside`)."""
     if spec == "random":
         return Team.random(task, seed=seed)
     if spec == "zoo":
         return Team.load(zoo_path(task, "agents"), task)
+    if is_outside_spec(spec):
+        return load_outside(spec, task)
     path = Path(spec)
     if not path.with_suffix(".safetensors").exists() and not path.with_suffix(".json").exists():
         raise CmbaError(
-            f"--agents {spec!r} is neither 'random', 'zoo' nor an existing checkpoint (.safetensors + .json)"
+            f"--agents {spec!r} is neither 'random', 'zoo', an existing checkpoint (.safetensors + .json), "
+            "a TorchScript directory (agent_0.pt, ...) or pattern ({i}), nor a factory package.module:function"
         )
     return Team.load(path, task)

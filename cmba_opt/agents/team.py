@@ -27,22 +27,37 @@ def make_actor(obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256)) -
 
 
 class Team(nn.Module):
-    """One actor per agent, ordered as ``task.agents``."""
+    """One actor per agent, ordered as ``task.agents``.
 
-    def __init__(self, task: TaskSpec, actors: Sequence[MLP], meta: dict[str, Any] | None = None) -> None:
+    The engine's own actors are :class:`~cmba_opt.nn.MLP` s; a team trained elsewhere brings any
+    torch modules (:mod:`cmba_opt.agents.outside`), each checked here to map ``(B, d_i)`` to
+    ``(B, m_i)``. :attr:`differentiable` says whether gradients flow from the actions back to the
+    observations (what the gradient attacks need); :attr:`exportable` whether every actor is an
+    MLP of the engine (what the CasADi backend and :meth:`save` need).
+    """
+
+    def __init__(self, task: TaskSpec, actors: Sequence[nn.Module], meta: dict[str, Any] | None = None) -> None:
         super().__init__()
         if len(actors) != task.n_agents:
             raise CmbaError(f"{task.name} has {task.n_agents} agents but {len(actors)} actors were given")
         for i, (a, d, m) in enumerate(zip(actors, task.obs_dims, task.act_dims)):
-            if a.in_dim != d or a.out_dim != m:
+            if not isinstance(a, nn.Module):
+                raise CmbaError(f"actor {i} is a {type(a).__name__}, not a torch module")
+            if isinstance(a, MLP):
+                shape = (a.in_dim, a.out_dim)
+            else:
+                shape = (d, _probe_out_dim(a, i, d))
+            if shape != (d, m):
                 raise CmbaError(
-                    f"actor {i} maps {a.in_dim} -> {a.out_dim}, but agent {i} of {task.name} observes {d} and acts {m}"
+                    f"actor {i} maps {shape[0]} -> {shape[1]}, but agent {i} of {task.name} observes {d} and acts {m}"
                 )
         self.task = task
         self.actors = nn.ModuleList(actors)
         self.meta = dict(meta or {})
         self.requires_grad_(False)
         self.eval()
+        self.exportable = all(isinstance(a, MLP) for a in actors)
+        self.differentiable = all(_is_differentiable(a, d) for a, d in zip(actors, task.obs_dims))
 
     @classmethod
     def random(cls, task: TaskSpec, seed: int = 0, hidden: Sequence[int] = (256, 256)) -> Team:
@@ -62,6 +77,9 @@ class Team(nn.Module):
         return self(torch.as_tensor(obs, dtype=torch.float32)).numpy()
 
     def save(self, path: str | Path, meta: dict[str, Any] | None = None) -> Path:
+        if not self.exportable:
+            raise CmbaError("this team's actors are not the engine's MLPs: it cannot be saved as a cmba checkpoint "
+                            "(keep its own files; cmba_opt.agents.outside.export_torchscript writes TorchScript)")  # fmt: skip
         info = {
             "kind": "team",
             "task": self.task.name,
@@ -79,3 +97,28 @@ class Team(nn.Module):
         models, meta = load_models(path, expect={"kind": "team", "task": task.name, "agent_obsk": task.agent_obsk})
         actors = [models[f"actor_{i}"] for i in range(task.n_agents) if f"actor_{i}" in models]
         return cls(task, actors, meta=meta)
+
+
+def _probe_out_dim(actor: nn.Module, i: int, d: int) -> int:
+    """The action width of ``actor`` on a batch of two zero observations of width ``d``."""
+    try:
+        with torch.no_grad():
+            out = actor(torch.zeros(2, d))
+    except Exception as exc:  # a foreign module: any failure on the task's shape is a layout mismatch
+        raise CmbaError(f"actor {i} fails on a (2, {d}) observation batch, the layout of agent {i} "
+                        f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None  # fmt: skip
+    if not torch.is_tensor(out) or out.ndim != 2 or out.shape[0] != 2:
+        got = tuple(out.shape) if torch.is_tensor(out) else type(out).__name__
+        raise CmbaError(f"actor {i} returns {got} for a (2, {d}) observation batch; expected (2, m) actions")
+    return int(out.shape[1])
+
+
+def _is_differentiable(actor: nn.Module, d: int) -> bool:
+    """Whether the action of ``actor`` carries a gradient back to its observation (a torch graph)."""
+    x = torch.zeros(1, d, requires_grad=True)
+    try:
+        with torch.enable_grad():
+            out = actor(x)
+    except Exception:
+        return False
+    return torch.is_tensor(out) and out.requires_grad

@@ -89,6 +89,10 @@ class AdversarialPolicyAttack(Attack):
             raise CmbaError(f"adversarial-policy option init={self.options['init']!r} is not one of {INITS}")
         if int(self.options["steps"]) < 0 or float(self.options["step"]) <= 0:
             raise CmbaError(f"adversarial-policy needs steps >= 0 and step > 0, got {self.options}")
+        if not getattr(team, "differentiable", True):
+            raise CmbaError("Lin et al.'s attack finds the observation perturbation by descending the victim's policy "
+                            "towards the adversary's action, and this team's actions carry no gradient (a detached "
+                            "or non-torch policy): use the uniform or gaussian attacks")  # fmt: skip
         self.team, self.adversary = team, adversary
         self.agent = adversary.agent
         self.victims = (self.agent,)

@@ -8,7 +8,8 @@ masked out, and the attack gets one batch of the active episodes per timestep. A
 
 and the evaluator itself measures the perturbation it applied (l1, l2, linf over all victims and per
 agent), the excess over the attack's budget ``eps`` in its norm, and the excess over the
-observation box, so no attack grades its own feasibility.
+observation box, so no attack grades its own feasibility. Both steps are
+:mod:`cmba_opt.evaluation.perturbation`, which the PettingZoo wrapper runs too.
 
 Seeding: episode ``k`` resets its environment with the k-th integer of
 ``SeedSequence(seed).generate_state(episodes)``, and the attack's generator is
@@ -22,20 +23,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
-from cmba_opt.attacks.base import Attack, AttackStep, victim_columns
+from cmba_opt.attacks.base import Attack, AttackStep
 from cmba_opt.attacks.noise import NoAttack
 from cmba_opt.errors import CmbaError
-from cmba_opt.formulations.sets import lp_norm
+from cmba_opt.evaluation.perturbation import NORMS, AttackContractError, apply_perturbation, measure_perturbation
 from cmba_opt.tasks import TaskSpec
 
-NORMS = ("l1", "l2", "linf")
-
-
-class AttackContractError(RuntimeError):
-    """An attack returned something the evaluator cannot apply (a bug in the attack, not bad input)."""
+__all__ = ["AttackContractError", "EvalResult", "attack_generator", "episode_seeds", "evaluate", "evaluate_many"]
 
 
 @dataclass
@@ -107,8 +103,14 @@ def _stack_obs(task: TaskSpec, obs: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([np.asarray(obs[a], dtype=np.float64) for a in task.agents])
 
 
-def _norm_np(x: np.ndarray, p: object) -> np.ndarray:
-    return lp_norm(torch.from_numpy(np.ascontiguousarray(x)), p).numpy()
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """The reset seed of each of ``episodes`` episodes of a cell seeded ``seed``."""
+    return np.random.SeedSequence(seed).generate_state(episodes).tolist()
+
+
+def attack_generator(seed: int) -> np.random.Generator:
+    """The attack's random generator of a cell seeded ``seed``."""
+    return np.random.default_rng([seed, 1])
 
 
 def _check_common(task: TaskSpec, agents, episodes, seed) -> None:
@@ -138,10 +140,8 @@ class _Cell:
         self.render_at = frozenset(int(t) for t in render)
         self.frames: dict[int, np.ndarray] = {}
         self.task, self.attack, self.E, self.seed, self.record = task, attack, E, int(seed), record
-        self.env_seeds = np.random.SeedSequence(seed).generate_state(E).tolist()
-        self.rng = np.random.default_rng([seed, 1])
-        self.eps, self.p = attack.eps, {1: 1, 2: 2, "inf": "inf"}[attack.norm]
-        self.per_agent = attack.budget == "per_agent" and self.p != "inf"
+        self.env_seeds = episode_seeds(seed, E)
+        self.rng = attack_generator(seed)
         self.returns = np.zeros(E)
         self.lengths = np.zeros(E, dtype=np.int64)
         self.norms = {k: np.full((E, T), nan) for k in NORMS}
@@ -184,36 +184,16 @@ class _Cell:
 
     def check(self, step: AttackStep, t: int, obs_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Validate the attack's answer; returns ``(dx, obs_in)`` with ``obs_in`` what the agents see."""
-        task, attack, n = self.task, self.attack, self.task.n_agents
-        dx = np.asarray(step.dx, dtype=np.float64)
-        vic = np.asarray(step.victims, dtype=bool)
-        if dx.shape != obs_b.shape or vic.shape != (obs_b.shape[0], n):
-            raise AttackContractError(
-                f"attack {attack.name} returned dx {dx.shape} and victims {vic.shape}; expected "
-                f"{obs_b.shape} and {(obs_b.shape[0], n)}"
-            )
-        if not np.all(np.isfinite(dx)):
-            raise AttackContractError(f"attack {attack.name} returned a non-finite perturbation at step {t}")
-        cols = victim_columns(task, vic)
-        if np.any(dx[~cols] != 0):
-            raise AttackContractError(f"attack {attack.name} perturbed a non-victim agent at step {t}")
-        obs_in = obs_b.copy()
-        obs_in[cols] = obs_b[cols] + dx[cols]
-        return dx, obs_in
+        return apply_perturbation(self.attack, step, obs_b, t)
 
     def measure(self, idx, t, dx, obs_b, obs_in, step: AttackStep, obs_low, obs_high) -> None:
         """Every norm, the budget excess and the box excess, measured here (never by the attack)."""
-        for key, q in (("l1", 1), ("l2", 2), ("linf", "inf")):
-            self.norms[key][idx, t] = _norm_np(dx, q)
-            for i, sl in enumerate(self.task.obs_slices):
-                self.agent_norms[key][idx, t, i] = _norm_np(dx[:, sl], q)
-        if self.per_agent:
-            used = self.agent_norms[{1: "l1", 2: "l2"}[self.p]][idx, t].max(-1)
-        else:
-            used = self.norms[{1: "l1", 2: "l2", "inf": "linf"}[self.p]][idx, t]
-        self.budget_violation[idx, t] = np.maximum(used - self.eps, 0.0)
-        lo_eff, hi_eff = np.minimum(obs_low, obs_b), np.maximum(obs_high, obs_b)
-        self.box_violation[idx, t] = np.maximum(np.maximum(lo_eff - obs_in, obs_in - hi_eff), 0.0).max(-1)
+        m = measure_perturbation(self.attack, dx, obs_b, obs_in, obs_low, obs_high)
+        for key in NORMS:
+            self.norms[key][idx, t] = m[key]
+            self.agent_norms[key][idx, t] = m[f"agent_{key}"]
+        self.budget_violation[idx, t] = m["budget_violation"]
+        self.box_violation[idx, t] = m["box_violation"]
         if step.objective is not None:
             self.objective[idx, t] = np.asarray(step.objective, dtype=np.float64).reshape(-1)
         for key, val in step.stats.items():

@@ -177,6 +177,10 @@ class AttackProblem:
     def _common(task, team, dynamics, obs, state, target):
         if getattr(team, "task", None) is not None and team.task.name != task.name:
             raise CmbaError(f"the team was made for {team.task.name}, not {task.name}")
+        if not getattr(team, "differentiable", True):
+            raise CmbaError("the team's actions carry no gradient back to the observations (a detached or non-torch "
+                            "policy): the model-based attack needs differentiable torch actors; use the uniform, "
+                            "gaussian or adversarial-policy attacks")  # fmt: skip
         sd, ad = getattr(dynamics, "state_dim", task.state_dim), getattr(dynamics, "act_dim", task.act_dim)
         if (sd, ad) != (task.state_dim, task.act_dim):
             raise CmbaError(f"the dynamics model maps ({sd}, {ad}); {task.name} needs ({task.state_dim}, {task.act_dim})")

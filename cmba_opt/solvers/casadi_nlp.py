@@ -190,6 +190,9 @@ class CasadiSolver(Solver):
         return dx, status, iters
 
     def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
+        if not getattr(problem.team, "exportable", True):
+            raise CmbaError("the casadi backend writes the actors as CasADi expressions and needs the engine's MLP "
+                            "actors; this team's are other torch modules: use the pgd backend")  # fmt: skip
         B, n = problem.batch, problem.task.n_agents
         if isinstance(problem, VictimSelectionProblem):
             subsets = problem.subsets()

@@ -1,0 +1,128 @@
+"""Teams trained outside the engine: one TorchScript file per agent, or a Python factory.
+
+``load_agents`` (:mod:`cmba_opt.agents`) takes, besides ``random``, ``zoo`` and a cmba checkpoint:
+
+- **TorchScript**: a directory holding ``agent_0.pt``, ``agent_1.pt``, ... (one file per agent, in
+  the task's agent order), or a path pattern with ``{i}`` (``exports/hc/actor_{i}.pt``);
+- **a factory**: ``package.module:function`` (importable from the Python path or the working
+  directory), called as ``function(task)`` with the
+  :class:`~cmba_opt.tasks.TaskSpec`, returning one torch module per agent (a list), or a dict
+  ``{"actors": [...], "layout": {...}}``.
+
+Each actor maps the agent's raw MaMuJoCo observation ``(B, d_i)`` (the order of
+``env.observation_space(agent)``, no normalisation outside the module: a normaliser belongs inside
+the module) to its action ``(B, m_i)`` in ``[-1, 1]``. The shapes are checked on load by
+:class:`~cmba_opt.agents.Team`. A *layout* (written by :func:`export_torchscript` into each file
+as ``cmba_layout.json``, or returned by a factory) states what the team was trained on, and is
+checked field by field against the task: ``task``, ``agent_obsk``, ``agents``, ``obs_dims``,
+``act_dims`` and ``observation`` (``"raw"``; anything else is refused).
+
+Gradient attacks (cmba, with every backend) need actors whose actions carry a gradient back to the
+observation; a module that detaches, or calls numpy, gets the noise attacks and the adversarial
+policy, and a one-line error for the gradient ones (:attr:`Team.differentiable`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from cmba_opt.agents.team import Team
+from cmba_opt.errors import CmbaError
+from cmba_opt.tasks import TaskSpec
+
+LAYOUT_FILE = "cmba_layout.json"
+_FACTORY_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+
+
+def task_layout(task: TaskSpec) -> dict[str, Any]:
+    """The observation layout of ``task`` the engine feeds each actor."""
+    return {"task": task.name, "agent_obsk": task.agent_obsk, "agents": list(task.agents),
+            "obs_dims": list(task.obs_dims), "act_dims": list(task.act_dims), "observation": "raw"}  # fmt: skip
+
+
+def check_layout(layout: dict[str, Any], task: TaskSpec, source: str) -> None:
+    """Refuse a team whose declared ``layout`` differs from ``task``'s in any field it states."""
+    want = task_layout(task)
+    for key, value in layout.items():
+        if key == "agent":
+            continue
+        if key not in want:
+            raise CmbaError(f"{source}: unknown layout field {key!r} (known: {', '.join(want)})")
+        if value != want[key]:
+            hint = "wrap the normaliser into each module" if key == "observation" else "load it for the task it was trained on"
+            raise CmbaError(f"{source}: the team was trained with {key} = {value!r}, but {task.name} gives {want[key]!r}: {hint}")
+
+
+def is_outside_spec(spec: str) -> bool:
+    """Whether ``spec`` names a TorchScript team or a factory (not a cmba checkpoint)."""
+    p = Path(spec)
+    return "{i}" in spec or (p.is_dir() and (p / "agent_0.pt").exists()) or (_FACTORY_RE.match(spec) is not None and not p.exists())
+
+
+def load_outside(spec: str, task: TaskSpec) -> Team:
+    """The team of a TorchScript directory or pattern, or of a factory (see module docstring)."""
+    if _FACTORY_RE.match(spec) and not Path(spec).exists() and "{i}" not in spec:
+        return _load_factory(spec, task)
+    pattern = spec if "{i}" in spec else str(Path(spec) / "agent_{i}.pt")
+    actors = []
+    for i in range(task.n_agents):
+        path = Path(pattern.replace("{i}", str(i)))
+        if not path.exists():
+            raise CmbaError(f"no TorchScript file {path} for agent {i} of {task.name} ({task.n_agents} agents)")
+        extra = {LAYOUT_FILE: ""}
+        try:
+            module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+        except Exception as exc:
+            raise CmbaError(f"{path} is not a readable TorchScript file ({type(exc).__name__}): export it with "
+                            "torch.jit.script or torch.jit.trace and torch.jit.save") from None  # fmt: skip
+        if extra[LAYOUT_FILE]:
+            layout = json.loads(extra[LAYOUT_FILE])
+            check_layout(layout, task, str(path))
+            if layout.get("agent", i) != i:
+                raise CmbaError(f"{path} holds the actor of agent {layout['agent']}, not of agent {i}")
+        actors.append(module)
+    return Team(task, actors, meta={"kind": "torchscript", "source": pattern})
+
+
+def _load_factory(spec: str, task: TaskSpec) -> Team:
+    mod_name, fn_name = spec.split(":")
+    if os.getcwd() not in sys.path:  # a user's module beside them, as `python -m` would find it
+        sys.path.insert(0, os.getcwd())
+    try:
+        fn = getattr(importlib.import_module(mod_name), fn_name)
+    except (ImportError, AttributeError) as exc:
+        raise CmbaError(f"--agents {spec!r}: cannot import {fn_name} from {mod_name} ({exc}); "
+                        "a factory is package.module:function on the Python path") from None  # fmt: skip
+    out = fn(task)
+    layout = None
+    if isinstance(out, dict):
+        layout, out = out.get("layout"), out.get("actors")
+    if not isinstance(out, (list, tuple)) or not all(isinstance(a, nn.Module) for a in out):
+        raise CmbaError(f"factory {spec} must return a list of torch modules (one per agent) or "
+                        "{'actors': [...], 'layout': {...}}")  # fmt: skip
+    if layout is not None:
+        check_layout(layout, task, f"factory {spec}")
+    return Team(task, list(out), meta={"kind": "factory", "source": spec})
+
+
+def export_torchscript(team: Team, directory: str | Path) -> list[Path]:
+    """Write ``agent_i.pt`` for each actor of ``team`` (``torch.jit.trace`` on a batch of the agent's
+    observation width) with the task's layout."""
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, (actor, d) in enumerate(zip(team.actors, team.task.obs_dims)):
+        scripted = torch.jit.trace(actor, torch.zeros(2, d))
+        path = out / f"agent_{i}.pt"
+        torch.jit.save(scripted, str(path), _extra_files={LAYOUT_FILE: json.dumps({**task_layout(team.task), "agent": i})})
+        paths.append(path)
+    return paths
