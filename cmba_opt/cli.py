@@ -319,6 +319,25 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from cmba_opt.report.robustness import robustness_report
+    from cmba_opt.tasks import get_task
+
+    try:
+        eps = [float(e) for e in args.eps.split(",") if e.strip()]
+    except ValueError:
+        raise CmbaError(f"--eps {args.eps!r} is not a comma-separated list of numbers (e.g. 0.05,0.1)") from None
+    if not eps or args.episodes < 1:
+        raise CmbaError("cmba report needs at least one eps and --episodes >= 1")
+    path = robustness_report(get_task(args.task), agents=args.agents, dynamics=args.dynamics, eps=eps,
+                             episodes=args.episodes, max_steps=args.max_steps, preset=args.solver_options,
+                             out=args.out, store_path=args.db, workers=args.workers, train_steps=args.train_steps,
+                             collect_steps=args.collect_steps, epochs=args.epochs, target=args.target,
+                             progress=not args.no_progress)  # fmt: skip
+    print(f"report: {path}")
+    return 0
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from cmba_opt.experiments.store import ResultStore
     from cmba_opt.experiments.sweep import load_spec, run_sweep
@@ -512,6 +531,26 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the cmba attack's pgd preset: the authors' settings (paper, the default here) or the engine's default")
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
+
+    rr = sub.add_parser("report", help="how robust is a team? attacks over an eps grid into a Markdown + PNG report")
+    rr.add_argument("--task", required=True)
+    rr.add_argument("--agents", default="zoo", help="zoo | PATH | DIR of TorchScript agent_{i}.pt | PATTERN with {i} | "
+                    "package.module:function")
+    rr.add_argument("--dynamics", default="zoo", help="zoo (fitted here when the zoo has none) | PATH")
+    rr.add_argument("--eps", default="0.05,0.1,0.2", help="linf budgets, comma-separated")
+    rr.add_argument("--episodes", type=int, default=8)
+    rr.add_argument("--max-steps", type=int, default=None)
+    rr.add_argument("--target", default=None, help="cMBA target: paper (default where the paper has one) or KEY=VALUE")
+    rr.add_argument("--solver-options", default="default", choices=("paper", "default"), help="the cmba pgd preset")
+    rr.add_argument("--out", type=Path, default=Path("out/report"))
+    rr.add_argument("--db", type=Path, default=None, help="results store (default OUT/store.sqlite)")
+    rr.add_argument("--workers", type=int, default=2)
+    rr.add_argument("--train-steps", type=int, default=0,
+                    help="train a team here (MATD3) for this many steps when --agents zoo has none for the task")
+    rr.add_argument("--collect-steps", type=int, default=50_000, help="transitions for a dynamics model fitted here")
+    rr.add_argument("--epochs", type=int, default=5, help="epochs of a dynamics model fitted here")
+    rr.add_argument("--no-progress", action="store_true")
+    rr.set_defaults(func=cmd_report)
 
     ex = sub.add_parser("export", help="export a results store to CSV")
     ex.add_argument("--db", required=True)

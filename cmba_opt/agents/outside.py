@@ -25,6 +25,7 @@ policy, and a one-line error for the gradient ones (:attr:`Team.differentiable`)
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import json
 import os
 import re
@@ -112,6 +113,20 @@ def _load_factory(spec: str, task: TaskSpec) -> Team:
     if layout is not None:
         check_layout(layout, task, f"factory {spec}")
     return Team(task, list(out), meta={"kind": "factory", "source": spec})
+
+
+def outside_files(spec: str, task: TaskSpec) -> list[Path]:
+    """The files an outside team is made of (what a results store's cell hashes): one TorchScript file
+    per agent, or the source file of a factory's module."""
+    if _FACTORY_RE.match(spec) and not Path(spec).exists() and "{i}" not in spec:
+        if os.getcwd() not in sys.path:
+            sys.path.insert(0, os.getcwd())
+        found = importlib.util.find_spec(spec.split(":")[0])
+        if found is None or not found.origin or not Path(found.origin).exists():
+            raise CmbaError(f"factory {spec}: module {spec.split(':')[0]} is not on the Python path")
+        return [Path(found.origin)]
+    pattern = spec if "{i}" in spec else str(Path(spec) / "agent_{i}.pt")
+    return [Path(pattern.replace("{i}", str(i))) for i in range(task.n_agents)]
 
 
 def export_torchscript(team: Team, directory: str | Path) -> list[Path]:

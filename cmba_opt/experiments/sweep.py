@@ -74,6 +74,14 @@ def model_id(kind: str, spec: str, task_name: str, fresh: bool = False) -> str:
         return "random"
     if kind not in ("agents", "dynamics", "adversary"):
         raise CmbaError(f"unknown model kind {kind!r}")
+    if kind == "agents":
+        from cmba_opt.agents.outside import is_outside_spec, outside_files
+
+        if is_outside_spec(spec):  # a TorchScript team's files, or the source file of a factory's module
+            h = hashlib.sha256()
+            for f in outside_files(spec, get_task(task_name)):
+                h.update(f.read_bytes())
+            return f"{spec}@{h.hexdigest()[:16]}"
     stem = (ZOO_DIR / task_name / kind) if spec == "zoo" else Path(spec)
     f = stem.with_suffix(".safetensors")
     if not f.exists():

@@ -1,0 +1,328 @@
+"""``cmba report``: how robust is a team? One command from a team to a Markdown + PNG report.
+
+1. **The team**: ``--agents`` as :func:`~cmba_opt.agents.load_agents` takes it. ``zoo`` on a task
+   the zoo has no team for trains one here when ``train_steps > 0`` (MATD3, :func:`train`, into
+   ``OUT/agents``, resumed and reused on the next call), and says so in the report.
+2. **The dynamics model** of Algorithm 2: the zoo's when it has one for the task, else one fitted
+   here (``collect`` with the team, ``fit``; into ``OUT/dynamics``, reused on the next call).
+3. **The cells**: no attack; Uniform, Gaussian and cMBA (the ``pgd`` preset ``preset``) on every
+   single victim at every eps; greedy victim selection of one agent (problem (5)) at every eps.
+   cMBA's target is the paper's (Appendix A), or on a task the paper has none for, a fall
+   (``torso_height = 0``, as the paper's Walker2d target), or the caller's.
+   They run as a sweep into the results store, so an interrupted report resumes in whole cells.
+   Every cell of one eps starts its episodes from the same reset seeds.
+4. **The report** ``OUT/report.md`` with ``OUT/returns.png``: the return against eps per attack and
+   victim with 95% intervals of the mean (percentile bootstrap), the paired difference of cMBA
+   against the stronger noise baseline per cell (same reset seeds), the most vulnerable agent
+   (lowest cMBA mean at the largest eps, with the paired interval against the runner-up), the
+   budget use the evaluator measured, cMBA's solver statistics, and the versions and seeds.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.experiments.store import ResultStore, config_hash
+from cmba_opt.experiments.sweep import cells, run_sweep, with_model_ids
+from cmba_opt.report.tables import paired_difference_ci
+from cmba_opt.tasks import TaskSpec
+
+NOISE = ("uniform", "gaussian")
+MIN_EPISODES_FOR_VERDICT = 8  # below this a bootstrap interval of a mean is too narrow to call a difference
+NAMES = {"none": "No attack", "uniform": "Uniform", "gaussian": "Gaussian", "cmba": "cMBA"}
+
+
+def mean_ci(x: list[float], level: float = 0.95, draws: int = 4000, seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap ``level`` interval of the mean of ``x`` (fixed seed: reproducible)."""
+    a = np.asarray(x, dtype=np.float64)
+    idx = np.random.default_rng(seed).integers(0, a.size, (draws, a.size))
+    lo, hi = np.quantile(a[idx].mean(1), [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def _in_zoo(task: TaskSpec, stem: str) -> bool:
+    from cmba_opt.agents.zoo import ZOO_DIR
+
+    return (ZOO_DIR / task.name / f"{stem}.safetensors").exists()
+
+
+def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progress: bool) -> tuple[str, str]:
+    """``(agents spec for the cells, how the team was obtained)``."""
+    from cmba_opt.agents import load_agents
+
+    if spec != "zoo":
+        team = load_agents(spec, task)  # checks it loads (layout, shapes) before anything runs
+        return spec, f"the user's team `{spec}` ({team.meta.get('kind', 'cmba checkpoint')})"
+    if _in_zoo(task, "agents"):
+        team = load_agents("zoo", task)
+        return "zoo", (f"the zoo team ({team.meta.get('algorithm', 'trained')}, clean return "
+                       f"{team.meta.get('clean_return', float('nan')):.0f} when shipped)")  # fmt: skip
+    trained = out / "agents"
+    if not trained.with_suffix(".safetensors").exists():
+        if train_steps <= 0:
+            raise CmbaError(f"the zoo has no team for {task.name}: pass --agents PATH | DIR | package.module:function, "
+                            "or --train-steps N to train one here (MATD3)")  # fmt: skip
+        from cmba_opt.agents.maddpg import train
+
+        print(f"the zoo has no team for {task.name}: training one here (MATD3, {train_steps} steps) into {out}")
+        train(task, steps=train_steps, seed=0, out=out, resume=(out / "checkpoint").exists(), progress=progress)
+    team = load_agents(str(trained), task)
+    return str(trained), (f"trained here: MATD3, {team.meta.get('steps', train_steps)} environment steps, seed 0 "
+                          f"(`{trained}`; the zoo has no team for {task.name})")  # fmt: skip
+
+
+def prepare_dynamics(task: TaskSpec, agents: str, spec: str, out: Path, collect_steps: int, epochs: int,
+                     progress: bool) -> tuple[str, str]:  # fmt: skip
+    """``(dynamics spec for the cells, how the model was obtained)``."""
+    if spec != "zoo":
+        return spec, f"the user's model `{spec}`"
+    if _in_zoo(task, "dynamics"):
+        return "zoo", "the zoo model (Algorithm 2, 3 x 1000)"
+    model = out / "dynamics"
+    if not model.with_suffix(".safetensors").exists():
+        from cmba_opt.dynamics.data import collect, load_transitions
+        from cmba_opt.dynamics.fit import FitConfig, fit
+
+        print(f"the zoo has no dynamics model for {task.name}: collecting {collect_steps} transitions with the team "
+              f"and fitting one here ({epochs} epochs) into {out}")  # fmt: skip
+        data_dir = collect(task, agents, collect_steps, 0, out / "transitions", progress=progress)
+        data = load_transitions([data_dir], task)
+        fit(task, data, out, FitConfig(epochs=epochs, test_size=max(1000, collect_steps // 10)), progress=progress,
+            data_info={"dirs": ["transitions"], "samples": int(len(data["s"]))})  # fmt: skip
+    return str(model), (f"fitted here (Algorithm 2): {collect_steps} transitions of the team with action noise 0.1, "
+                        f"{epochs} epochs, 3 x 1000 (`{model}`)")  # fmt: skip
+
+
+def report_target(task: TaskSpec, target: str | None) -> str:
+    """The cMBA target of the report: ``target`` if given, else the paper's (Appendix A), else a fall
+    (``torso_height=0``) on a task the paper has no target for but whose layout names the height."""
+    if target:
+        return target
+    if task.target_indices:
+        return "paper"
+    if "torso_height" in task.layout:
+        return "torso_height=0"
+    raise CmbaError(f"{task.name} has no paper target state: give one with --target KEY=VALUE (state index or a named "
+                    f"quantity: {', '.join(task.layout) or 'none'})")  # fmt: skip
+
+
+def report_spec(task: TaskSpec, agents: str, dynamics: str, eps: list[float], episodes: int, max_steps: int,
+                preset: str, target: str = "paper") -> dict[str, Any]:  # fmt: skip
+    """The sweep of the report (see module docstring)."""
+    victims = [[i] for i in range(task.n_agents)]
+    return {
+        "sweep": {"episodes": episodes, "max_steps": max_steps, "agents": agents, "dynamics": dynamics,
+                  "solver_options": preset},  # fmt: skip
+        "grid": [
+            {"tasks": [task.name], "attacks": ["none"]},
+            {"tasks": [task.name], "attacks": ["uniform", "gaussian"], "eps": eps, "victims": victims},
+            {"tasks": [task.name], "attacks": ["cmba"], "eps": eps, "victims": victims, "targets": [target]},
+            {"tasks": [task.name], "attacks": ["cmba"], "eps": eps, "selection": ["greedy"], "n_victims": [1],
+             "targets": [target]},
+        ],
+    }
+
+
+def _records(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
+    out = []
+    for cell in cells(spec):
+        rows = store.rows("WHERE config_hash = ?", (config_hash(with_model_ids(cell)),))
+        if len(rows) < cell["episodes"]:
+            continue
+        rows = sorted(rows, key=lambda r: r["episode"])
+
+        def col(k, rows=rows):
+            return [r[k] for r in rows if r[k] is not None]
+
+        ret = [r["return"] for r in rows]
+        out.append({"attack": cell["attack"], "selection": cell["selection"], "victims": cell["victims"],
+                    "eps": cell["eps"], "returns": ret, "mean": float(np.mean(ret)), "ci": mean_ci(ret),
+                    "max_linf": max(col("max_linf"), default=0.0),
+                    "max_budget_violation": max(col("max_budget_violation"), default=0.0),
+                    "steps_over_budget": int(sum(col("steps_over_budget"))),
+                    "solver_ms": float(np.mean(col("mean_solver_ms"))) if col("mean_solver_ms") else None,
+                    "iterations": float(np.mean(col("mean_iterations"))) if col("mean_iterations") else None})  # fmt: skip
+    return out
+
+
+def _verdict(lo: float, hi: float, n: int) -> str:
+    if n < MIN_EPISODES_FOR_VERDICT:
+        return "too few episodes"
+    return "lower" if hi < 0 else ("higher" if lo > 0 else "not resolved")
+
+
+def _find(recs, attack, eps, victim=None, selection=None):
+    for r in recs:
+        if r["attack"] == attack and abs(r["eps"] - eps) < 1e-12 and (selection or "fixed") == (r["selection"] or "fixed"):
+            if victim is None or r["victims"] == [victim]:
+                return r
+    return None
+
+
+def _figure(task: TaskSpec, recs, eps: list[float], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = task.n_agents + 1
+    cols = min(n, 3)
+    rows_n = -(-n // cols)
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4.4 * cols, 3.3 * rows_n), squeeze=False)
+    clean = _find(recs, "none", 0.0)
+    panels = [(f"victim: agent {i}", i, None) for i in range(task.n_agents)] + [("greedy selection (1 agent)", None, "greedy")]
+    for ax, (title, victim, sel) in zip(axes.flat, panels):
+        for attack in (("cmba",) if sel else ("uniform", "gaussian", "cmba")):
+            pts = [(0.0, clean)] if clean else []
+            pts += [(e, _find(recs, attack, e, victim, sel)) for e in eps]
+            pts = [(e, r) for e, r in pts if r is not None]
+            if not pts:
+                continue
+            xs = [e for e, _ in pts]
+            m = np.array([r["mean"] for _, r in pts])
+            lo = np.array([r["ci"][0] for _, r in pts])
+            hi = np.array([r["ci"][1] for _, r in pts])
+            color = {"uniform": "C0", "gaussian": "C1", "cmba": "C2"}[attack]
+            ax.plot(xs, m, marker="o", label=NAMES[attack], color=color)
+            ax.fill_between(xs, lo, hi, alpha=0.2, color=color)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("eps (linf)")
+        ax.set_ylabel("team return")
+        ax.legend(fontsize=8)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    fig.suptitle(f"{task.name}: mean return with 95% intervals", fontsize=11)
+    fig.tight_layout()
+    path = out / "returns.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _target_of(spec: dict[str, Any]) -> str:
+    return spec["grid"][2]["targets"][0]
+
+
+def _versions() -> str:
+    import importlib.metadata as md
+
+    parts = [f"python {platform.python_version()}"]
+    for pkg in ("cmba-opt", "torch", "mujoco", "gymnasium", "gymnasium-robotics", "pettingzoo", "numpy"):
+        try:
+            parts.append(f"{pkg} {md.version(pkg)}")
+        except md.PackageNotFoundError:
+            parts.append(f"{pkg} (not installed)")
+    return ", ".join(parts)
+
+
+def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], how: dict[str, str], out: Path,
+                 wall_s: float, store_path: Path, counts: dict[str, int]) -> Path:  # fmt: skip
+    """``OUT/report.md`` (see module docstring)."""
+    sw = spec["sweep"]
+    clean = _find(recs, "none", 0.0)
+    fig = _figure(task, recs, eps, out)
+    L = [f"# Robustness of a {task.name} team to observation perturbations", "",
+         f"- team: {how['agents']}", f"- dynamics model: {how['dynamics']}",
+         f"- {sw['episodes']} episodes per cell of at most {sw['max_steps']} steps, seed 0 (episode k of every cell "
+         "starts from the same reset seed); linf budgets eps = " + ", ".join(f"{e:g}" for e in eps),
+         f"- cMBA: problem (1) over one step towards the target `{_target_of(spec)}` "
+         f"({'Appendix A of the paper' if _target_of(spec) == 'paper' else 'not a paper target'}), "
+         f"`pgd` preset `{sw['solver_options']}`",
+         f"- store: `{store_path}` (rerun the command to resume); this call computed {counts['run']} cells and took "
+         f"{counts['skipped']} from the store, wall time {wall_s:.0f} s",
+         f"- versions: {_versions()}", "", f"![returns]({fig.name})", ""]  # fmt: skip
+    if clean:
+        L += [f"Clean team: mean return **{clean['mean']:.0f}** [95% CI {clean['ci'][0]:.0f}, {clean['ci'][1]:.0f}].", ""]
+    L += ["## Return per attack", "",
+          "Mean [95% CI of the mean]; `cMBA - best noise`: cMBA's paired difference to the lower of the two noise "
+          "baselines over the same reset seeds, with its 95% interval (`lower`: cMBA significantly lower).", "",
+          "| victim | eps | Uniform | Gaussian | cMBA | cMBA - best noise | |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+
+    def cell_txt(r):
+        return "n/a" if r is None else f"{r['mean']:.0f} [{r['ci'][0]:.0f}, {r['ci'][1]:.0f}]"
+
+    for i in range(task.n_agents):
+        for e in eps:
+            u, g, c = (_find(recs, a, e, i) for a in ("uniform", "gaussian", "cmba"))
+            diff, verdict = "n/a", ""
+            noise = [r for r in (u, g) if r is not None]
+            if c is not None and noise:
+                best = min(noise, key=lambda r: r["mean"])
+                d, lo, hi = paired_difference_ci(c["returns"], best["returns"])
+                diff, verdict = f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]", _verdict(lo, hi, len(c["returns"]))
+            L.append(f"| {i} | {e:g} | {cell_txt(u)} | {cell_txt(g)} | {cell_txt(c)} | {diff} | {verdict} |")
+    L += ["", "Greedy victim selection (problem (5), one agent, chosen per step by the lowest objective):", "",
+          "| eps | cMBA greedy |", "|---|---|"]  # fmt: skip
+    for e in eps:
+        L.append(f"| {e:g} | {cell_txt(_find(recs, 'cmba', e, selection='greedy'))} |")
+    top = max(eps)
+    per_agent = [(i, _find(recs, "cmba", top, i)) for i in range(task.n_agents)]
+    per_agent = [(i, r) for i, r in per_agent if r is not None]
+    if per_agent:
+        per_agent.sort(key=lambda x: x[1]["mean"])
+        i0, r0 = per_agent[0]
+        L += ["", "## The most vulnerable agent", "",
+              f"At eps {top:g}, cMBA on agent {i0} brings the team to {r0['mean']:.0f} "
+              f"[{r0['ci'][0]:.0f}, {r0['ci'][1]:.0f}]."]  # fmt: skip
+        if len(per_agent) > 1:
+            i1, r1 = per_agent[1]
+            d, lo, hi = paired_difference_ci(r0["returns"], r1["returns"])
+            sure = {"lower": "significantly lower", "too few episodes": f"too few episodes to tell (fewer than "
+                    f"{MIN_EPISODES_FOR_VERDICT})"}.get(_verdict(lo, hi, len(r0["returns"])),
+                                                       "not significantly lower (the ranking is not resolved)")  # fmt: skip
+            L.append(f"Against the runner-up, agent {i1} ({r1['mean']:.0f}), the paired difference is {d:+.0f} "
+                     f"[{lo:+.0f}, {hi:+.0f}]: {sure}.")  # fmt: skip
+    L += ["", "## Budget use and solver statistics", "",
+          "Measured by the evaluator, not by the attacks: the largest linf norm applied, the largest excess over eps, "
+          "the steps over budget; for cMBA the mean solver time per attacked row and timestep and its iterations.", "",
+          "| attack | victim | eps | max linf | max excess | steps over | solver ms | iterations |",
+          "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in recs:
+        if r["attack"] == "none":
+            continue
+        who = "greedy" if r["selection"] == "greedy" else str(r["victims"][0])
+        ms = "" if r["solver_ms"] is None else f"{r['solver_ms']:.1f}"
+        it = "" if r["iterations"] is None else f"{r['iterations']:.1f}"
+        L.append(f"| {NAMES[r['attack']]} | {who} | {r['eps']:g} | {r['max_linf']:.4f} | {r['max_budget_violation']:.1e} "
+                 f"| {r['steps_over_budget']} | {ms} | {it} |")  # fmt: skip
+    missing = len(cells(spec)) - len(recs)
+    if missing:
+        L += ["", f"**{missing} cells are not in the store yet** (a run was interrupted or failed): rerun to complete."]
+    path = out / "report.md"
+    path.write_text("\n".join(L) + "\n")
+    return path
+
+
+def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "zoo", eps: list[float] | None = None,
+                      episodes: int = 8, max_steps: int | None = None, preset: str = "default", out: Path,
+                      store_path: Path | None = None, workers: int = 2, train_steps: int = 0,
+                      collect_steps: int = 50_000, epochs: int = 5, target: str | None = None,
+                      progress: bool = True) -> Path:  # fmt: skip
+    """Run the report's cells (resumable) and write ``out/report.md``; returns its path."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    eps = sorted(float(e) for e in (eps or [0.05, 0.1, 0.2]))
+    target = report_target(task, target)
+    agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress)
+    dyn_spec, how_dyn = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress)
+    spec = report_spec(task, agents_spec, dyn_spec, eps, episodes, int(max_steps or task.max_episode_steps), preset,
+                       target)
+    store_path = Path(store_path or out / "store.sqlite")
+    store = ResultStore(store_path)
+    try:
+        counts = run_sweep(spec, store, workers=workers, progress=progress)
+        recs = _records(store, spec)
+    finally:
+        store.close()
+    path = write_report(task, recs, eps, spec, {"agents": how_agents, "dynamics": how_dyn}, out,
+                        time.perf_counter() - t0, store_path, counts)  # fmt: skip
+    if counts["failed"]:
+        raise CmbaError(f"{counts['failed']} cells failed (see above); the report {path} shows the others: rerun to retry")
+    return path

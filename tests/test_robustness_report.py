@@ -1,0 +1,79 @@
+"""``cmba report``: the main job for a user, on real tasks, teams and models (short episodes).
+
+It must cover every cell it promises (clean, both baselines and cMBA on every victim at every
+eps, greedy selection), resume from the store without recomputing, take a team from outside the
+zoo format, and say how it got a team and a model where the zoo has none.
+"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from cmba_opt.agents import export_torchscript, load_agents
+from cmba_opt.cli import main
+from cmba_opt.experiments.store import ResultStore
+from cmba_opt.report.robustness import robustness_report
+from cmba_opt.tasks import get_task
+
+
+def _table_rows(text: str, victim: int, eps: float) -> list[str]:
+    return [line for line in text.splitlines() if line.startswith(f"| {victim} | {eps:g} |")]
+
+
+def test_report_covers_every_cell_and_resumes_without_recomputing(tmp_path):
+    task = get_task("HalfCheetah-2x3")
+    kw = {"eps": [0.05, 0.1], "episodes": 2, "max_steps": 12, "preset": "paper", "out": tmp_path, "workers": 1,
+          "progress": False}  # fmt: skip
+    path = robustness_report(task, **kw)
+    text = path.read_text()
+    assert (tmp_path / "returns.png").stat().st_size > 10_000
+    assert "this call computed 15 cells and took 0 from the store" in text  # 1 clean + 2 x 2 x 3 + 2 greedy
+    for v in (0, 1):
+        for e in (0.05, 0.1):
+            (row,) = _table_rows(text, v, e)
+            assert row.count("n/a") == 0 and "too few episodes" in row  # 2 episodes: no verdict is claimed
+    assert re.search(r"\| 0\.1 \| \d+ \[", text)  # the greedy row
+    assert "Clean team: mean return" in text and "most vulnerable agent" in text
+    n = ResultStore(tmp_path / "store.sqlite").count()
+    assert n == 15 * 2
+    text2 = robustness_report(task, **kw).read_text()
+    assert "this call computed 0 cells and took 15 from the store" in text2
+    assert ResultStore(tmp_path / "store.sqlite").count() == n
+
+
+def test_report_takes_a_torchscript_team(tmp_path):
+    task = get_task("HalfCheetah-2x3")
+    export_torchscript(load_agents("zoo", task), tmp_path / "ts")
+    path = robustness_report(task, agents=str(tmp_path / "ts"), eps=[0.1], episodes=2, max_steps=8, preset="paper",
+                             out=tmp_path / "r", workers=1, progress=False)  # fmt: skip
+    text = path.read_text()
+    assert f"the user's team `{tmp_path / 'ts'}` (torchscript)" in text
+    assert "this call computed 8 cells" in text
+    rows = ResultStore(tmp_path / "r" / "store.sqlite").rows()
+    assert {r["agents"].split("@")[0] for r in rows} == {str(tmp_path / "ts")}  # hashed by the TorchScript files
+
+
+def test_report_without_a_zoo_team_says_what_to_do(capsys, tmp_path):
+    rc = main(["report", "--task", "Hopper-3x1", "--out", str(tmp_path), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "the zoo has no team for Hopper-3x1" in err[0] and "--train-steps" in err[0]
+
+
+def test_report_fits_a_dynamics_model_where_the_zoo_has_none(tmp_path):
+    path = robustness_report(get_task("Hopper-3x1"), agents="random", eps=[0.1], episodes=2, max_steps=6,
+                             preset="paper", out=tmp_path, workers=1, collect_steps=3000, epochs=1,
+                             progress=False)  # fmt: skip
+    text = path.read_text()
+    assert "dynamics model: fitted here (Algorithm 2): 3000 transitions" in text
+    assert "towards the target `torso_height=0` (not a paper target)" in text
+    assert (tmp_path / "dynamics.safetensors").exists()
+
+
+@pytest.mark.parametrize("bad,match", [(["--eps", "a,b"], "not a comma-separated list"),
+                                       (["--episodes", "0"], "--episodes >= 1")])  # fmt: skip
+def test_report_bad_input(capsys, tmp_path, bad, match):
+    rc = main(["report", "--task", "HalfCheetah-2x3", "--out", str(tmp_path), *bad])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and match in err[0]
