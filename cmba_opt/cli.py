@@ -387,7 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--task", required=True)
     e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint | DIR of TorchScript "
                    "agent_{i}.pt | PATTERN with {i} | package.module:function (default zoo)")
-    e.add_argument("--attack", default="none", help="none | uniform | gaussian | uniform-raw | gaussian-raw | cmba | adversarial-policy")
+    e.add_argument("--attack", default="none",
+                   help="none | uniform | gaussian | uniform-raw | gaussian-raw | cmba | adversarial-policy | mad")
     e.add_argument("--solver", default="pgd", help="cmba solver backend: pgd | casadi | miqp (default pgd)")
     e.add_argument("--selection", default="fixed", help="cmba victim selection: fixed | random | greedy | learned | exact")
     e.add_argument("--n-victims", type=int, default=None, help="victims per step for random/greedy/learned/exact")

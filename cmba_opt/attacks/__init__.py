@@ -20,7 +20,7 @@ __all__ = [
     "victim_mask",
 ]
 
-ATTACKS = ("none", "uniform", "gaussian", "uniform-raw", "gaussian-raw", "cmba", "adversarial-policy")
+ATTACKS = ("none", "uniform", "gaussian", "uniform-raw", "gaussian-raw", "cmba", "adversarial-policy", "mad")
 
 
 def make_attack(
@@ -81,4 +81,10 @@ def make_attack(
         adv = load_adversary(adversary, task, agent=victims[0])
         return AdversarialPolicyAttack(task, team, adv, eps, norm, victims=victims, budget=budget,
                                        **(attack_options or {}))  # fmt: skip
+    if name == "mad":
+        from cmba_opt.attacks.mad import MADAttack
+
+        if team is None:
+            raise CmbaError("the mad attack needs the team (the victims' policies)")
+        return MADAttack(task, team, eps, norm, victims=victims, budget=budget, **(attack_options or {}))
     raise CmbaError(f"unknown attack {name!r}: choose one of {', '.join(ATTACKS)}")

@@ -35,7 +35,7 @@ def label(cell: dict[str, Any], n_agents: int) -> str:
     who = f"agent {victims[0]}" if len(victims) == 1 else (
         f"{len(victims)} agents" if len(victims) == n_agents else "agents " + ",".join(map(str, victims)))
     name = {"uniform": "Uniform noise", "gaussian": "Gaussian noise", "cmba": "cMBA",
-            "adversarial-policy": "Lin et al. (2020)"}.get(attack, attack)  # fmt: skip
+            "adversarial-policy": "Lin et al. (2020)", "mad": "MAD"}.get(attack, attack)  # fmt: skip
     return f"{name} ({who})"
 
 

@@ -1,0 +1,97 @@
+"""MAD, the maximal action difference attack of Zhang et al. (2020), on the victims of a c-MARL team.
+
+Zhang et al. ("Robust deep reinforcement learning against adversarial perturbations on state
+observations", NeurIPS 2020) perturb a single agent's observation to push its policy as far as the
+budget allows from what it would do on the clean observation, with no model of the environment
+and no critic. For the deterministic actors of a c-MARL team the divergence is the squared
+distance of the actions, summed over the victims ``V``:
+
+    max_{dx in C}  D(dx) = sum_{i in V} || pi_i(o_i + dx_i) - pi_i(o_i) ||_2^2        (C = C_t^p)
+
+``D`` has its minimum, and a zero gradient, at ``dx = 0``, so the ascent starts from random points
+(their SGLD starts from noise too): ``restarts`` starts per row drawn from the cell's generator,
+vertices ``eps * sign(u)`` and uniform points alternating, each run for ``steps`` projected
+steps ``y_{k+1} = proj_C(y_k + alpha_k D(grad D(y_k)))`` with the steepest direction of the budget
+norm (``sign`` for linf, as FGSM/PGD), ``alpha = step * eps`` decayed by a cosine, the exact
+projection of :class:`~cmba_opt.formulations.sets.ConstraintSet` after every step and the best
+iterate of all starts kept (:func:`cmba_opt.solvers.pgd.descend` on ``-D``). The step's
+``objective`` is ``D`` at the answer, measured on the float32 input the evaluator feeds the agents.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
+from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.sets import ConstraintSet
+from cmba_opt.solvers.pgd import UPDATES, Direction, descend
+from cmba_opt.tasks import TaskSpec
+
+OPTIONS: dict[str, Any] = {"steps": 30, "restarts": 8, "update": "steepest", "step": 0.2, "schedule": "cosine"}
+
+
+class MADAttack(Attack):
+    """See module docstring."""
+
+    name = "mad"
+
+    def __init__(self, task: TaskSpec, team, eps: float, norm: object = "inf", *, victims: tuple[int, ...] = (0,),
+                 budget: str = "shared", **options: Any) -> None:  # fmt: skip
+        super().__init__(task, eps=eps, norm=norm, budget=budget)
+        if not getattr(team, "differentiable", True):
+            raise CmbaError("MAD ascends the victims' policies and this team's actions carry no gradient (a detached "
+                            "or non-torch policy): use the uniform or gaussian attacks")  # fmt: skip
+        unknown = set(options) - set(OPTIONS)
+        if unknown:
+            raise CmbaError(f"mad has no option {sorted(unknown)[0]!r}; its options are {', '.join(OPTIONS)}")
+        self.options = {**OPTIONS, **options}
+        if self.options["update"] not in UPDATES:
+            raise CmbaError(f"mad option update={self.options['update']!r} is not one of {UPDATES}")
+        if int(self.options["steps"]) < 0 or int(self.options["restarts"]) < 1 or float(self.options["step"]) <= 0:
+            raise CmbaError(f"mad needs steps >= 0, restarts >= 1 and step > 0, got {self.options}")
+        self.team = team
+        self.victims = task.check_victims(victims)
+
+    def deviation(self, obs: np.ndarray, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``D(dx)`` per row: the squared change of the victims' actions (float32 inputs, as the evaluator's)."""
+        o = torch.as_tensor(obs, dtype=torch.float64)
+        o = o if rows is None else o[rows]
+        with torch.no_grad():
+            clean = self.team(o.to(torch.float32))
+        act = self.team((o + dx).to(torch.float32))
+        cols = [c for i in self.victims for c in range(self.task.act_slices[i].start, self.task.act_slices[i].stop)]
+        return (act[:, cols] - clean[:, cols]).pow(2).sum(-1)
+
+    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+        t0 = time.perf_counter()
+        B, D = obs.shape
+        S, opts = int(self.options["restarts"]), self.options
+        mask = victim_mask(self.task, self.victims, B)
+        reps = np.tile(obs, (S, 1))
+        cset = ConstraintSet.build(reps, self._obs_low, self._obs_high, self.eps, self.norm, np.tile(mask, (S, 1)),
+                                   self.task.obs_dims, self.budget)  # fmt: skip
+        u = rng.uniform(-1.0, 1.0, size=(S, B, D))
+        u[0::2] = np.sign(u[0::2])  # vertices and uniform points alternating
+        y0 = cset.project(torch.as_tensor((u * self.eps).reshape(S * B, D)))
+        base = torch.arange(B).repeat(S)
+
+        def neg(y: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+            return -self.deviation(obs, y, base if rows is None else base[rows])
+
+        best, best_f = descend(neg, cset, y0, int(opts["steps"]), (float(opts["step"]) * cset.eps).reshape(-1, 1),
+                               Direction(opts["update"], cset.norm, y0.shape), schedule=opts["schedule"],
+                               best=torch.zeros_like(y0), best_f=torch.zeros(S * B, dtype=torch.float64))  # fmt: skip
+        pick = best_f.reshape(S, B).argmin(0)
+        dx = best.reshape(S, B, D)[pick, torch.arange(B)]
+        with torch.no_grad():
+            dev = self.deviation(obs, dx).double().numpy()
+        ms = 1000.0 * (time.perf_counter() - t0) / B
+        return AttackStep(dx.numpy(), mask, dev, {"solver_ms": np.full(B, ms)})
+
+    def config(self) -> dict[str, Any]:
+        return {**super().config(), "victims": list(self.victims), "options": dict(self.options)}

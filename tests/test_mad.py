@@ -1,0 +1,52 @@
+"""MAD (Zhang et al. 2020) on the shipped team: feasible, at least as strong as its random starts,
+never weaker than no perturbation, deterministic, and a real decrease of the team's return."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cmba_opt.agents import load_agents
+from cmba_opt.attacks import make_attack
+from cmba_opt.errors import CmbaError
+from cmba_opt.evaluation import evaluate
+from cmba_opt.experiments.gap import sample_states
+from cmba_opt.tasks import get_task
+
+
+@pytest.mark.parametrize("norm,eps", [("inf", 0.1), (2, 0.3), (1, 0.5)])
+def test_mad_is_feasible_and_beats_its_starts(norm, eps):
+    task = get_task("Ant-4x2")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 24, seed=0, episodes=1)
+    attack = make_attack("mad", task, eps=eps, norm=norm, victims=(1, 2), team=team)
+    step = attack.perturb(obs, st, np.random.default_rng(0))
+    cset = attack.constraint_set(obs, step.victims)
+    assert bool(cset.is_feasible(torch.as_tensor(step.dx)).all())
+    dev = attack.deviation(obs, torch.as_tensor(step.dx)).double().numpy()
+    np.testing.assert_array_equal(dev, step.objective)
+    # no start of the ascent, nor dx = 0, deviates more than the answer
+    no_steps = make_attack("mad", task, eps=eps, norm=norm, victims=(1, 2), team=team, attack_options={"steps": 0})
+    start = no_steps.perturb(obs, st, np.random.default_rng(0)).objective
+    assert np.all(step.objective >= start) and np.all(step.objective >= 0)
+    assert step.objective.mean() > 1.5 * start.mean()
+    again = attack.perturb(obs, st, np.random.default_rng(0))
+    np.testing.assert_array_equal(again.dx, step.dx)  # one path twice: exact
+
+
+def test_mad_lowers_the_return_more_than_uniform_noise():
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    res = {n: evaluate(task, team, make_attack(n, task, eps=0.1, victims=(0,), team=team), episodes=4, seed=0,
+                       max_steps=100).returns for n in ("uniform", "mad")}  # fmt: skip
+    assert res["mad"].mean() < res["uniform"].mean() - 30
+
+
+def test_mad_bad_options():
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    with pytest.raises(CmbaError, match="mad has no option 'stepz'"):
+        make_attack("mad", task, eps=0.1, team=team, attack_options={"stepz": 1})
+    with pytest.raises(CmbaError, match="needs the team"):
+        make_attack("mad", task, eps=0.1)
