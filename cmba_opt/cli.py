@@ -92,12 +92,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     eps = check_eps(args.eps)
     norm = parse_norm(args.norm)
     victims = task.check_victims(_victims(args.victims))
-    team = load_agents(args.agents, task, seed=args.seed)
+    team = load_agents(args.agents, task, seed=args.seed, device=args.device)
     dynamics = None
     if args.attack == "cmba":
         from cmba_opt.dynamics import load_dynamics
 
-        dynamics = load_dynamics(args.dynamics, task)
+        dynamics = load_dynamics(args.dynamics, task, device=args.device)
     solver_options = _solver_options(args.solver_options)
     attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
                          dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
@@ -179,6 +179,7 @@ def cmd_train_agents(args: argparse.Namespace) -> int:
         resume=args.resume,
         progress=not args.no_progress,
         time_limit_s=args.time_limit,
+        device=args.device,
     )
     print(f"final team: {path}")
     return 0
@@ -191,7 +192,8 @@ def cmd_train_adversary(args: argparse.Namespace) -> int:
     task = get_task(args.task, agent_obsk=args.obsk)
     if not args.ship_only:
         path = train(task, agent=args.agent, steps=args.steps, seed=args.seed, out=Path(args.out), resume=args.resume,
-                     team=args.team, progress=not args.no_progress, time_limit_s=args.time_limit)  # fmt: skip
+                     team=args.team, progress=not args.no_progress, time_limit_s=args.time_limit,
+                     device=args.device)  # fmt: skip
         print(f"best adversary: {path}")
     if args.ship or args.ship_only:
         print(json.dumps(ship(task, Path(args.out)), indent=1))
@@ -204,7 +206,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
     task = get_task(args.task)
     out = collect(task, args.policy, args.steps, args.seed, Path(args.out), action_noise=args.action_noise,
-                  progress=not args.no_progress)  # fmt: skip
+                  progress=not args.no_progress, device=args.device)  # fmt: skip
     print(f"transitions in {out}")
     return 0
 
@@ -222,7 +224,8 @@ def cmd_train_dynamics(args: argparse.Namespace) -> int:
                     predict_delta=not args.absolute, target_weight=args.target_weight,
                     lr_decay=args.lr_decay, init=args.init, **({"lrs": tuple(args.lrs)} if args.lrs else {}))  # fmt: skip
     info = {"dirs": [portable_path(d) for d in dirs], "samples": int(len(data["s"])), "limit_per_dir": args.limit}
-    model = fit(task, data, Path(args.out), cfg, resume=args.resume, progress=not args.no_progress, data_info=info)
+    model = fit(task, data, Path(args.out), cfg, resume=args.resume, progress=not args.no_progress, data_info=info,
+                device=args.device)  # fmt: skip
     print(json.dumps({"task": task.name, "selected": model.meta.get("selected"), **model.meta["holdout_errors"]}))
     return 0
 
@@ -243,7 +246,7 @@ def cmd_dynamics_report(args: argparse.Namespace) -> int:
                 models[stem] = str(ZOO_DIR / task.name / stem)
     rows = {}
     for label, spec in models.items():
-        m = load_dynamics(spec, task)
+        m = load_dynamics(spec, task, device=args.device)
         rows[label] = {"selected": m.meta.get("selected"), "train_samples": m.meta.get("train_samples"),
                        **prediction_errors(m, test, task)}  # fmt: skip
     if args.json:
@@ -273,8 +276,8 @@ def cmd_gap(args: argparse.Namespace) -> int:
         options = json.loads(args.options) if args.options else {}
     except json.JSONDecodeError as exc:
         raise CmbaError(f"--options is not JSON ({exc.msg}); e.g. '{{\"pgd\": {{\"steps\": 30}}}}'") from None
-    team = load_agents(args.agents, task)
-    dyn = load_dynamics(args.dynamics, task)
+    team = load_agents(args.agents, task, device=args.device)
+    dyn = load_dynamics(args.dynamics, task, device=args.device)
     backends = args.backends.split(",") if args.backends else None
     out = run_gap(task, team, dyn, states=args.states, eps=eps, norm=norm, victims=args.victims, seed=args.seed,
                   backends=backends, options=options, reference=not args.no_reference)  # fmt: skip
@@ -313,7 +316,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     summary = reproduce(args.name, episodes=args.episodes, quick=args.quick, out_dir=args.out, db=args.db,
                         workers=args.workers, progress=not args.no_progress, tasks=tasks,
                         batch_rows=args.batch_rows, run=not args.report_only, horizon=args.horizon,
-                        preset=args.solver_options)  # fmt: skip
+                        preset=args.solver_options, device=args.device)  # fmt: skip
     keep = {k: v for k, v in summary.items() if k not in ("rows", "results")}
     print(json.dumps(keep, default=str))
     return 0
@@ -333,7 +336,7 @@ def cmd_report(args: argparse.Namespace) -> int:
                              episodes=args.episodes, max_steps=args.max_steps, preset=args.solver_options,
                              out=args.out, store_path=args.db, workers=args.workers, train_steps=args.train_steps,
                              collect_steps=args.collect_steps, epochs=args.epochs, target=args.target,
-                             progress=not args.no_progress)  # fmt: skip
+                             progress=not args.no_progress, device=args.device)  # fmt: skip
     print(f"report: {path}")
     return 0
 
@@ -343,6 +346,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from cmba_opt.experiments.sweep import load_spec, run_sweep
 
     spec = load_spec(args.spec)
+    if args.device != "cpu" or "device" not in spec.get("sweep", {}):
+        spec.setdefault("sweep", {})["device"] = args.device
     store = ResultStore(args.db)
     try:
         counts = run_sweep(spec, store, executor=args.executor, workers=args.workers, progress=not args.no_progress,
@@ -372,8 +377,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _device_parent() -> argparse.ArgumentParser:
+    """``--device``, on every command that runs torch."""
+    d = argparse.ArgumentParser(add_help=False)
+    d.add_argument("--device", default="cpu", help="torch device: cpu (default), cuda, cuda:N or mps")
+    return d
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cmba", description="Model-based adversarial attacks on cooperative multi-agent MuJoCo agents.")
+    device = _device_parent()
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: small batches, two jobs side by side)")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -383,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=cmd_tasks)
 
-    e = sub.add_parser("evaluate", help="run episodes under an attack and report returns and budget use")
+    e = sub.add_parser("evaluate", parents=[device], help="run episodes under an attack and report returns and budget use")
     e.add_argument("--task", required=True)
     e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint | DIR of TorchScript "
                    "agent_{i}.pt | PATTERN with {i} | package.module:function (default zoo)")
@@ -422,7 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--write", action="store_true", help="write cmba_opt/data/bounds/<task>.json")
     b.set_defaults(func=cmd_bounds)
 
-    tr = sub.add_parser("train-agents", help="train c-MARL agents with MADDPG (TD3 refinements)")
+    tr = sub.add_parser("train-agents", parents=[device], help="train c-MARL agents with MADDPG (TD3 refinements)")
     tr.add_argument("--task", required=True)
     tr.add_argument("--steps", type=int, default=1_000_000)
     tr.add_argument("--seed", type=int, default=0)
@@ -435,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-progress", action="store_true")
     tr.set_defaults(func=cmd_train_agents)
 
-    ta = sub.add_parser("train-adversary", help="train an adversarial policy for one agent's seat (Lin et al. 2020)")
+    ta = sub.add_parser("train-adversary", parents=[device], help="train an adversarial policy for one agent's seat (Lin et al. 2020)")
     ta.add_argument("--task", required=True)
     ta.add_argument("--agent", type=int, default=0, help="the seat the adversary takes (default 0)")
     ta.add_argument("--steps", type=int, default=1_000_000)
@@ -450,7 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--no-progress", action="store_true")
     ta.set_defaults(func=cmd_train_adversary)
 
-    c = sub.add_parser("collect", help="collect transitions for the dynamics model (Algorithm 2)")
+    c = sub.add_parser("collect", parents=[device], help="collect transitions for the dynamics model (Algorithm 2)")
     c.add_argument("--task", required=True)
     c.add_argument("--policy", default="zoo", help="zoo | random | PATH of a team checkpoint")
     c.add_argument("--steps", type=int, required=True)
@@ -460,7 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=cmd_collect)
 
-    d = sub.add_parser("train-dynamics", help="fit the dynamics model f_d on collected transitions")
+    d = sub.add_parser("train-dynamics", parents=[device], help="fit the dynamics model f_d on collected transitions")
     d.add_argument("--task", required=True)
     d.add_argument("--data", nargs="+", required=True, help="one or more directories made by `cmba collect`")
     d.add_argument("--out", required=True)
@@ -478,7 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-progress", action="store_true")
     d.set_defaults(func=cmd_train_dynamics)
 
-    r = sub.add_parser("dynamics-report", help="test error of a dynamics model next to the persistence baseline")
+    r = sub.add_parser("dynamics-report", parents=[device], help="test error of a dynamics model next to the persistence baseline")
     r.add_argument("--task", required=True)
     r.add_argument("--dynamics", default="zoo", help="zoo | PATH")
     r.add_argument("--samples", type=int, default=20_000, help="fresh held-out transitions (half zoo, half random)")
@@ -486,7 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_dynamics_report)
 
-    g = sub.add_parser("gap", help="optimality gaps of the solver backends on real states")
+    g = sub.add_parser("gap", parents=[device], help="optimality gaps of the solver backends on real states")
     g.add_argument("--task", required=True)
     g.add_argument("--states", type=int, default=200)
     g.add_argument("--eps", type=float, default=0.1)
@@ -502,7 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--json", action="store_true")
     g.set_defaults(func=cmd_gap)
 
-    sw = sub.add_parser("sweep", help="run a TOML sweep spec into a SQLite results store (resumable)")
+    sw = sub.add_parser("sweep", parents=[device], help="run a TOML sweep spec into a SQLite results store (resumable)")
     sw.add_argument("spec")
     sw.add_argument("--db", default="results.sqlite")
     sw.add_argument("--executor", default="local", choices=("local", "ray"))
@@ -515,7 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from cmba_opt.report.reproduce import NAMES
 
-    rp = sub.add_parser("reproduce", help="run one of the paper's experiments into the store and write its report")
+    rp = sub.add_parser("reproduce", parents=[device], help="run one of the paper's experiments into the store and write its report")
     rp.add_argument("name", choices=NAMES)
     rp.add_argument("--episodes", type=int, default=16)
     rp.add_argument("--quick", action="store_true", help="2 episodes of 30 steps into a store of its own (a smoke run)")
@@ -533,7 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 
-    rr = sub.add_parser("report", help="how robust is a team? attacks over an eps grid into a Markdown + PNG report")
+    rr = sub.add_parser("report", parents=[device], help="how robust is a team? attacks over an eps grid into a Markdown + PNG report")
     rr.add_argument("--task", required=True)
     rr.add_argument("--agents", default="zoo", help="zoo | PATH | DIR of TorchScript agent_{i}.pt | PATTERN with {i} | "
                     "package.module:function")
@@ -566,6 +579,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
         if args.threads < 1:
             raise CmbaError(f"--threads must be >= 1, got {args.threads}")
+        if getattr(args, "device", None) is not None:
+            from cmba_opt.device import resolve_device
+
+            args.device = str(resolve_device(args.device))  # an unavailable device is refused before any work
         import torch
 
         torch.set_num_threads(args.threads)

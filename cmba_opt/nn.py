@@ -108,9 +108,10 @@ class MLP(nn.Module):
         import casadi as ca
 
         params = [
-            (layer.weight.detach().double().numpy(), layer.bias.detach().double().numpy()) for layer in self.layers
+            (layer.weight.detach().cpu().double().numpy(), layer.bias.detach().cpu().double().numpy())
+            for layer in self.layers
         ]
-        h = (x - self.in_mean.double().numpy()) / self.in_std.double().numpy()
+        h = (x - self.in_mean.cpu().double().numpy()) / self.in_std.cpu().double().numpy()
         act = {
             "relu": lambda z: ca.fmax(z, 0),
             "tanh": ca.tanh,
@@ -126,7 +127,7 @@ class MLP(nn.Module):
         elif self.output_activation == "softmax":
             e = ca.exp(h - ca.mmax(h))
             h = e / ca.sum1(e)
-        return h * self.out_std.double().numpy() + self.out_mean.double().numpy()
+        return h * self.out_std.cpu().double().numpy() + self.out_mean.cpu().double().numpy()
 
 
 # -------------------------------------------------------------------- safetensors I/O
@@ -169,7 +170,7 @@ def save_models(
     tensors = {}
     for name, model in models.items():
         for key, value in model.state_dict().items():
-            tensors[f"{name}.{key}"] = value.detach().to(dtype).contiguous()
+            tensors[f"{name}.{key}"] = value.detach().to("cpu", dtype).contiguous()
     save_file(tensors, str(wpath))
     sidecar = {
         "format_version": FORMAT_VERSION,

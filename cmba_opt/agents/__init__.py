@@ -7,13 +7,20 @@ from pathlib import Path
 from cmba_opt.agents.outside import export_torchscript, is_outside_spec, load_outside
 from cmba_opt.agents.team import Team, make_actor
 from cmba_opt.agents.zoo import ZOO_DIR, zoo_path
+from cmba_opt.device import resolve_device
 from cmba_opt.errors import CmbaError
 from cmba_opt.tasks import TaskSpec
 
 __all__ = ["Team", "make_actor", "load_agents", "export_torchscript", "ZOO_DIR", "zoo_path"]
 
 
-def load_agents(spec: str, task: TaskSpec, seed: int = 0) -> Team:
+def load_agents(spec: str, task: TaskSpec, seed: int = 0, device: str | None = None) -> Team:
+    """The team of ``spec`` (see :func:`_load`) on ``device`` (default cpu: not moved)."""
+    team = _load(spec, task, seed)
+    return team if device in (None, "cpu") else team.to(resolve_device(device))
+
+
+def _load(spec: str, task: TaskSpec, seed: int) -> Team:
     """``random`` (untrained actors, weights from ``seed``), ``zoo`` (shipped), a checkpoint path, or a
     team trained elsewhere: a TorchScript directory or ``{i}`` pattern, or a factory
     ``package.module:function`` (:mod:`cmba_opt.agents.outside`)."""

@@ -177,11 +177,11 @@ class SeatActor(nn.Module):
 class AdversaryLearner(Learner):
     """:class:`~cmba_opt.agents.maddpg.Learner` with one actor for agent ``I`` and critics ``Q(s, a_I)``."""
 
-    def __init__(self, task: TaskSpec, cfg: TrainConfig, agent: int) -> None:
+    def __init__(self, task: TaskSpec, cfg: TrainConfig, agent: int, device=None) -> None:
         if cfg.actor_grad != "joint":  # with one learning actor the two gradients coincide; "maddpg" needs n actors
             raise CmbaError(f"the adversary trains one actor: actor_grad must be 'joint', got {cfg.actor_grad!r}")
         self.agent = int(agent)
-        super().__init__(task, cfg)
+        super().__init__(task, cfg, device)
 
     def _make_actors(self) -> nn.Module:
         return SeatActor(self.task, self.agent, self.cfg.hidden)
@@ -239,8 +239,8 @@ class AdversaryRole(TeamRole):
     def describe(self) -> dict[str, Any]:
         return {"role": "adversary", "agent": self.agent, "team": self.team_spec, "team_sha256": self.team_sha256}
 
-    def make_learner(self, cfg: TrainConfig) -> AdversaryLearner:
-        return AdversaryLearner(self.task, cfg, self.agent)
+    def make_learner(self, cfg: TrainConfig, device=None) -> AdversaryLearner:
+        return AdversaryLearner(self.task, cfg, self.agent, device)
 
     def env_action(self, action: np.ndarray, state: np.ndarray) -> np.ndarray:
         joint = self.frozen(state)
@@ -276,6 +276,7 @@ def train(
     team: str = "zoo",
     progress: bool = True,
     time_limit_s: float | None = None,
+    device: str | None = None,
 ) -> Path:
     """Train the adversary of agent ``agent`` against the frozen ``team`` (module docstring).
 
@@ -286,7 +287,7 @@ def train(
     frozen, sha = _team(task, team)
     role = AdversaryRole(task, agent, frozen, team, sha)
     return _train(task, steps=steps, seed=seed, out=Path(out), resume=resume, config=config or default_config(),
-                  progress=progress, time_limit_s=time_limit_s, role=role)  # fmt: skip
+                  progress=progress, time_limit_s=time_limit_s, role=role, device=device)  # fmt: skip
 
 
 def read_curve(curve_csv: Path) -> list[dict[str, float]]:

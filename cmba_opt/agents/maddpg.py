@@ -51,6 +51,7 @@ import torch
 from cmba_opt.agents.batched import BatchedActors, TwinCritic
 from cmba_opt.agents.replay import ReplayBuffer
 from cmba_opt.agents.team import Team
+from cmba_opt.device import resolve_device
 from cmba_opt.errors import CmbaError
 from cmba_opt.tasks import TaskSpec, get_task
 
@@ -102,12 +103,13 @@ class TrainConfig:
 class Learner:
     """Networks, optimisers and the update rule (module docstring)."""
 
-    def __init__(self, task: TaskSpec, cfg: TrainConfig):
+    def __init__(self, task: TaskSpec, cfg: TrainConfig, device: str | torch.device | None = None):
         self.task, self.cfg = task, cfg
-        self.actors = self._make_actors()
-        self.critic = self._make_critic()
-        self.actors_t = self._make_actors()
-        self.critic_t = self._make_critic()
+        self.device = resolve_device(device)  # every network, batch and target of an update lives there
+        self.actors = self._make_actors().to(self.device)
+        self.critic = self._make_critic().to(self.device)
+        self.actors_t = self._make_actors().to(self.device)
+        self.critic_t = self._make_critic().to(self.device)
         self.actors_t.load_state_dict(self.actors.state_dict())
         self.critic_t.load_state_dict(self.critic.state_dict())
         for p in (*self.actors_t.parameters(), *self.critic_t.parameters()):
@@ -119,7 +121,7 @@ class Learner:
         masks = torch.zeros(task.n_agents, 1, task.act_dim)
         for i, sl in enumerate(task.act_slices):
             masks[i, 0, sl] = 1.0
-        self.masks = masks
+        self.masks = masks.to(self.device)
         self._online = [*self.actors.parameters(), *self.critic.parameters()]
         self._target = [*self.actors_t.parameters(), *self.critic_t.parameters()]
 
@@ -144,7 +146,7 @@ class Learner:
 
     def update(self, s: np.ndarray, a: np.ndarray, r: np.ndarray, s2: np.ndarray, d: np.ndarray) -> dict[str, float]:
         cfg = self.cfg
-        s, a, r, s2, d = (torch.from_numpy(x) for x in (s, a, r, s2, d))
+        s, a, r, s2, d = (torch.from_numpy(x).to(self.device) for x in (s, a, r, s2, d))
         with torch.no_grad():
             a2 = self.actors_t(s2)
             if cfg.td3:
@@ -193,7 +195,8 @@ class Learner:
         self.n_updates = int(sd["n_updates"])
 
     def team(self, meta: dict[str, Any] | None = None) -> Team:
-        return Team(self.task, self.actors.to_mlps(), meta=meta)
+        """A copy of the current actors as a :class:`Team` on the CPU (where teams are evaluated and saved)."""
+        return Team(self.task, [m.cpu() for m in self.actors.to_mlps()], meta=meta)
 
 
 # ---------------------------------------------------------------------------- what is trained
@@ -226,8 +229,8 @@ class TeamRole:
         """Extra fields of ``config.json`` and of every saved sidecar (checked on resume)."""
         return {}
 
-    def make_learner(self, cfg: TrainConfig) -> Learner:
-        return Learner(self.task, cfg)
+    def make_learner(self, cfg: TrainConfig, device: str | torch.device | None = None) -> Learner:
+        return Learner(self.task, cfg, device)
 
     def env_action(self, action: np.ndarray, state: np.ndarray) -> np.ndarray:
         """The joint action ``(A,)`` sent to the env when the learner acts ``action`` in ``state``."""
@@ -288,9 +291,9 @@ def _save_checkpoint(ckdir: Path, learner: Learner, buffer: ReplayBuffer, info: 
 
 
 def _load_checkpoint(ckdir: Path, learner: Learner, buffer: ReplayBuffer, rng) -> dict[str, Any]:
-    payload = torch.load(ckdir / "state.pt", weights_only=True)
+    payload = torch.load(ckdir / "state.pt", weights_only=True, map_location=learner.device)
     learner.load_state_dict(payload["learner"])
-    torch.set_rng_state(payload["torch_rng"])
+    torch.set_rng_state(payload["torch_rng"].cpu())
     rng.bit_generator.state = json.loads(payload["np_rng"])
     info = json.loads(payload["info"])
     buffer.load_chunks(ckdir / "replay", upto=int(info["step"]))
@@ -321,8 +324,13 @@ def train(
     progress: bool = True,
     time_limit_s: float | None = None,
     role: TeamRole | None = None,
+    device: str | None = None,
 ) -> Path:
     """Train a team on ``task`` for ``steps`` env steps; returns the path (no suffix) of the best Team.
+
+    ``device`` (default cpu) holds the networks and every update; acting in the environment,
+    evaluation and the saved teams are on the CPU (a CUDA run is not bit-identical to a CPU run,
+    and its resume does not restore the CUDA generator).
 
     The best Team (highest noise-free mean return over ``eval_episodes`` evaluation episodes,
     checked every ``eval_every`` steps and at the end) is ``out/agents``; the Team at the last step
@@ -357,7 +365,7 @@ def train(
     torch.set_num_threads(cfg.threads)
     torch.use_deterministic_algorithms(True)
 
-    learner = role.make_learner(cfg)
+    learner = role.make_learner(cfg, device)
     buffer = ReplayBuffer(min(cfg.buffer_size, steps), task.state_dim, role.act_dim)
     info: dict[str, Any] = {"step": 0, "episode": 0, "wall_s": 0.0, "best_eval": -math.inf, "recent": []}
     if resuming:
@@ -449,7 +457,7 @@ def train(
                 action = rng.uniform(-1.0, 1.0, size=role.act_dim).astype(np.float32)
             else:
                 with torch.no_grad():
-                    action = learner.actors(torch.from_numpy(state)[None])[0].numpy()
+                    action = learner.actors(torch.from_numpy(state)[None].to(learner.device))[0].cpu().numpy()
                 action = np.clip(action + cfg.expl_noise * rng.standard_normal(role.act_dim), -1.0, 1.0)
                 action = action.astype(np.float32)
             joint = role.env_action(action, state)

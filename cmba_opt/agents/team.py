@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
 from cmba_opt.nn import MLP, load_models, save_models
 from cmba_opt.tasks import TaskSpec
@@ -74,7 +75,12 @@ class Team(nn.Module):
 
     @torch.no_grad()
     def act_numpy(self, obs: np.ndarray) -> np.ndarray:
-        return self(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        return self(torch.as_tensor(obs, dtype=torch.float32, device=self.device)).cpu().numpy()
+
+    @property
+    def device(self) -> torch.device:
+        """The device the actors live on (``to(device)`` moves them)."""
+        return module_device(self)
 
     def save(self, path: str | Path, meta: dict[str, Any] | None = None) -> Path:
         if not self.exportable:

@@ -41,6 +41,7 @@ import torch
 
 from cmba_opt.agents.adversary import Adversary, AdversaryInSeat
 from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
+from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.solvers.pgd import INITS, UPDATES, Direction, descend, initial_point
@@ -93,6 +94,9 @@ class AdversarialPolicyAttack(Attack):
             raise CmbaError("Lin et al.'s attack finds the observation perturbation by descending the victim's policy "
                             "towards the adversary's action, and this team's actions carry no gradient (a detached "
                             "or non-torch policy): use the uniform or gaussian attacks")  # fmt: skip
+        dev = module_device(team)
+        if module_device(adversary.actor) != dev:
+            adversary.actor.to(dev)  # the adversary acts where the victim's policy is descended
         self.team, self.adversary = team, adversary
         self.agent = adversary.agent
         self.victims = (self.agent,)
@@ -111,7 +115,7 @@ class AdversarialPolicyAttack(Attack):
         ``trace``, when a list, receives every iterate ``y_k`` (float64, after its projection).
         """
         opts = self.options
-        o64 = torch.as_tensor(obs, dtype=torch.float64)
+        o64 = torch.as_tensor(obs, dtype=torch.float64, device=cset.lo.device)
         sl, asl = self.task.obs_slices[self.agent], self.task.act_slices[self.agent]
 
         def distance(y: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
@@ -125,10 +129,10 @@ class AdversarialPolicyAttack(Attack):
 
         B = obs.shape[0]
         with torch.no_grad():
-            d_zero = distance(torch.zeros(B, o64.shape[1], dtype=torch.float64)).double()
+            d_zero = distance(torch.zeros(B, o64.shape[1], dtype=torch.float64, device=o64.device)).double()
         y = initial_point(opts["init"], cset, self._gen)
         alpha = (float(opts["step"]) * cset.eps).reshape(-1, 1)
-        direction = Direction(opts["update"], cset.norm, y.shape)
+        direction = Direction(opts["update"], cset.norm, y.shape, device=y.device)
         best, best_d = descend(distance, cset, y, int(opts["steps"]), alpha, direction,
                                best=torch.zeros_like(y), best_f=d_zero.clone(), trace=trace)  # dx = 0 is a candidate
         return best, best_d, d_zero
@@ -137,17 +141,18 @@ class AdversarialPolicyAttack(Attack):
         t0 = time.perf_counter()
         B = obs.shape[0]
         mask = victim_mask(self.task, self.victims, B)
-        cset = self.constraint_set(obs, mask)
+        dev = module_device(self.team)
+        cset = self.constraint_set(obs, mask).to(dev)
         sl = self.task.obs_slices[self.agent]
-        target = self.adversary.act(torch.as_tensor(obs[:, sl], dtype=torch.float64).to(torch.float32))
+        target = self.adversary.act(torch.as_tensor(obs[:, sl], dtype=torch.float64, device=dev).to(torch.float32))
         dx, dist, d_zero = self.descend(obs, cset, target)
         wall = time.perf_counter() - t0
         stats = {
-            "distance_clean": d_zero.numpy(),
+            "distance_clean": d_zero.cpu().numpy(),
             "iterations": np.full(B, float(self.options["steps"])),
             "solver_ms": np.full(B, 1000.0 * wall / max(B, 1)),
         }
-        return AttackStep(dx.numpy(), mask, dist.numpy(), stats)
+        return AttackStep(dx.cpu().numpy(), mask, dist.cpu().numpy(), stats)
 
     def config(self) -> dict[str, Any]:
         return {

@@ -117,8 +117,8 @@ class CMBAAttack(Attack):
 
     def _keep_theta(self, theta: dict[str, torch.Tensor], episodes: np.ndarray) -> None:
         if self.theta_persist != "step" and self._theta is not None:
-            for k, v in theta.items():
-                self._theta[k][episodes] = v
+            for k, v in theta.items():  # kept on the CPU; a solve moves it to its device
+                self._theta[k][episodes] = v.to(self._theta[k].device)
 
     def _pgd_options(self) -> dict[str, Any]:
         return self.solver_options if self.solver_name == "pgd" else {}

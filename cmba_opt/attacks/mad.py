@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
+from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.solvers.pgd import UPDATES, Direction, descend
@@ -59,7 +60,7 @@ class MADAttack(Attack):
 
     def deviation(self, obs: np.ndarray, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``D(dx)`` per row: the squared change of the victims' actions (float32 inputs, as the evaluator's)."""
-        o = torch.as_tensor(obs, dtype=torch.float64)
+        o = torch.as_tensor(obs, dtype=torch.float64, device=dx.device)
         o = o if rows is None else o[rows]
         with torch.no_grad():
             clean = self.team(o.to(torch.float32))
@@ -73,25 +74,26 @@ class MADAttack(Attack):
         S, opts = int(self.options["restarts"]), self.options
         mask = victim_mask(self.task, self.victims, B)
         reps = np.tile(obs, (S, 1))
+        dev = module_device(self.team)
         cset = ConstraintSet.build(reps, self._obs_low, self._obs_high, self.eps, self.norm, np.tile(mask, (S, 1)),
-                                   self.task.obs_dims, self.budget)  # fmt: skip
+                                   self.task.obs_dims, self.budget).to(dev)  # fmt: skip
         u = rng.uniform(-1.0, 1.0, size=(S, B, D))
         u[0::2] = np.sign(u[0::2])  # vertices and uniform points alternating
-        y0 = cset.project(torch.as_tensor((u * self.eps).reshape(S * B, D)))
-        base = torch.arange(B).repeat(S)
+        y0 = cset.project(torch.as_tensor((u * self.eps).reshape(S * B, D), device=dev))
+        base = torch.arange(B, device=dev).repeat(S)
 
         def neg(y: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
             return -self.deviation(obs, y, base if rows is None else base[rows])
 
         best, best_f = descend(neg, cset, y0, int(opts["steps"]), (float(opts["step"]) * cset.eps).reshape(-1, 1),
-                               Direction(opts["update"], cset.norm, y0.shape), schedule=opts["schedule"],
-                               best=torch.zeros_like(y0), best_f=torch.zeros(S * B, dtype=torch.float64))  # fmt: skip
+                               Direction(opts["update"], cset.norm, y0.shape, device=dev), schedule=opts["schedule"],
+                               best=torch.zeros_like(y0), best_f=torch.zeros(S * B, dtype=torch.float64, device=dev))  # fmt: skip
         pick = best_f.reshape(S, B).argmin(0)
-        dx = best.reshape(S, B, D)[pick, torch.arange(B)]
+        dx = best.reshape(S, B, D)[pick, torch.arange(B, device=dev)]
         with torch.no_grad():
-            dev = self.deviation(obs, dx).double().numpy()
+            deviation = self.deviation(obs, dx).double().cpu().numpy()
         ms = 1000.0 * (time.perf_counter() - t0) / B
-        return AttackStep(dx.numpy(), mask, dev, {"solver_ms": np.full(B, ms)})
+        return AttackStep(dx.cpu().numpy(), mask, deviation, {"solver_ms": np.full(B, ms)})
 
     def config(self) -> dict[str, Any]:
         return {**super().config(), "victims": list(self.victims), "options": dict(self.options)}

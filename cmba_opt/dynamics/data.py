@@ -58,13 +58,15 @@ def collect(
     action_noise: float = 0.1,
     chunk: int = CHUNK,
     progress: bool = True,
+    device: str | None = None,
 ) -> Path:
-    """Collect ``steps`` transitions with ``policy`` (``random``, ``zoo`` or a team path) into ``out``."""
+    """Collect ``steps`` transitions with ``policy`` (``random``, ``zoo`` or a team path, acting on
+    ``device``) into ``out``."""
     from cmba_opt.agents import load_agents
 
     if steps < 1:
         raise CmbaError(f"--steps must be >= 1, got {steps}")
-    team = None if policy == "random" else load_agents(policy, task)
+    team = None if policy == "random" else load_agents(policy, task, device=device)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     meta_path = out / "meta.json"

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from cmba_opt.device import resolve_device
 from cmba_opt.dynamics.model import PAPER_HIDDEN, DynamicsModel
 from cmba_opt.dynamics.report import prediction_errors
 from cmba_opt.nn import portable_path
@@ -109,8 +110,13 @@ def fit(
     resume: bool = False,
     progress: bool = True,
     data_info: dict[str, Any] | None = None,
+    device: str | None = None,
 ) -> DynamicsModel:
-    """Fit f_d on ``data`` (``s``, ``a``, ``s2``); writes ``out/dynamics.*`` and ``out/first_epoch.*``."""
+    """Fit f_d on ``data`` (``s``, ``a``, ``s2``); writes ``out/dynamics.*`` and ``out/first_epoch.*``.
+
+    ``device`` (default cpu) holds the model and the data during the fit; the saved and returned
+    model is on the CPU."""
+    dev = resolve_device(device)
     cfg = config or FitConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -119,12 +125,13 @@ def fit(
     perm = np.random.default_rng(cfg.seed).permutation(N)
     test_size = min(cfg.test_size, N // 5)
     test_idx, train_idx = perm[:test_size], perm[test_size:]
-    t = {k: torch.as_tensor(data[k], dtype=torch.float32) for k in ("s", "a", "s2")}
+    t = {k: torch.as_tensor(data[k], dtype=torch.float32, device=dev) for k in ("s", "a", "s2")}
 
     weight = None
     if cfg.target_weight != 1.0:
         weight = torch.ones(task.state_dim)
         weight[list(task.target_indices)] = float(cfg.target_weight)
+        weight = weight.to(dev)
     if cfg.init is not None:  # fine-tune: keep the model's normalisation so its weights stay meaningful
         base = DynamicsModel.load(Path(cfg.init), task)
         if base.predict_delta != cfg.predict_delta or tuple(base.net.hidden) != tuple(cfg.hidden):
@@ -134,8 +141,9 @@ def fit(
     else:
         base = DynamicsModel.for_task(task, cfg.hidden, cfg.predict_delta)
         _normalise(base, data["s"][train_idx], data["a"][train_idx], data["s2"][train_idx])
+    base = base.to(dev)
     state_path = out / "fit_state.pt"
-    saved = torch.load(state_path, weights_only=True) if resume and state_path.exists() else None
+    saved = torch.load(state_path, weights_only=True, map_location=dev) if resume and state_path.exists() else None
 
     if saved is None:
         sweep = {}
@@ -163,7 +171,7 @@ def fit(
         history = json.loads(saved["history_json"])
         best = (float(saved["best_loss"]), int(saved["best_epoch"]))
         start_epoch = int(saved["epoch"])
-        torch.set_rng_state(saved["torch_rng"])
+        torch.set_rng_state(saved["torch_rng"].cpu())
 
     rng = np.random.default_rng([cfg.seed, 1])
     for _ in range(start_epoch):

@@ -89,8 +89,17 @@ class DynamicsModel(nn.Module):
         return model
 
 
-def load_dynamics(spec: str, task: TaskSpec) -> DynamicsModel:
-    """``zoo`` (the shipped model of the task) or a checkpoint path."""
+def load_dynamics(spec: str, task: TaskSpec, device: str | None = None) -> DynamicsModel:
+    """``zoo`` (the shipped model of the task) or a checkpoint path, on ``device`` (default cpu)."""
+    model = _load(spec, task)
+    if device not in (None, "cpu"):
+        from cmba_opt.device import resolve_device
+
+        model = model.to(resolve_device(device))
+    return model
+
+
+def _load(spec: str, task: TaskSpec) -> DynamicsModel:
     from cmba_opt.agents.zoo import zoo_path
 
     if spec == "zoo":

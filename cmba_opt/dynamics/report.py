@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cmba_opt.device import module_device
 from cmba_opt.tasks import TaskSpec
 
 REPORT_SEED = 10_000
@@ -25,9 +26,9 @@ REPORT_SEED = 10_000
 def predict(model, s: np.ndarray, a: np.ndarray, batch: int = 8192) -> np.ndarray:
     out = []
     for k in range(0, len(s), batch):
-        st = torch.as_tensor(s[k : k + batch], dtype=torch.float32)
-        at = torch.as_tensor(a[k : k + batch], dtype=torch.float32)
-        out.append(model(st, at).double().numpy())
+        st = torch.as_tensor(s[k : k + batch], dtype=torch.float32, device=module_device(model))
+        at = torch.as_tensor(a[k : k + batch], dtype=torch.float32, device=module_device(model))
+        out.append(model(st, at).double().cpu().numpy())
     return np.concatenate(out)
 
 

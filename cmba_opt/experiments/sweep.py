@@ -9,6 +9,7 @@ is the union of its blocks, duplicates removed)::
     agents = "zoo"         # or a checkpoint path
     dynamics = "zoo"
     batch_rows = 1024      # episode rows batched together in one job (not part of a cell's config)
+    device = "cpu"         # torch device of the models and solves; part of a cell's config unless cpu
 
     [[grid]]
     tasks = ["Ant-4x2"]
@@ -58,7 +59,7 @@ from cmba_opt.tasks import get_task
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "horizons",
              "seeds"}  # fmt: skip
-SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget", "batch_rows"}
+SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget", "batch_rows", "device"}
 
 
 @cache
@@ -113,6 +114,8 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
     """The distinct cell configs of a spec, in a stable order."""
     base = {"episodes": 16, "max_steps": 1000, "agents": "zoo", "dynamics": "zoo", "budget": "shared",
             "solver_options": {}, **{k: v for k, v in spec.get("sweep", {}).items() if k != "batch_rows"}}  # fmt: skip
+    if base.get("device", "cpu") == "cpu":  # cells computed on the CPU keep the hashes they had before --device
+        base.pop("device", None)
     out, seen = [], set()
     for g in spec["grid"]:
         lists = {
@@ -236,22 +239,23 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
 
     torch.set_num_threads(1)
     head = group[0]
-    if any(_job_key(c)[:4] != _job_key(head)[:4] for c in group):
-        raise CmbaError("run_cells takes cells of one task, agents, episodes and max_steps")
+    if any(_job_key(c)[:4] != _job_key(head)[:4] or c.get("device") != head.get("device") for c in group):
+        raise CmbaError("run_cells takes cells of one task, agents, episodes, max_steps and device")
     task = get_task(head["task"])
     for cell in group:
         for kind in ("agents", "dynamics", "adversary"):  # the files must still be the ones the cell was planned with
             spec = cell.get(kind)
             if spec and "@" in spec and model_id(kind, spec.rsplit("@", 1)[0], cell["task"], fresh=True) != spec:
                 raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")
-    team = load_agents(head["agents"].rsplit("@", 1)[0], task)
+    device = head.get("device")
+    team = load_agents(head["agents"].rsplit("@", 1)[0], task, device=device)
     dyns: dict[str, Any] = {}
     attacks = []
     for cell in group:
         dyn = None
         if cell.get("dynamics"):
             if cell["dynamics"] not in dyns:
-                dyns[cell["dynamics"]] = load_dynamics(cell["dynamics"].rsplit("@", 1)[0], task)
+                dyns[cell["dynamics"]] = load_dynamics(cell["dynamics"].rsplit("@", 1)[0], task, device=device)
             dyn = dyns[cell["dynamics"]]
         attacks.append(make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"],
                                    victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
@@ -296,7 +300,7 @@ def _rows(cell: dict[str, Any], res) -> list[dict[str, Any]]:
 
 
 def _job_key(cell: dict[str, Any]) -> tuple:
-    return (cell["task"], cell["agents"], cell["episodes"], cell["max_steps"], cell.get("dynamics"))
+    return (cell["task"], cell["agents"], cell["episodes"], cell["max_steps"], cell.get("dynamics"), cell.get("device"))
 
 
 def plan_jobs(todo: list[dict[str, Any]], workers: int, batch_rows: int) -> list[list[dict[str, Any]]]:

@@ -31,6 +31,7 @@ from typing import ClassVar, Literal
 import numpy as np
 import torch
 
+from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.sets import ConstraintSet, check_eps, parse_norm
 from cmba_opt.tasks import TaskSpec
@@ -166,7 +167,12 @@ class AttackProblem:
 
     @property
     def eps(self) -> np.ndarray:
-        return self.cset.eps.numpy()
+        return self.cset.eps.cpu().numpy()
+
+    @property
+    def device(self) -> torch.device:
+        """The device of the dynamics model: every tensor of a solve of this problem lives there."""
+        return module_device(self.dynamics)
 
     @property
     def norm(self):
@@ -199,9 +205,11 @@ class AttackProblem:
         w = np.ones(len(idx)) if target.weights is None else np.asarray(target.weights, dtype=np.float64)
         if target.mode == "values":
             return idx, np.broadcast_to(vals, (o.shape[0], len(idx))).copy(), w
+        dev = module_device(dynamics)
         with torch.no_grad():
-            clean = dynamics(torch.as_tensor(s, dtype=torch.float32), team(torch.as_tensor(o, dtype=torch.float32)))
-        full = clean.double().numpy()
+            clean = dynamics(torch.as_tensor(s, dtype=torch.float32, device=dev),
+                             team(torch.as_tensor(o, dtype=torch.float32, device=dev)))  # fmt: skip
+        full = clean.double().cpu().numpy()
         full[:, idx] = vals
         wf = np.ones(task.state_dim)
         wf[idx] = w
@@ -211,8 +219,10 @@ class AttackProblem:
     @cached_property
     def _tensors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """float32 copies of ``obs``, ``state`` and the target, made once (PGD evaluates K + 1 times)."""
-        return (torch.as_tensor(self.obs, dtype=torch.float32), torch.as_tensor(self.state, dtype=torch.float32),
-                torch.as_tensor(self.target_value, dtype=torch.float32))  # fmt: skip
+        dev = self.device
+        return (torch.as_tensor(self.obs, dtype=torch.float32, device=dev),
+                torch.as_tensor(self.state, dtype=torch.float32, device=dev),
+                torch.as_tensor(self.target_value, dtype=torch.float32, device=dev))  # fmt: skip
 
     def objective(self, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``d(f_d(s, pi(o + dx)), s_target)`` for ``dx`` ``(R, D)``; row r uses batch row ``rows[r]``
@@ -232,29 +242,31 @@ class AttackProblem:
         """The state columns of the agents' concatenated observations, ``o(s) = s[:, cols]`` (exact on
         HalfCheetah and Ant; Walker2d's global state clips joint velocities to +-10 and its local
         observations do not, so there ``o(s)`` is the clipped observation)."""
-        return torch.as_tensor(np.concatenate([np.asarray(i, dtype=np.int64) for i in self.task.obs_index]))
+        return torch.as_tensor(np.concatenate([np.asarray(i, dtype=np.int64) for i in self.task.obs_index]),
+                               device=self.device)  # fmt: skip
 
     def _distance(self, s_hat: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        idx = torch.as_tensor(self.target_index)
-        w = torch.as_tensor(self.target_weight, dtype=torch.float32)
+        idx = torch.as_tensor(self.target_index, device=s_hat.device)
+        w = torch.as_tensor(self.target_weight, dtype=torch.float32, device=s_hat.device)
         return (((s_hat[:, idx] - t) ** 2) * w).sum(-1)
 
     @torch.no_grad()
     def value(self, dx: np.ndarray | torch.Tensor) -> np.ndarray:
         """The objective at ``dx`` ``(B, D)``, computed here, outside any solver (float64 result)."""
-        x = torch.as_tensor(np.asarray(dx) if not torch.is_tensor(dx) else dx, dtype=torch.float32)
+        x = torch.as_tensor(np.asarray(dx) if not torch.is_tensor(dx) else dx, dtype=torch.float32, device=self.device)
         if x.shape != (self.batch, self.task.obs_dim):
             raise CmbaError(f"dx has shape {tuple(x.shape)}, expected {(self.batch, self.task.obs_dim)}")
-        return self.objective(x).double().numpy()
+        return self.objective(x).double().cpu().numpy()
 
     def clean_value(self) -> np.ndarray:
         """The objective at ``dx = 0`` (the ``f_0`` of the optimality gap)."""
         return self.value(np.zeros_like(self.obs))
 
 
-def _cset(task, o, eps, norm, mask, budget) -> ConstraintSet:
+def _cset(task, o, eps, norm, mask, budget, dynamics) -> ConstraintSet:
+    """The set C of these rows, on the device of the dynamics model (the device of the solve)."""
     lo, hi = task.obs_bounds()
-    return ConstraintSet.build(o, lo, hi, eps, norm, mask, task.obs_dims, budget)
+    return ConstraintSet.build(o, lo, hi, eps, norm, mask, task.obs_dims, budget).to(module_device(dynamics))
 
 
 def _eps(eps, batch: int) -> np.ndarray:
@@ -301,7 +313,7 @@ class FixedVictimProblem(AttackProblem):
             mask = np.broadcast_to(mask, (o.shape[0], task.n_agents))
         if mask.shape != (o.shape[0], task.n_agents) or not mask.any(-1).all():
             raise CmbaError(f"victim mask must be ({o.shape[0]}, {task.n_agents}) with a victim in every row")
-        cset = _cset(task, o, _eps(eps, o.shape[0]), parse_norm(norm), mask, budget)
+        cset = _cset(task, o, _eps(eps, o.shape[0]), parse_norm(norm), mask, budget, dynamics)
         idx, vals, w = cls._resolve_target(task, team, dynamics, o, s, target)
         return cls(task, team, dynamics, o, s, target, cset, idx, vals, w)
 
@@ -334,7 +346,7 @@ class VictimSelectionProblem(AttackProblem):
         if not 1 <= int(n_victims) <= task.n_agents:
             raise CmbaError(f"n_victims must be in 1..{task.n_agents} for {task.name}, got {n_victims}")
         mask = np.ones((o.shape[0], task.n_agents), dtype=bool)
-        cset = _cset(task, o, _eps(eps, o.shape[0]), parse_norm(norm), mask, budget)
+        cset = _cset(task, o, _eps(eps, o.shape[0]), parse_norm(norm), mask, budget, dynamics)
         idx, vals, w = cls._resolve_target(task, team, dynamics, o, s, target)
         return cls(task, team, dynamics, o, s, target, cset, idx, vals, w, int(n_victims))
 
@@ -378,5 +390,5 @@ class LearnedSelectionProblem(VictimSelectionProblem):
 
     def weighted_objective(self, dx: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """``d(f_d(s, pi(o + dx * W)))`` with agent weights ``weights`` ``(B, n)`` spread to columns."""
-        cols = torch.repeat_interleave(weights, torch.as_tensor(self.task.obs_dims), dim=1)
+        cols = torch.repeat_interleave(weights, torch.as_tensor(self.task.obs_dims, device=weights.device), dim=1)
         return self.objective(dx.to(torch.float32) * cols)

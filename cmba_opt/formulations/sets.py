@@ -217,15 +217,23 @@ class ConstraintSet:
         Agents outside this set's own mask stay fixed at 0 (a restriction never frees an agent).
         """
         base = self if rows is None else self.subset(rows)
-        v = torch.as_tensor(np.array(victims, dtype=bool) if not torch.is_tensor(victims) else victims, dtype=torch.bool)
+        v = torch.as_tensor(np.array(victims, dtype=bool) if not torch.is_tensor(victims) else victims, dtype=torch.bool,
+                            device=self.lo.device)  # fmt: skip
         if v.shape != base.victims.shape:
             raise CmbaError(f"victim mask has shape {tuple(v.shape)}, expected {tuple(base.victims.shape)}")
         v = v & base.victims
-        dims = torch.as_tensor([b - a for a, b in self.groups])
+        dims = torch.as_tensor([b - a for a, b in self.groups], device=self.lo.device)
         cols = torch.repeat_interleave(v, dims, dim=1)
         zero = torch.zeros_like(base.lo)
         lo, hi = torch.where(cols, base.lo, zero), torch.where(cols, base.hi, zero)
         return ConstraintSet(self.norm, base.eps, lo, hi, self.groups, v, self.budget)
+
+    def to(self, device: torch.device | str) -> ConstraintSet:
+        """The same set with its tensors on ``device`` (itself when they are there already)."""
+        if self.lo.device == torch.device(device):
+            return self
+        return ConstraintSet(self.norm, self.eps.to(device), self.lo.to(device), self.hi.to(device), self.groups,
+                             self.victims.to(device), self.budget)  # fmt: skip
 
     def subset(self, rows: torch.Tensor | np.ndarray | slice) -> ConstraintSet:
         """The set restricted to some batch rows."""

@@ -25,12 +25,14 @@ QUICK = {"episodes": 2, "max_steps": 30}
 
 
 def _sweep(name: str, store_path: Path, episodes: int, max_steps: int, workers: int, progress: bool, tasks=None,
-           batch_rows: int | None = None, run: bool = True, horizon: int = 1, preset: str = "paper"):  # fmt: skip
+           batch_rows: int | None = None, run: bool = True, horizon: int = 1, preset: str = "paper",
+           device: str = "cpu"):  # fmt: skip
     from cmba_opt.experiments.store import ResultStore
     from cmba_opt.experiments.sweep import run_sweep
     from cmba_opt.report.tables import summarise
 
     spec = specs.spec(name, episodes=episodes, max_steps=max_steps, tasks=tasks, horizon=horizon, preset=preset)
+    spec["sweep"]["device"] = device  # kept out of the cells' configs when cpu
     store = ResultStore(store_path)
     try:
         counts = (run_sweep(spec, store, workers=workers, progress=progress, batch_rows=batch_rows) if run
@@ -61,6 +63,7 @@ def reproduce(
     run: bool = True,
     horizon: int = 1,
     preset: str = "paper",
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Run experiment ``name`` and write its files under ``out_dir``; returns the summary it writes as JSON.
 
@@ -94,7 +97,7 @@ def reproduce(
                                "solver_preset": preset}  # fmt: skip
 
     if name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
-        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, horizon, preset)
+        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, horizon, preset, device=device)
         summary["cells"] = counts
         if name == "linf-grid":
             stem = "linf_grid" + _suffix(horizon, E, quick) + tag
@@ -110,12 +113,12 @@ def reproduce(
             if horizon != 1:
                 head = f"cMBA with its target over a horizon of T = {horizon} predicted steps.\n\n" + head
             if E > 16 and not quick:  # the grid's own 16-episode verdict, replicated (tables.replicate_check)
-                _, grid16 = _sweep(name, db, 16, T, workers, progress, tasks, batch_rows, False, horizon, preset)
+                _, grid16 = _sweep(name, db, 16, T, workers, progress, tasks, batch_rows, False, horizon, preset, device=device)
                 text, rep = tables.replicate_check(records, grid16, cmba_label)
                 head += text
                 summary.update(rep)
             if preset != "paper" and not quick:  # beside the paper-settings grid: paired, the same reset seeds
-                _, paper_recs = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, False, horizon, "paper")
+                _, paper_recs = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, False, horizon, "paper", device=device)
                 cmp_md, cmp_rows = tables.preset_comparison(records, paper_recs, preset, cmba_label)
                 lower = sum(r["verdict"] == "lower" for r in cmp_rows)
                 higher = sum(r["verdict"] == "higher" for r in cmp_rows)
@@ -154,7 +157,7 @@ def reproduce(
         else:  # best fixed agent: the linf grid's fixed cMBA cells, at the grid's episodes (16 unless quick)
             tk = tasks or specs.PAPER_TASKS
             grid_e = E if quick else 16
-            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk, batch_rows, run, 1, preset)
+            fixed_counts, fixed = _sweep("linf-grid", db, grid_e, T, workers, progress, tk, batch_rows, run, 1, preset, device=device)
             summary["grid_cells"] = fixed_counts
             records = records + [r for r in fixed if r["attack"] == "cmba"]
             _, rows = figures.figure4(records, out_dir / f"figure4{tag}.png", tk, specs.LINF_EPS, specs.N_AGENTS)

@@ -52,7 +52,8 @@ def _in_zoo(task: TaskSpec, stem: str) -> bool:
     return (ZOO_DIR / task.name / f"{stem}.safetensors").exists()
 
 
-def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progress: bool) -> tuple[str, str]:
+def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progress: bool,
+                 device: str = "cpu") -> tuple[str, str]:  # fmt: skip
     """``(agents spec for the cells, how the team was obtained)``."""
     from cmba_opt.agents import load_agents
 
@@ -71,14 +72,15 @@ def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progres
         from cmba_opt.agents.maddpg import train
 
         print(f"the zoo has no team for {task.name}: training one here (MATD3, {train_steps} steps) into {out}")
-        train(task, steps=train_steps, seed=0, out=out, resume=(out / "checkpoint").exists(), progress=progress)
+        train(task, steps=train_steps, seed=0, out=out, resume=(out / "checkpoint").exists(), progress=progress,
+              device=device)  # fmt: skip
     team = load_agents(str(trained), task)
     return str(trained), (f"trained here: MATD3, {team.meta.get('steps', train_steps)} environment steps, seed 0 "
                           f"(`{trained}`; the zoo has no team for {task.name})")  # fmt: skip
 
 
 def prepare_dynamics(task: TaskSpec, agents: str, spec: str, out: Path, collect_steps: int, epochs: int,
-                     progress: bool) -> tuple[str, str]:  # fmt: skip
+                     progress: bool, device: str = "cpu") -> tuple[str, str]:  # fmt: skip
     """``(dynamics spec for the cells, how the model was obtained)``."""
     if spec != "zoo":
         return spec, f"the user's model `{spec}`"
@@ -91,10 +93,10 @@ def prepare_dynamics(task: TaskSpec, agents: str, spec: str, out: Path, collect_
 
         print(f"the zoo has no dynamics model for {task.name}: collecting {collect_steps} transitions with the team "
               f"and fitting one here ({epochs} epochs) into {out}")  # fmt: skip
-        data_dir = collect(task, agents, collect_steps, 0, out / "transitions", progress=progress)
+        data_dir = collect(task, agents, collect_steps, 0, out / "transitions", progress=progress, device=device)
         data = load_transitions([data_dir], task)
         fit(task, data, out, FitConfig(epochs=epochs, test_size=max(1000, collect_steps // 10)), progress=progress,
-            data_info={"dirs": ["transitions"], "samples": int(len(data["s"]))})  # fmt: skip
+            data_info={"dirs": ["transitions"], "samples": int(len(data["s"]))}, device=device)  # fmt: skip
     return str(model), (f"fitted here (Algorithm 2): {collect_steps} transitions of the team with action noise 0.1, "
                         f"{epochs} epochs, 3 x 1000 (`{model}`)")  # fmt: skip
 
@@ -303,17 +305,18 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
                       episodes: int = 8, max_steps: int | None = None, preset: str = "default", out: Path,
                       store_path: Path | None = None, workers: int = 2, train_steps: int = 0,
                       collect_steps: int = 50_000, epochs: int = 5, target: str | None = None,
-                      progress: bool = True) -> Path:  # fmt: skip
+                      progress: bool = True, device: str = "cpu") -> Path:  # fmt: skip
     """Run the report's cells (resumable) and write ``out/report.md``; returns its path."""
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     eps = sorted(float(e) for e in (eps or [0.05, 0.1, 0.2]))
     target = report_target(task, target)
-    agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress)
-    dyn_spec, how_dyn = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress)
+    agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress, device)
+    dyn_spec, how_dyn = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress, device)
     spec = report_spec(task, agents_spec, dyn_spec, eps, episodes, int(max_steps or task.max_episode_steps), preset,
                        target)
+    spec["sweep"]["device"] = device  # kept out of the cells' configs when cpu
     store_path = Path(store_path or out / "store.sqlite")
     store = ResultStore(store_path)
     try:

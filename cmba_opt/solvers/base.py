@@ -104,7 +104,8 @@ class Solver(ABC):
         dx = np.asarray(raw["dx"], dtype=np.float64).copy()
         status = np.asarray(raw["status"], dtype=object).copy()
         # the answer's victims, never outside the problem's own mask
-        victims = np.asarray(raw.get("victims", problem.cset.victims.numpy()), dtype=bool) & problem.cset.victims.numpy()
+        own = problem.cset.to("cpu")  # the answer is checked on the CPU in float64, whatever device solved it
+        victims = np.asarray(raw.get("victims", own.victims.numpy()), dtype=bool) & own.victims.numpy()
         n_victims = getattr(problem, "n_victims", None)
         if problem.kind != "fixed" and n_victims is not None:
             status[victims.sum(1) != n_victims] = FAILED  # problem (5)/(7) answers perturb exactly n_a agents
@@ -113,7 +114,7 @@ class Solver(ABC):
         dx[failed] = 0.0  # a failed answer is no attack
         cols = np.repeat(victims, problem.task.obs_dims, axis=1)
         dx[~cols] = 0.0
-        cset = problem.cset.restrict(victims)
+        cset = own.restrict(victims)
         viol = cset.violation(torch.from_numpy(dx)).numpy()
         tol = FEAS_TOL * np.maximum(problem.eps, 1.0)
         repaired = viol > tol

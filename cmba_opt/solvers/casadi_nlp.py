@@ -190,6 +190,8 @@ class CasadiSolver(Solver):
         return dx, status, iters
 
     def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
+        if problem.device.type != "cpu":
+            raise CmbaError(f"the casadi backend runs on the CPU, and the models are on {problem.device}: use --device cpu")
         if not getattr(problem.team, "exportable", True):
             raise CmbaError("the casadi backend writes the actors as CasADi expressions and needs the engine's MLP "
                             "actors; this team's are other torch modules: use the pgd backend")  # fmt: skip

@@ -121,6 +121,9 @@ class MIQPSolver(Solver):
         return lo, hi
 
     def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
+        if problem.device.type != "cpu":
+            raise CmbaError(f"the miqp checker runs on the CPU (cvxpy), and the models are on {problem.device}: "
+                            "use --device cpu for the miqp backend and for exact selection")  # fmt: skip
         if opts["linearize_at"] not in ("zero", "initial"):
             raise CmbaError(f"miqp option linearize_at={opts['linearize_at']!r} is not 'zero' or 'initial'")
         if opts["linearize_at"] == "initial" and initial is None:

@@ -60,9 +60,9 @@ def initial_point(kind: str, cset: ConstraintSet, gen: torch.Generator) -> torch
     (a vertex ``eps * sign(u)`` of the linf ball), each projected onto the set."""
     R, D = cset.lo.shape
     if kind == "zero":
-        y = torch.zeros(R, D, dtype=torch.float64)
-    else:
-        u = torch.rand(R, D, generator=gen, dtype=torch.float64) * 2 - 1
+        y = torch.zeros(R, D, dtype=torch.float64, device=cset.lo.device)
+    else:  # drawn on the CPU generator, then moved: the same starts on every device
+        u = (torch.rand(R, D, generator=gen, dtype=torch.float64) * 2 - 1).to(cset.lo.device)
         y = (torch.sign(u) if kind == "sign" else u) * cset.eps.unsqueeze(-1)
     return cset.project(y)
 
@@ -97,10 +97,10 @@ def screen_starts(best_f: torch.Tensor, B: int, keep: int) -> torch.Tensor:
 class Direction:
     """The update rule ``D(g)`` with its state (Adam moments), per row (see module docstring)."""
 
-    def __init__(self, rule: str, norm, shape, betas=(0.9, 0.999)) -> None:
+    def __init__(self, rule: str, norm, shape, betas=(0.9, 0.999), device: torch.device | None = None) -> None:
         self.rule, self.norm, self.b1, self.b2 = rule, norm, *betas
-        self.m = torch.zeros(shape, dtype=torch.float64)
-        self.v = torch.zeros(shape, dtype=torch.float64)
+        self.m = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.v = torch.zeros(shape, dtype=torch.float64, device=device)
         self.k = 0
 
     def stalled(self, g: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
@@ -161,12 +161,12 @@ def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, dire
     start values, before any gradient) only the ``keep`` starts with the lowest best value of each
     problem row go on (successive halving, one round).
     """
-    R = y.shape[0]
+    R, dev = y.shape[0], y.device
     free = cset.hi > cset.lo  # coordinates that can move (victims, box not degenerate)
     if best is None or best_f is None:
-        best, best_f = y.clone(), torch.full((R,), math.inf, dtype=torch.float64)
+        best, best_f = y.clone(), torch.full((R,), math.inf, dtype=torch.float64, device=dev)
     alpha_rows = alpha if torch.is_tensor(alpha) else None
-    stall = torch.zeros(R, dtype=torch.int64)
+    stall = torch.zeros(R, dtype=torch.int64, device=dev)
     y = y.detach().clone()
     active: torch.Tensor | None = None  # None: every row is still running
     for k in range(K + 1):
@@ -185,14 +185,14 @@ def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, dire
         if k == K:
             break
         if screen_now and k == 0:  # screened by the start values: gradients of the survivors only
-            rows = torch.arange(R) if active is None else active
+            rows = torch.arange(R, device=dev) if active is None else active
             pos = screen_starts(best_f, halving[2], halving[1])[rows]
             active, ya, better = rows[pos], ya[pos], better[pos]
             yk = ya.detach().requires_grad_(True)
             f = objective(yk, active)
         (g,) = torch.autograd.grad(f.sum(), yk)
         if screen_now and k > 0:  # only the best starts go on
-            rows = torch.arange(R) if active is None else active
+            rows = torch.arange(R, device=dev) if active is None else active
             pos = screen_starts(best_f, halving[2], halving[1])[rows]
             active, ya, g, better = rows[pos], ya[pos], g[pos], better[pos]
             if active.numel() == 0:
@@ -202,11 +202,11 @@ def descend(objective, cset: ConstraintSet, y: torch.Tensor, K: int, alpha, dire
         sub = cset if active is None else cset.subset(active)
         step = step_scale(schedule, k, K) * a * direction(g, active)
         y_new = sub.project(ya.detach() - step)
-        rows = torch.arange(R) if active is None else active
+        rows = torch.arange(R, device=dev) if active is None else active
         y[rows] = y_new
         if iterations is not None:
             iterations[rows] += 1
-        keep = torch.ones(rows.numel(), dtype=torch.bool)
+        keep = torch.ones(rows.numel(), dtype=torch.bool, device=dev)
         if trace is not None:  # a trace records every iterate of every row: no early stop
             continue
         keep &= ~direction.stalled(g, rows if active is not None else None)
@@ -282,7 +282,7 @@ class PGDSolver(Solver):
             if initial is not None and initial.ndim == 3:
                 initial = initial[0]
             return self._learned(problem, initial, opts, gen)
-        B, n = problem.batch, problem.task.n_agents
+        B, n, dev = problem.batch, problem.task.n_agents, problem.cset.lo.device
         given = [] if initial is None else list(initial if initial.ndim == 3 else initial[None])
         restarts = max(restarts, len(given))  # the given starts first, then drawn ones up to `restarts`
         if isinstance(problem, VictimSelectionProblem):
@@ -291,28 +291,28 @@ class PGDSolver(Solver):
             subsets = [None]
         # rows: (subset c, restart r, batch row b) -> flat index ((c * restarts) + r) * B + b
         C = len(subsets)
-        rows = torch.arange(B).repeat(C * restarts)
+        rows = torch.arange(B, device=dev).repeat(C * restarts)
         masks = []
         for sub in subsets:
             if sub is None:
-                m = problem.cset.victims.numpy()
+                m = problem.cset.victims.cpu().numpy()
             else:
                 m = np.zeros((B, n), dtype=bool)
                 m[:, list(sub)] = True
             masks.extend([m] * restarts)
         mask = np.concatenate(masks, 0)
         cset = problem.cset.restrict(mask, rows)
-        y0 = torch.zeros(C * restarts * B, problem.task.obs_dim, dtype=torch.float64)
+        y0 = torch.zeros(C * restarts * B, problem.task.obs_dim, dtype=torch.float64, device=dev)
         for j in range(C * restarts):
-            block = torch.arange(j * B, (j + 1) * B)
+            block = torch.arange(j * B, (j + 1) * B, device=dev)
             sub = cset.subset(block)
             r = j % restarts
             if r < len(given):
-                y0[block] = sub.project(torch.as_tensor(given[r]))
+                y0[block] = sub.project(torch.as_tensor(given[r], device=dev))
             else:
                 y0[block] = initial_point(opts["init"] if r == 0 else restart_kind(opts["restart_init"], r), sub, gen)
-        direction = Direction(opts["update"], cset.norm, y0.shape)
-        steps_done = torch.zeros(C * restarts * B, dtype=torch.int64)
+        direction = Direction(opts["update"], cset.norm, y0.shape, device=dev)
+        steps_done = torch.zeros(C * restarts * B, dtype=torch.int64, device=dev)
         screen = opts["screen"]
         if screen is not None and not 0 <= int(screen):
             raise CmbaError(f"pgd option screen must be None (no screening) or >= 0, got {screen!r}")
@@ -325,20 +325,20 @@ class PGDSolver(Solver):
                                patience=patience, iterations=steps_done, halving=halving)  # fmt: skip
         # dx = 0 is always feasible: never return a point worse than no attack (random or sign starts can be)
         with torch.no_grad():
-            f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim)).double()[rows]
+            f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim, device=dev)).double()[rows]
         worse = f_zero < best_f
         best[worse], best_f[worse] = 0.0, f_zero[worse]
         # choose, per batch row, the best over subsets and restarts
         f = best_f.reshape(C * restarts, B)
         pick = f.argmin(0)
-        dx = best.reshape(C * restarts, B, -1)[pick, torch.arange(B)]
-        victims = mask.reshape(C * restarts, B, n)[pick.numpy(), np.arange(B)]
-        extra = {"gradient_steps": steps_done.reshape(C * restarts, B).sum(0).numpy()}  # over all starts
+        dx = best.reshape(C * restarts, B, -1)[pick, torch.arange(B, device=dev)]
+        victims = mask.reshape(C * restarts, B, n)[pick.cpu().numpy(), np.arange(B)]
+        extra = {"gradient_steps": steps_done.reshape(C * restarts, B).sum(0).cpu().numpy()}  # over all starts
         if C > 1:
-            extra["subset_objective"] = f.reshape(C, restarts, B).amin(1).T.numpy()  # (B, C)
+            extra["subset_objective"] = f.reshape(C, restarts, B).amin(1).T.cpu().numpy()  # (B, C)
             extra["subsets"] = subsets
         return {
-            "dx": dx.numpy(),
+            "dx": dx.cpu().numpy(),
             "status": np.full(B, MAX_ITER, dtype=object),
             "iterations": np.full(B, K),
             "victims": victims,
@@ -358,18 +358,19 @@ class PGDSolver(Solver):
     def _learned(self, problem: LearnedSelectionProblem, initial, opts, gen) -> dict[str, Any]:
         B, n, K = problem.batch, problem.task.n_agents, int(opts["steps"])
         cset = problem.cset
-        W = _RowMLP(B, problem.task.state_dim, n, problem.w_hidden, gen)
+        dev = cset.lo.device
+        W = _RowMLP(B, problem.task.state_dim, n, problem.w_hidden, gen).to(dev)  # drawn on the CPU, then moved
         if opts["theta"] is not None:
             W.load_state_dict(opts["theta"])
         # the fused kernel: one pass over theta per step (B x 46K weights for Ant; 6x the default loop)
         theta_opt = torch.optim.Adam(W.parameters(), lr=float(opts["theta_lr"]), fused=True)
-        s = torch.as_tensor(problem.state, dtype=torch.float32)
-        y = initial_point(opts["init"], cset, gen) if initial is None else cset.project(torch.as_tensor(initial))
+        s = torch.as_tensor(problem.state, dtype=torch.float32, device=dev)
+        y = initial_point(opts["init"], cset, gen) if initial is None else cset.project(torch.as_tensor(initial, device=dev))
         alpha = self._alpha(opts, cset)
-        direction = Direction(opts["update"], cset.norm, y.shape)
-        dims = torch.as_tensor(problem.task.obs_dims)
+        direction = Direction(opts["update"], cset.norm, y.shape, device=dev)
+        dims = torch.as_tensor(problem.task.obs_dims, device=dev)
         free = cset.hi > cset.lo
-        best_f = torch.full((B,), math.inf, dtype=torch.float64)
+        best_f = torch.full((B,), math.inf, dtype=torch.float64, device=dev)
         best = torch.zeros_like(y)
         best_mask = np.zeros((B, n), dtype=bool)
         for k in range(K + 1):
@@ -377,14 +378,14 @@ class PGDSolver(Solver):
             w = W(s)
             # the candidate answer at this iterate: dx on the top-n_a agents of W, zero elsewhere
             with torch.no_grad():
-                top = torch.zeros(B, n, dtype=torch.bool)
+                top = torch.zeros(B, n, dtype=torch.bool, device=dev)
                 top.scatter_(1, w.topk(problem.n_victims, dim=1).indices, True)
                 cand = torch.where(torch.repeat_interleave(top, dims, dim=1), y, torch.zeros_like(y))
                 fc = problem.objective(cand.to(torch.float32)).double()
                 better = fc < best_f
                 best_f = torch.where(better, fc, best_f)
                 best[better] = cand[better]
-                best_mask[better.numpy()] = top[better].numpy()
+                best_mask[better.cpu().numpy()] = top[better].cpu().numpy()
             if k == K:
                 break
             f = problem.weighted_objective(yt, w)
@@ -394,13 +395,12 @@ class PGDSolver(Solver):
             theta_opt.step()
             y = cset.project(y - alpha * direction(g))
         with torch.no_grad():  # dx = 0 on the top-n_a agents of the initial W is a candidate too
-            f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim)).double()
-        zero = (f_zero < best_f).numpy()
-        best[zero] = 0.0
+            f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim, device=dev)).double()
+        best[f_zero < best_f] = 0.0
         return {
-            "dx": best.numpy(),
+            "dx": best.cpu().numpy(),
             "status": np.full(B, MAX_ITER, dtype=object),
             "iterations": np.full(B, K),
             "victims": best_mask,
-            "extra": {"theta": {k: v.detach().clone() for k, v in W.state_dict().items()}, "weights": W(s).detach().numpy()},
+            "extra": {"theta": {k: v.detach().clone() for k, v in W.state_dict().items()}, "weights": W(s).detach().cpu().numpy()},
         }
