@@ -166,6 +166,42 @@ class TaskSpec:
         }
 
 
+@dataclass(frozen=True)
+class ParallelEnvSpec(TaskSpec):
+    """The spec of a PettingZoo ``ParallelEnv`` that is not a MaMuJoCo task (:func:`spec_of_parallel_env`):
+    agents and widths from its spaces, the observation box from its observation spaces, no global
+    state map and no target. The noise attacks run on it; the model-based attack refuses it."""
+
+    obs_low: tuple[float, ...] = ()
+    obs_high: tuple[float, ...] = ()
+
+    def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.obs_low, dtype=np.float64), np.asarray(self.obs_high, dtype=np.float64)
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        raise CmbaError(f"{self.name} is a plain ParallelEnv: it has no global-state map the engine knows")
+
+    def make_env(self, render_mode: str | None = None):
+        raise CmbaError(f"{self.name} is a plain ParallelEnv: build it yourself and wrap it with AttackWrapper")
+
+
+def spec_of_parallel_env(env, name: str = "parallel-env") -> ParallelEnvSpec:
+    """A :class:`ParallelEnvSpec` of ``env`` (any PettingZoo ``ParallelEnv`` with flat ``Box`` spaces)."""
+    agents = tuple(env.possible_agents)
+    obs_dims, act_dims, lo, hi = [], [], [], []
+    for a in agents:
+        o, u = env.observation_space(a), env.action_space(a)
+        if getattr(o, "shape", None) is None or len(o.shape) != 1 or getattr(u, "shape", None) is None or len(u.shape) != 1:
+            raise CmbaError(f"agent {a}: the engine attacks flat Box observations and actions, got {o} and {u}")
+        obs_dims.append(int(o.shape[0]))
+        act_dims.append(int(u.shape[0]))
+        lo.extend(float(x) for x in np.asarray(o.low, dtype=np.float64))
+        hi.extend(float(x) for x in np.asarray(o.high, dtype=np.float64))
+    return ParallelEnvSpec(name=name, scenario=name, conf="", agent_obsk=0, agents=agents, obs_dims=tuple(obs_dims),
+                           act_dims=tuple(act_dims), state_dim=0, obs_index=tuple(() for _ in agents),
+                           target_indices=(), target_values=(), obs_low=tuple(lo), obs_high=tuple(hi))  # fmt: skip
+
+
 def _import_mamujoco():
     # gymnasium_robotics prints a notice about Adroit environments on import; keep our output clean
     with (

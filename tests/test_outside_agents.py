@@ -15,9 +15,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import pytest
 import torch
+from pettingzoo import ParallelEnv
 
 from cmba_opt.agents import export_torchscript, load_agents
 from cmba_opt.attacks import make_attack
@@ -169,3 +171,52 @@ def test_wrapper_refuses_an_environment_of_another_task():
     with pytest.raises(CmbaError, match="are not those of HalfCheetah-2x3"):
         AttackWrapper(env, make_attack("uniform", hc, eps=0.1))
     env.close()
+
+
+class _ToyParallelEnv(ParallelEnv):
+    """Two agents on a line, flat Box spaces; not a MaMuJoCo task."""
+
+    metadata = {"name": "toy_v0"}
+
+    def __init__(self):
+        self.possible_agents = ["a", "b"]
+        self.agents = list(self.possible_agents)
+        self._obs = {a: gymnasium.spaces.Box(-2.0, 2.0, (3,), dtype=np.float64) for a in self.possible_agents}
+        self._act = {a: gymnasium.spaces.Box(-1.0, 1.0, (1,), dtype=np.float64) for a in self.possible_agents}
+
+    def observation_space(self, agent):
+        return self._obs[agent]
+
+    def action_space(self, agent):
+        return self._act[agent]
+
+    def reset(self, seed=None, options=None):
+        self.rng = np.random.default_rng(seed)
+        self.x = self.rng.uniform(-1, 1, 6)
+        return {a: self.x[3 * i : 3 * i + 3].copy() for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
+
+    def step(self, actions):
+        self.x[[0, 3]] += 0.1 * np.concatenate([actions["a"], actions["b"]])
+        obs = {a: self.x[3 * i : 3 * i + 3].copy() for i, a in enumerate(self.agents)}
+        rew = {a: -float(abs(self.x[0] - self.x[3])) for a in self.agents}
+        return obs, rew, {a: False for a in self.agents}, {a: False for a in self.agents}, {a: {} for a in self.agents}
+
+
+def test_wrapper_on_a_plain_parallel_env_runs_noise_and_refuses_cmba():
+    from cmba_opt.tasks import spec_of_parallel_env
+
+    env = _ToyParallelEnv()
+    spec = spec_of_parallel_env(env, "toy")
+    assert spec.obs_dims == (3, 3) and spec.act_dims == (1, 1)
+    wrapped = AttackWrapper(env, make_attack("uniform", spec, eps=0.3, victims=(1,)), seed=0)
+    obs, infos = wrapped.reset(seed=4)
+    clean = _ToyParallelEnv().reset(seed=4)[0]
+    np.testing.assert_array_equal(obs["a"], clean["a"])  # the non-victim sees its observation bitwise
+    rec = infos["b"]["attack"]
+    assert rec["victim"] and 0 < rec["linf"] <= 0.3 and rec["budget_violation"] == 0.0
+    np.testing.assert_allclose(obs["b"] - clean["b"], rec["dx"])
+    for _ in range(3):
+        obs, _, _, _, infos = wrapped.step({"a": np.zeros(1), "b": np.zeros(1)})
+        assert infos["b"]["attack"]["linf"] <= 0.3
+    with pytest.raises(CmbaError, match="cMBA needs a global state and the map from it"):
+        make_attack("cmba", spec, eps=0.1, team=object(), dynamics=object())

@@ -60,8 +60,9 @@ def make_attack(
     if name in ("gaussian", "gaussian-raw"):
         return GaussianNoise(task, eps, victims, norm=norm, projected=not name.endswith("-raw"), budget=budget)
     if name == "cmba":
-        from cmba_opt.attacks.cmba import CMBAAttack
+        from cmba_opt.attacks.cmba import CMBAAttack, check_state_map
 
+        check_state_map(task)
         if team is None or dynamics is None:
             raise CmbaError("the cmba attack needs the team and a dynamics model")
         from cmba_opt.formulations.problems import Target

@@ -41,6 +41,14 @@ SELECTIONS = ("fixed", "random", "greedy", "learned", "exact")
 # settings) and ``default`` (the attack's default, chosen from the frontier in docs/solvers.md).
 
 
+def check_state_map(task: TaskSpec) -> None:
+    """cMBA predicts the next global state: refuse a task without one (a plain ``ParallelEnv``)."""
+    if task.state_dim == 0 or not all(task.obs_index):
+        raise CmbaError(f"cMBA needs a global state and the map from it to the agents' observations (a MaMuJoCo "
+                        f"task), and a dynamics model of that state; {task.name} has neither: the uniform and "
+                        "gaussian attacks run on it")  # fmt: skip
+
+
 def _step(sol, rows: slice, seconds_per_row: float) -> AttackStep:
     """The evaluator's view of rows ``rows`` of a solution, with per-row solver statistics."""
     B = rows.stop - rows.start
@@ -72,6 +80,7 @@ class CMBAAttack(Attack):
         theta_persist: str = "episode",
     ) -> None:
         super().__init__(task, eps=eps, norm=norm, budget=budget)
+        check_state_map(task)
         if selection not in SELECTIONS:
             raise CmbaError(f"unknown victim selection {selection!r}: choose one of {', '.join(SELECTIONS)}")
         if theta_persist not in ("episode", "step", "run"):

@@ -9,6 +9,11 @@ for the others: the same validation, perturbation and measurement as the evaluat
 the same cell give the same returns. Once an episode has ended (any termination or truncation)
 the attack is not asked again until the next ``reset``, as in the evaluator.
 
+On a ``ParallelEnv`` that is not a MaMuJoCo task, build the attack on
+``cmba_opt.tasks.spec_of_parallel_env(env)`` (agents, widths and the observation box from its
+spaces): the noise attacks run there, and cMBA says what it needs (a global state with its map to
+the observations, and a dynamics model).
+
 Every agent's ``infos[agent]["attack"]`` holds the step's record: the agent's own ``dx`` and
 whether it was a victim, the norms of the whole perturbation (``l1``, ``l2``, ``linf``) and of
 each agent's block (``agent_l1``, ...), ``budget_violation`` and ``box_violation``, the attack's
@@ -70,10 +75,16 @@ class AttackWrapper(BaseParallelWrapper):
         obs, infos = self._attacked(obs, infos)
         return obs, rewards, terms, truncs, infos
 
+    def _state(self) -> np.ndarray:
+        """``(1, S)``: the global state, or ``(1, 0)`` for an environment without one (noise attacks)."""
+        if self.task.state_dim == 0:
+            return np.zeros((1, 0))
+        return np.asarray(self.env.state(), dtype=np.float64)[None]
+
     def _attacked(self, obs: dict, infos: dict) -> tuple[dict, dict]:
         task = self.task
         o = np.concatenate([np.asarray(obs[a], dtype=np.float64) for a in task.agents])[None]
-        state = np.asarray(self.env.state(), dtype=np.float64)[None]
+        state = self._state()
         if not (np.all(np.isfinite(o)) and np.all(np.isfinite(state))):
             raise CmbaError(f"{task.name}, step {self._t}: the environment returned a non-finite observation or "
                             "state; the step cannot be attacked")  # fmt: skip
