@@ -130,7 +130,8 @@ def test_factory_layout_and_shape_mismatch_are_refused(monkeypatch):
 
 ALL_ATTACKS = [("uniform", {}), ("gaussian", {}), ("cmba", {"solver_options": "paper"}), ("cmba", {}),
                ("cmba", {"selection": "greedy", "solver_options": "paper"}),
-               ("cmba", {"selection": "learned"}), ("cmba", {"solver": "miqp"}), ("adversarial-policy", {})]  # fmt: skip
+               ("cmba", {"selection": "learned"}), ("cmba", {"solver": "miqp"}), ("adversarial-policy", {}),
+               ("mad", {})]  # fmt: skip
 
 
 @pytest.mark.parametrize("name,kw", ALL_ATTACKS, ids=[f"{n}-{'-'.join(map(str, k.values()))}" for n, k in ALL_ATTACKS])
@@ -159,6 +160,8 @@ def test_detached_policy_gets_noise_attacks_and_a_clear_error_for_gradient_ones(
         evaluate(task, det, make_attack("cmba", task, eps=0.1, team=det, dynamics=dyn), episodes=1, max_steps=2)
     with pytest.raises(CmbaError, match="descending the victim's policy"):
         make_attack("adversarial-policy", task, eps=0.1, team=det)
+    with pytest.raises(CmbaError, match="MAD ascends the victims' policies"):
+        make_attack("mad", task, eps=0.1, team=det)
     rc = main(["evaluate", "--task", HC, "--agents", DETACHED, "--attack", "cmba", "--episodes", "1", "--max-steps",
                "2", "--no-progress", "--json"])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()

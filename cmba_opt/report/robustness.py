@@ -75,8 +75,9 @@ def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progres
         train(task, steps=train_steps, seed=0, out=out, resume=(out / "checkpoint").exists(), progress=progress,
               device=device)  # fmt: skip
     team = load_agents(str(trained), task)
-    return str(trained), (f"trained here: MATD3, {team.meta.get('steps', train_steps)} environment steps, seed 0 "
-                          f"(`{trained}`; the zoo has no team for {task.name})")  # fmt: skip
+    return str(trained), (f"trained here (the zoo has no team for {task.name}): MATD3, seed 0, the best evaluated "
+                          f"team of the run (step {team.meta.get('steps', '?')}, evaluation return "
+                          f"{team.meta.get('eval_return', team.meta.get('clean_return', float('nan'))):.0f}), `{trained}`")  # fmt: skip
 
 
 def prepare_dynamics(task: TaskSpec, agents: str, spec: str, out: Path, collect_steps: int, epochs: int,
