@@ -230,7 +230,7 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
     sw = spec["sweep"]
     clean = _find(recs, "none", 0.0)
     fig = _figure(task, recs, eps, out)
-    L = [f"# Robustness of a {task.name} team to observation perturbations", "",
+    L = [f"# Robustness of the {task.name} team to observation perturbations", "",
          f"- team: {how['agents']}", f"- dynamics model: {how['dynamics']}",
          f"- {sw['episodes']} episodes per cell of at most {sw['max_steps']} steps, seed 0 (episode k of every cell "
          "starts from the same reset seed); linf budgets eps = " + ", ".join(f"{e:g}" for e in eps),
