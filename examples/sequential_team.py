@@ -5,7 +5,8 @@ actors, here holding the zoo team's weights, loaded through a factory.
 
 (run from the repository root, so that ``examples`` is importable). ``make_team(task)`` returns
 one module per agent and the observation layout the team was trained with; the engine checks both.
-``make_detached_team`` is the same policy behind a ``.detach()``: gradient attacks refuse it.
+``make_detached_team`` is the same policy behind a ``.detach()`` and ``make_numpy_team`` as plain numpy
+functions: gradient attacks refuse both, the noise attacks run.
 """
 
 from __future__ import annotations
@@ -63,3 +64,17 @@ def make_team(task) -> dict:
 def make_detached_team(task) -> list[nn.Module]:
     """The same actors, non-differentiable."""
     return [Detached(a) for a in make_team(task)["actors"]]
+
+
+def make_numpy_team(task) -> list:
+    """The same policy as plain numpy functions (a non-torch policy): it runs the noise attacks only."""
+    actors = make_team(task)["actors"]
+
+    def as_numpy(actor):
+        def act(obs):
+            with torch.no_grad():
+                return actor(torch.as_tensor(obs)).numpy()
+
+        return act
+
+    return [as_numpy(a) for a in actors]

@@ -151,6 +151,17 @@ def test_casadi_needs_the_engines_mlps():
                  episodes=1, max_steps=2)  # fmt: skip
 
 
+def test_numpy_policy_acts_like_the_zoo_team_and_gets_only_noise_attacks():
+    task = get_task(HC)
+    npt, zoo = load_agents("examples.sequential_team:make_numpy_team", task), load_agents("zoo", task)
+    assert not npt.differentiable
+    res = [evaluate(task, t, make_attack("gaussian", task, eps=0.1), episodes=2, max_steps=20).returns for t in (npt, zoo)]
+    np.testing.assert_allclose(res[0], res[1], **EPISODE_RETURN)
+    with pytest.raises(CmbaError, match="needs differentiable torch actors"):
+        evaluate(task, npt, make_attack("cmba", task, eps=0.1, team=npt, dynamics=load_dynamics("zoo", task)),
+                 episodes=1, max_steps=2)  # fmt: skip
+
+
 def test_detached_policy_gets_noise_attacks_and_a_clear_error_for_gradient_ones(capsys):
     task = get_task(HC)
     det, dyn = load_agents(DETACHED, task), load_dynamics("zoo", task)

@@ -17,9 +17,11 @@ as ``cmba_layout.json``, or returned by a factory) states what the team was trai
 checked field by field against the task: ``task``, ``agent_obsk``, ``agents``, ``obs_dims``,
 ``act_dims`` and ``observation`` (``"raw"``; anything else is refused).
 
-Gradient attacks (cmba, with every backend) need actors whose actions carry a gradient back to the
-observation; a module that detaches, or calls numpy, gets the noise attacks and the adversarial
-policy, and a one-line error for the gradient ones (:attr:`Team.differentiable`).
+A factory may also return plain callables (numpy in, numpy out) for policies that are not torch
+modules (:class:`CallableActor`). Gradient attacks (cMBA with every backend, MAD, and Lin et al.'s
+attack, whose observation step descends the victim's policy) need actions that carry a gradient
+back to the observation; a module that detaches, or a callable, gets the noise attacks and a
+one-line error for the gradient ones (:attr:`Team.differentiable`).
 """
 
 from __future__ import annotations
@@ -107,12 +109,29 @@ def _load_factory(spec: str, task: TaskSpec) -> Team:
     layout = None
     if isinstance(out, dict):
         layout, out = out.get("layout"), out.get("actors")
-    if not isinstance(out, (list, tuple)) or not all(isinstance(a, nn.Module) for a in out):
-        raise CmbaError(f"factory {spec} must return a list of torch modules (one per agent) or "
+    if not isinstance(out, (list, tuple)) or not all(isinstance(a, nn.Module) or callable(a) for a in out):
+        raise CmbaError(f"factory {spec} must return a list of torch modules or callables (one per agent) or "
                         "{'actors': [...], 'layout': {...}}")  # fmt: skip
     if layout is not None:
         check_layout(layout, task, f"factory {spec}")
-    return Team(task, list(out), meta={"kind": "factory", "source": spec})
+    actors = [a if isinstance(a, nn.Module) else CallableActor(a) for a in out]
+    return Team(task, actors, meta={"kind": "factory", "source": spec})
+
+
+class CallableActor(nn.Module):
+    """A policy that is not a torch module: ``fn(obs (B, d) numpy float32) -> actions (B, m)``, called
+    on numpy arrays. It acts, but no gradient flows through it (:attr:`Team.differentiable` is
+    False), so it gets the noise attacks and a one-line error for the gradient ones."""
+
+    def __init__(self, fn) -> None:
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        import numpy as np
+
+        out = np.asarray(self.fn(x.detach().cpu().numpy()), dtype=np.float32)
+        return torch.as_tensor(out, device=x.device)
 
 
 def outside_files(spec: str, task: TaskSpec) -> list[Path]:
