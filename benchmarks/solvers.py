@@ -78,6 +78,7 @@ def models(task):
 SETTINGS: dict[str, object] = {
     "paper": "paper",
     "default": "default",
+    "default-l1": "default-l1",
     "adam-zero-30 (solver base)": {"preset": "default", **{k: BASE[k] for k in ("update", "step", "steps", "init",
                                    "restarts", "restart_init", "schedule", "screen", "keep")}},
     "steepest 16x8 const": {"update": "steepest", "step": 0.5, "steps": 8, "restarts": 16, "restart_init": "random",

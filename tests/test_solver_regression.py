@@ -67,3 +67,28 @@ def test_default_keeps_its_share_of_the_reference_decrease(fixture, name):
 def test_a_weakened_solver_fails_the_check(fixture, name):
     assert _share(fixture, name, {"preset": "default", **WEAKENED}) < SHARE
     assert _share(fixture, name, "paper") < SHARE  # the paper's settings are weaker too
+
+
+def test_l1_budgets_get_the_l1_default_and_it_beats_adam_there():
+    """``default`` means ``default-l1`` under an l1 budget (attack, sweep, gap), and on real Ant-4x2
+    states at Table 2's eps 2.0 it finds clearly more decrease than the linf default's Adam rule
+    (0.85 against 0.63 of the reference on 48 states, ``docs/solvers.md``)."""
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.experiments.gap import sample_states
+    from cmba_opt.experiments.sweep import cells
+    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_L1
+
+    task = get_task("Ant-4x2")
+    team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
+    assert make_attack("cmba", task, eps=2.0, norm=1, team=team, dynamics=dyn).config()["solver_preset"] == "default-l1"
+    assert make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn).config()["solver_preset"] == "default"
+    spec = {"sweep": {"solver_options": "default"},
+            "grid": [{"tasks": ["Ant-4x2"], "attacks": ["cmba"], "norms": [1, "inf"], "eps": [0.1]}]}  # fmt: skip
+    assert {c["norm"]: c["solver_defaults"] == (DEFAULT_L1 if c["norm"] == "1" else DEFAULT) for c in cells(spec)} == {
+        "1": True, "inf": True}  # fmt: skip
+    obs, st = sample_states(task, team, 32, seed=0, episodes=2)  # 1.29x here; 1.29-1.43x over the seeds tried
+    prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=2.0, norm=1, victims=(0,))
+    f0 = prob.clean_value()
+    gain = {p: float((f0 - get_solver("pgd").solve(prob, **pgd_options(p)).objective).sum())
+            for p in ("default", "default-l1")}  # fmt: skip
+    assert gain["default-l1"] > 1.15 * gain["default"] > 0, gain

@@ -34,7 +34,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
 from cmba_opt.formulations.problems import FixedVictimProblem, LearnedSelectionProblem, VictimSelectionProblem
 from cmba_opt.solvers import SOLVERS, get_solver
-from cmba_opt.solvers.presets import PRESETS, pgd_options
+from cmba_opt.solvers.presets import PRESETS, for_norm, pgd_options
 from cmba_opt.tasks import TaskSpec
 
 
@@ -137,7 +137,7 @@ def run_gap(
             continue
         opts = options.get(entry, {})
         if preset is not None:
-            opts = pgd_options({"preset": preset, **opts})
+            opts = pgd_options({"preset": for_norm(preset, problem.norm), **opts})
         t0 = time.perf_counter()
         sols[entry] = solver.solve(problem, **opts)
         times[entry] = time.perf_counter() - t0

@@ -157,7 +157,7 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
                 cell["solver_options"] = {}
             else:  # the preset's options go to solver_defaults: a change of them is another cell
                 preset, rest = attack_preset(cell["solver"] or "pgd", cell["selection"] or "fixed",
-                                             cell["solver_options"] or None)  # fmt: skip
+                                             cell["solver_options"] or None, cell["norm"])  # fmt: skip
                 cell["solver_options"], cell["solver_defaults"] = rest, PRESETS[preset] if preset else {}
             key = config_hash(cell)
             if key not in seen:

@@ -15,6 +15,11 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   (``alpha = eps`` at the start). Trained
   tanh actors saturate, so most starts have a zero gradient and stop at once (that costs nothing),
   and on the rest the starts matter far more than the steps.
+- ``default-l1``: the default for l1 budgets (``default`` resolves to it when the norm is 1): the
+  l1-steepest rule (one coordinate of largest ``|g|`` per step, ``alpha = 0.5 eps``, cosine) over
+  20 steps from the same 32 screened starts, best 2 kept. On Ant-4x2 at Table 2's eps 1.5-3 it
+  reaches 0.84-0.89 of the reference against the Adam default's 0.51-0.76, at 2.1-2.4x the paper
+  preset's time (``docs/solvers.md``): Adam's per-coordinate steps fight the l1 projection.
 - ``reference``: the yardstick of ``cmba gap``, whose only job is to be hard to beat: 128 starts
   (vertices and uniform points, and the other backends' answers where the caller passes them)
   x 200 cosine-decayed steepest steps, the best iterate kept, rows stop when they cannot move
@@ -72,7 +77,26 @@ REFERENCE: dict[str, Any] = {
     "patience": 40,
 }
 
-PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "reference": REFERENCE}
+DEFAULT_L1: dict[str, Any] = {
+    "update": "steepest",
+    "step": 0.5,
+    "steps": 20,
+    "restarts": 32,
+    "init": "sign",
+    "restart_init": "mixed",
+    "schedule": "cosine",
+    "screen": 1,
+    "keep": 2,
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
+                                      "reference": REFERENCE}  # fmt: skip
+
+
+def for_norm(name: str, norm: object) -> str:
+    """The preset ``name`` means under budget norm ``norm``: ``default`` is ``default-l1`` for l1
+    (measured there; linf and l2 keep ``default``), every other name is itself."""
+    return "default-l1" if name == "default" and str(norm) == "1" else name
 
 
 def split_preset(options: str | dict[str, Any] | None) -> tuple[str, dict[str, Any]]:
@@ -106,9 +130,10 @@ def preset_named(defaults: dict[str, Any]) -> str:
                     "the cell was planned by another version: plan the sweep again")  # fmt: skip
 
 
-def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | None) -> tuple[str | None, dict[str, Any]]:
+def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | None,
+                  norm: object = "inf") -> tuple[str | None, dict[str, Any]]:  # fmt: skip
     """``(preset, overrides)`` a cmba attack runs with: the named preset (``default`` when none is
-    named) for ``pgd``, none for the other backends. Learned selection (Algorithm 3, problem (7))
+    named, :func:`for_norm` of it under ``norm``) for ``pgd``, none for the other backends. Learned selection (Algorithm 3, problem (7))
     runs one start whose ``theta`` carries over the timesteps, so the multi-start ``default`` does
     not apply there: its default (named or not) is the ``paper`` settings, and a multi-start preset
     named for it is an error."""
@@ -124,4 +149,5 @@ def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | N
         elif int(PRESETS[name].get("restarts", 1)) > 1:
             raise CmbaError(f"the {name!r} preset runs {PRESETS[name]['restarts']} starts, but learned selection "
                             "(Algorithm 3) runs one start whose theta carries over: use 'paper' or 'default'")  # fmt: skip
-    return name, rest
+        return name, rest
+    return for_norm(name, norm), rest
