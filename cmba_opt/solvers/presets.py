@@ -77,17 +77,8 @@ REFERENCE: dict[str, Any] = {
     "patience": 40,
 }
 
-DEFAULT_L1: dict[str, Any] = {
-    "update": "steepest",
-    "step": 0.5,
-    "steps": 20,
-    "restarts": 32,
-    "init": "sign",
-    "restart_init": "mixed",
-    "schedule": "cosine",
-    "screen": 1,
-    "keep": 2,
-}
+# the same 32 screened starts and 2 survivors, with the l1-steepest rule over 20 steps
+DEFAULT_L1: dict[str, Any] = {**DEFAULT, "update": "steepest", "step": 0.5, "steps": 20}
 
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
                                       "reference": REFERENCE}  # fmt: skip
