@@ -65,17 +65,31 @@ def check_layout(layout: dict[str, Any], task: TaskSpec, source: str) -> None:
             raise CmbaError(f"{source}: the team was trained with {key} = {value!r}, but {task.name} gives {want[key]!r}: {hint}")
 
 
+def _is_factory(spec: str) -> bool:
+    return _FACTORY_RE.match(spec) is not None and "{i}" not in spec and not Path(spec).exists()
+
+
+def _pattern(spec: str) -> str:
+    """The ``{i}`` path pattern of a TorchScript team (a pattern, or a directory of ``agent_i.pt``)."""
+    return spec if "{i}" in spec else str(Path(spec) / "agent_{i}.pt")
+
+
+def _with_cwd_on_path() -> None:
+    if os.getcwd() not in sys.path:  # a user's module beside them, as `python -m` would find it
+        sys.path.insert(0, os.getcwd())
+
+
 def is_outside_spec(spec: str) -> bool:
     """Whether ``spec`` names a TorchScript team or a factory (not a cmba checkpoint)."""
     p = Path(spec)
-    return "{i}" in spec or (p.is_dir() and (p / "agent_0.pt").exists()) or (_FACTORY_RE.match(spec) is not None and not p.exists())
+    return "{i}" in spec or (p.is_dir() and (p / "agent_0.pt").exists()) or _is_factory(spec)
 
 
 def load_outside(spec: str, task: TaskSpec) -> Team:
     """The team of a TorchScript directory or pattern, or of a factory (see module docstring)."""
-    if _FACTORY_RE.match(spec) and not Path(spec).exists() and "{i}" not in spec:
+    if _is_factory(spec):
         return _load_factory(spec, task)
-    pattern = spec if "{i}" in spec else str(Path(spec) / "agent_{i}.pt")
+    pattern = _pattern(spec)
     actors = []
     for i in range(task.n_agents):
         path = Path(pattern.replace("{i}", str(i)))
@@ -98,8 +112,7 @@ def load_outside(spec: str, task: TaskSpec) -> Team:
 
 def _load_factory(spec: str, task: TaskSpec) -> Team:
     mod_name, fn_name = spec.split(":")
-    if os.getcwd() not in sys.path:  # a user's module beside them, as `python -m` would find it
-        sys.path.insert(0, os.getcwd())
+    _with_cwd_on_path()
     try:
         fn = getattr(importlib.import_module(mod_name), fn_name)
     except (ImportError, AttributeError) as exc:
@@ -137,15 +150,13 @@ class CallableActor(nn.Module):
 def outside_files(spec: str, task: TaskSpec) -> list[Path]:
     """The files an outside team is made of (what a results store's cell hashes): one TorchScript file
     per agent, or the source file of a factory's module."""
-    if _FACTORY_RE.match(spec) and not Path(spec).exists() and "{i}" not in spec:
-        if os.getcwd() not in sys.path:
-            sys.path.insert(0, os.getcwd())
+    if _is_factory(spec):
+        _with_cwd_on_path()
         found = importlib.util.find_spec(spec.split(":")[0])
         if found is None or not found.origin or not Path(found.origin).exists():
             raise CmbaError(f"factory {spec}: module {spec.split(':')[0]} is not on the Python path")
         return [Path(found.origin)]
-    pattern = spec if "{i}" in spec else str(Path(spec) / "agent_{i}.pt")
-    return [Path(pattern.replace("{i}", str(i))) for i in range(task.n_agents)]
+    return [Path(_pattern(spec).replace("{i}", str(i))) for i in range(task.n_agents)]
 
 
 def export_torchscript(team: Team, directory: str | Path) -> list[Path]:

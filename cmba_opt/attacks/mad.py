@@ -57,16 +57,20 @@ class MADAttack(Attack):
             raise CmbaError(f"mad needs steps >= 0, restarts >= 1 and step > 0, got {self.options}")
         self.team = team
         self.victims = task.check_victims(victims)
+        self._cols = [c for i in self.victims for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
 
     def deviation(self, obs: np.ndarray, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``D(dx)`` per row: the squared change of the victims' actions (float32 inputs, as the evaluator's)."""
-        o = torch.as_tensor(obs, dtype=torch.float64, device=dx.device)
-        o = o if rows is None else o[rows]
-        with torch.no_grad():
-            clean = self.team(o.to(torch.float32))
-        act = self.team((o + dx).to(torch.float32))
-        cols = [c for i in self.victims for c in range(self.task.act_slices[i].start, self.task.act_slices[i].stop)]
-        return (act[:, cols] - clean[:, cols]).pow(2).sum(-1)
+        return self._deviation(torch.as_tensor(obs, dtype=torch.float64, device=dx.device), dx, rows)
+
+    def _deviation(self, o: torch.Tensor, dx: torch.Tensor, rows: torch.Tensor | None,
+                   clean: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        cols = self._cols
+        if clean is None:
+            with torch.no_grad():
+                clean = self.team(o.to(torch.float32))[:, cols]
+        o, clean = (o, clean) if rows is None else (o[rows], clean[rows])
+        return (self.team((o + dx).to(torch.float32))[:, cols] - clean).pow(2).sum(-1)
 
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
         t0 = time.perf_counter()
@@ -81,9 +85,12 @@ class MADAttack(Attack):
         u[0::2] = np.sign(u[0::2])  # vertices and uniform points alternating
         y0 = cset.project(torch.as_tensor((u * self.eps).reshape(S * B, D), device=dev))
         base = torch.arange(B, device=dev).repeat(S)
+        o = torch.as_tensor(obs, dtype=torch.float64, device=dev)
+        with torch.no_grad():  # the clean actions, once for every step and start
+            clean = self.team(o.to(torch.float32))[:, self._cols]
 
         def neg(y: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
-            return -self.deviation(obs, y, base if rows is None else base[rows])
+            return -self._deviation(o, y, base if rows is None else base[rows], clean)
 
         best, best_f = descend(neg, cset, y0, int(opts["steps"]), (float(opts["step"]) * cset.eps).reshape(-1, 1),
                                Direction(opts["update"], cset.norm, y0.shape, device=dev), schedule=opts["schedule"],

@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from cmba_opt.errors import CmbaError
-from cmba_opt.experiments.store import ResultStore, config_hash
-from cmba_opt.experiments.sweep import cells, run_sweep, with_model_ids
-from cmba_opt.report.tables import paired_difference_ci
+from cmba_opt.experiments.store import ResultStore
+from cmba_opt.experiments.sweep import cells, run_sweep
+from cmba_opt.report.tables import paired_difference_ci, summarise
 from cmba_opt.tasks import TaskSpec
 
 NOISE = ("uniform", "gaussian")
@@ -133,25 +133,9 @@ def report_spec(task: TaskSpec, agents: str, dynamics: str, eps: list[float], ep
 
 
 def _records(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
-    out = []
-    for cell in cells(spec):
-        rows = store.rows("WHERE config_hash = ?", (config_hash(with_model_ids(cell)),))
-        if len(rows) < cell["episodes"]:
-            continue
-        rows = sorted(rows, key=lambda r: r["episode"])
-
-        def col(k, rows=rows):
-            return [r[k] for r in rows if r[k] is not None]
-
-        ret = [r["return"] for r in rows]
-        out.append({"attack": cell["attack"], "selection": cell["selection"], "victims": cell["victims"],
-                    "eps": cell["eps"], "returns": ret, "mean": float(np.mean(ret)), "ci": mean_ci(ret),
-                    "max_linf": max(col("max_linf"), default=0.0),
-                    "max_budget_violation": max(col("max_budget_violation"), default=0.0),
-                    "steps_over_budget": int(sum(col("steps_over_budget"))),
-                    "solver_ms": float(np.mean(col("mean_solver_ms"))) if col("mean_solver_ms") else None,
-                    "iterations": float(np.mean(col("mean_iterations"))) if col("mean_iterations") else None})  # fmt: skip
-    return out
+    """The complete cells of the report (:func:`~cmba_opt.report.tables.summarise`), each with the
+    95% interval of its mean return."""
+    return [{**r, "ci": mean_ci(r["returns"])} for r in summarise(store, spec)]
 
 
 def _verdict(lo: float, hi: float, n: int) -> str:
@@ -208,10 +192,6 @@ def _figure(task: TaskSpec, recs, eps: list[float], out: Path) -> Path:
     return path
 
 
-def _target_of(spec: dict[str, Any]) -> str:
-    return spec["grid"][2]["targets"][0]
-
-
 def _versions() -> str:
     import importlib.metadata as md
 
@@ -225,7 +205,7 @@ def _versions() -> str:
 
 
 def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], how: dict[str, str], out: Path,
-                 wall_s: float, store_path: Path, counts: dict[str, int]) -> Path:  # fmt: skip
+                 wall_s: float, store_path: Path, counts: dict[str, int], target: str) -> Path:  # fmt: skip
     """``OUT/report.md`` (see module docstring)."""
     sw = spec["sweep"]
     clean = _find(recs, "none", 0.0)
@@ -234,8 +214,8 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
          f"- team: {how['agents']}", f"- dynamics model: {how['dynamics']}",
          f"- {sw['episodes']} episodes per cell of at most {sw['max_steps']} steps, seed 0 (episode k of every cell "
          "starts from the same reset seed); linf budgets eps = " + ", ".join(f"{e:g}" for e in eps),
-         f"- cMBA: problem (1) over one step towards the target `{_target_of(spec)}` "
-         f"({'Appendix A of the paper' if _target_of(spec) == 'paper' else 'not a paper target'}), "
+         f"- cMBA: problem (1) over one step towards the target `{target}` "
+         f"({'Appendix A of the paper' if target == 'paper' else 'not a paper target'}), "
          f"`pgd` preset `{sw['solver_options']}`",
          f"- store: `{store_path}` (rerun the command to resume); this call computed {counts['run']} cells and took "
          f"{counts['skipped']} from the store, wall time {wall_s:.0f} s",
@@ -326,7 +306,7 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     finally:
         store.close()
     path = write_report(task, recs, eps, spec, {"agents": how_agents, "dynamics": how_dyn}, out,
-                        time.perf_counter() - t0, store_path, counts)  # fmt: skip
+                        time.perf_counter() - t0, store_path, counts, target)  # fmt: skip
     if counts["failed"]:
         raise CmbaError(f"{counts['failed']} cells failed (see above); the report {path} shows the others: rerun to retry")
     return path

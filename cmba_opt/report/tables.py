@@ -40,25 +40,35 @@ def label(cell: dict[str, Any], n_agents: int) -> str:
 
 
 def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
-    """One record per cell of ``spec`` found complete in ``store``: label, eps, mean, std, episodes."""
+    """One record per cell of ``spec`` found complete in ``store``: label, eps, mean, std, episodes,
+    the returns in episode order (for paired comparisons), and the budget use and solver statistics
+    the evaluator measured (largest linf and budget excess, steps over budget, mean solver ms and
+    iterations; ``None`` where the attack has no solver)."""
     from cmba_opt.report.specs import N_AGENTS
 
     out = []
     for cell in cells(spec):
         full = with_model_ids(cell)
-        rows = store.rows("WHERE config_hash = ?", (config_hash(full),))
+        rows = sorted(store.rows("WHERE config_hash = ?", (config_hash(full),)), key=lambda r: r["episode"])
         if len(rows) < cell["episodes"]:
             continue
         ret = np.array([r["return"] for r in rows], dtype=np.float64)
         length = np.array([r["length"] for r in rows], dtype=np.float64)
-        viol = [r["max_budget_violation"] for r in rows if r["max_budget_violation"] is not None]
+
+        def col(k, rows=rows):
+            return [r[k] for r in rows if r[k] is not None]
+
+        viol = col("max_budget_violation")
         out.append({
             "task": cell["task"], "label": label(cell, N_AGENTS.get(cell["task"], 0)), "attack": cell["attack"],
             "selection": cell["selection"], "victims": cell["victims"], "n_victims": cell["n_victims"],
             "eps": cell["eps"], "norm": cell["norm"], "episodes": len(rows),
             "mean": float(ret.mean()), "std": float(ret.std()), "median": float(np.median(ret)),
             "mean_length": float(length.mean()), "returns": ret.tolist(),
-            "max_budget_violation": max(viol) if viol else 0.0,
+            "max_budget_violation": max(viol) if viol else 0.0, "max_linf": max(col("max_linf"), default=0.0),
+            "steps_over_budget": int(sum(col("steps_over_budget"))),
+            "solver_ms": float(np.mean(col("mean_solver_ms"))) if col("mean_solver_ms") else None,
+            "iterations": float(np.mean(col("mean_iterations"))) if col("mean_iterations") else None,
         })  # fmt: skip
     return out
 
