@@ -280,7 +280,8 @@ def cmd_gap(args: argparse.Namespace) -> int:
     dyn = load_dynamics(args.dynamics, task, device=args.device)
     backends = args.backends.split(",") if args.backends else None
     out = run_gap(task, team, dyn, states=args.states, eps=eps, norm=norm, victims=args.victims, seed=args.seed,
-                  backends=backends, options=options, reference=not args.no_reference)  # fmt: skip
+                  backends=backends, options=options, reference=not args.no_reference,
+                  certify=_certify_options(args))  # fmt: skip
     if args.json:
         print(json.dumps(out))
         return 0
@@ -301,12 +302,36 @@ def cmd_gap(args: argparse.Namespace) -> int:
                         ("max_gap", "max gap", ".4f"), ("ms_per_row", "ms/row", ".1f")])  # fmt: skip
     if "set_agreement" in out:
         print("victim-set agreement: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in out["set_agreement"].items()))
+    if "certificate" in out:
+        c = out["certificate"]
+        print(f"certified lower bounds ({', '.join(f'{k} {v}' for k, v in c['bound_methods'].items())} rows): "
+              f"median certified gap {c['median_certified_gap']:.4g}, within 1% {100 * c['share_within_1pct']:.0f}%, "
+              f"within 10% {100 * c['share_within_10pct']:.0f}% of rows, {c['ms_per_row']:.0f} ms per row; "
+              f"bound above a found objective: {c['valid']['violations']} of {c['valid']['points_checked']}")
+        if "best_set_certified" in c:
+            print(f"victim set certified optimal in {100 * c['best_set_certified']:.0f}% of rows; greedy's set is "
+                  f"the best in {100 * c['greedy_set_is_best']:.0f}%, certified optimal in "
+                  f"{100 * c['greedy_set_certified_optimal']:.0f}%")
     if "exact" in out:
         for r in out["exact"]["first_rows"]:
             print(f"exact (MIQP on the linearisation): set {r['set']}, certified linearised optimum "
                   f"{r['linearized_optimum']:.6g}, relaxation bound {r['lower_bound']:.6g}, true objective "
                   f"{r['true_objective']:.6g} (clean {r['f0']:.6g})")
     return 0
+
+
+def _certify_options(args: argparse.Namespace) -> dict | None:
+    if not args.certify:
+        return None
+    if args.certify_time <= 0:
+        raise CmbaError(f"--certify-time must be > 0 seconds, got {args.certify_time:g}")
+    methods = tuple(m.strip() for m in args.certify_methods.split(",") if m.strip())
+    from cmba_opt.certify.certify import METHODS
+
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise CmbaError(f"--certify-methods {args.certify_methods!r}: choose from {', '.join(METHODS)}")
+    return {"methods": methods, "time_limit": args.certify_time, "milp_time_limit": args.certify_milp_time}
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -513,6 +538,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--options", default=None, help='per-backend options as JSON, e.g. {"pgd": {"steps": 30}}')
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--json", action="store_true")
+    g.add_argument("--certify", action="store_true",
+                   help="add certified lower bounds per row (interval, linear, action-space branch and bound, MILP)")
+    g.add_argument("--certify-methods", default="interval,linear,split,milp")
+    g.add_argument("--certify-time", type=float, default=30.0, help="seconds of branch and bound per pass")
+    g.add_argument("--certify-milp-time", type=float, default=5.0, help="seconds per MILP of an action's range")
     g.set_defaults(func=cmd_gap)
 
     sw = sub.add_parser("sweep", parents=[device], help="run a TOML sweep spec into a SQLite results store (resumable)")

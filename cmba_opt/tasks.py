@@ -29,9 +29,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
 import re
-import sys
 import warnings
 from dataclasses import dataclass, field
 from functools import cache
@@ -41,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from cmba_opt.errors import CmbaError
+from cmba_opt.quiet import quiet_c_stream
 
 BOUNDS_DIR = Path(__file__).parent / "data" / "bounds"
 BOUNDS_MARGIN = 0.10
@@ -214,28 +213,9 @@ def _import_mamujoco():
     return mamujoco_v1
 
 
-@contextlib.contextmanager
-def _quiet_c_stderr():
-    """Silence MuJoCo's C-level compiler warnings (e.g. the deprecated ``settotalmass`` of HalfCheetah's XML)."""
-    try:
-        fd = sys.stderr.fileno()
-    except (AttributeError, OSError, io.UnsupportedOperation):
-        yield
-        return
-    sys.stderr.flush()
-    saved, devnull = os.dup(fd), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, fd)
-    try:
-        yield
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(devnull)
-
-
 def _make_raw_env(scenario: str, conf: str, agent_obsk: int, render_mode: str | None = None):
     mamujoco_v1 = _import_mamujoco()
-    with warnings.catch_warnings(), _quiet_c_stderr():
+    with warnings.catch_warnings(), quiet_c_stream("stderr"):  # MuJoCo's XML compiler warnings
         warnings.simplefilter("ignore")
         return mamujoco_v1.parallel_env(scenario, conf, agent_obsk=agent_obsk, render_mode=render_mode)
 

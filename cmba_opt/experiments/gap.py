@@ -109,11 +109,13 @@ def run_gap(
     backends: list[str] | None = None,
     options: dict[str, dict[str, Any]] | None = None,
     reference: bool = True,
+    certify: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Solve the same formulations with every backend and the reference; shares, gaps, timings and
     victim-set agreement (see module docstring). ``options[entry]`` are the options of backend
     ``entry`` (for ``pgd`` entries on top of its preset); ``options["reference"]`` adjusts the
-    reference."""
+    reference. ``certify`` (options of :func:`~cmba_opt.certify.certify.certify_fixed`, ``{}`` for
+    the defaults) adds certified lower bounds per row (see :func:`certificate_report`)."""
     kind, spec = parse_victims(victims, task)
     obs, st = sample_states(task, team, states, seed)
     common = dict(eps=eps, norm=norm)
@@ -230,4 +232,113 @@ def run_gap(
                     for r in range(min(3, problem.batch))
                 ],
             }  # fmt: skip
+    if certify is not None:
+        points = [s.dx for s in sols.values()] + ([ref.dx] if ref is not None else [])
+        points += [learned.dx] if learned is not None else []
+        out["certificate"] = certificate_report(problem, points, certify)
     return out
+
+
+def _victim_sets(problem, dx: np.ndarray) -> list[tuple[int, ...]]:
+    nz = np.stack([np.abs(dx[:, a:b]).max(1) > 0 for a, b in problem.cset.groups], 1)
+    return [tuple(np.flatnonzero(r)) for r in nz]
+
+
+def certificate_report(problem, points: list[np.ndarray], options: dict[str, Any]) -> dict[str, Any]:
+    """Certified lower bounds of the rows of ``problem`` (:mod:`cmba_opt.certify`), with the best of
+    ``points`` (every method's answers, ``(B, D)`` each) as the upper bound.
+
+    Per row: the bound ``LB``, the method that gave it, the certified gap
+    ``(f_best - LB) / max(f0 - LB, tiny)`` (f64 values on the bound's function); per method the ms
+    per row; and the **validity check**: ``LB <= f(dx)`` (float64) for every point of every method,
+    the count of rows where it fails (a defect if ever > 0). For problem (5), per victim set ``S``
+    the interval ``[LB_S, ub_S]`` (its best point from the points with that victim set and a
+    default-preset solve of ``S``), whether the best set is certified optimal (its ``ub`` below every
+    other set's ``LB``), and whether greedy selection's set (the ``pgd`` backend) is that set.
+    """
+    import torch
+
+    from cmba_opt.certify.bab import certified_gap
+    from cmba_opt.certify.certify import certify_fixed, certify_selection, objective64
+
+    B = problem.batch
+    if problem.kind == "fixed":
+        V = tuple(int(i) for i in np.flatnonzero(problem.cset.victims[0].cpu().numpy()))
+        if not bool((problem.cset.victims.cpu() == problem.cset.victims[0].cpu()).all()):
+            raise CmbaError("certification needs the same victim set on every row")
+        vals = np.stack([objective64(problem, V, p) for p in points])
+        best = np.stack(points)[vals.argmin(0), np.arange(B)]
+        t0 = time.perf_counter()
+        cert = certify_fixed(problem, V, best, **options)
+        seconds = time.perf_counter() - t0
+        lb, ub, f0, gaps, method = cert.lower_bound, cert.upper_bound, cert.f0, cert.certified_gap, cert.method
+        viol = int(np.sum(lb[None] > vals + 1e-9 * (np.abs(vals) + 1)))
+        extra: dict[str, Any] = {"methods": {m: {"ms_per_row": 1000 * t / B} for m, t in cert.seconds.items()},
+                                 "milp": {k: v for k, v in (cert.milp or {}).items() if k != "binaries"}}  # fmt: skip
+        if cert.milp:
+            extra["milp"]["median_binaries"] = float(np.median(cert.milp["binaries"]))
+        if cert.converged is not None:
+            extra["branch_and_bound"] = {"rows_converged": int(cert.converged.sum()),
+                                         "median_leaves": float(np.median(cert.leaves)),
+                                         "max_leaves": int(cert.leaves.max())}  # fmt: skip
+    else:
+        sets = problem.subsets()
+        solver = get_solver("pgd")
+        per_set, vals_all = {}, []
+        for S in sets:
+            sub = problem.restricted(S)
+            own = solver.solve(sub, **pgd_options({"preset": for_norm("default", problem.norm)})).dx
+            cands = [own] + [np.where(np.array([vs == S for vs in _victim_sets(problem, p)])[:, None], p, 0.0)
+                             for p in points]  # fmt: skip
+            v = np.stack([objective64(sub, S, c) for c in cands])
+            per_set[S] = np.stack(cands)[v.argmin(0), np.arange(B)]
+        t0 = time.perf_counter()
+        res = certify_selection(problem, per_set, **options)
+        seconds = time.perf_counter() - t0
+        lb, ub = res["lower_bound"], res["upper_bound"]
+        f0 = next(iter(res["certificates"].values())).f0
+        gaps = certified_gap(torch.as_tensor(ub), torch.as_tensor(lb), torch.as_tensor(f0)).numpy()
+        which = np.stack([res["certificates"][S].lower_bound for S in sets]).argmin(0)
+        method = np.array([res["certificates"][sets[k]].method[r] for r, k in enumerate(which)])
+        for p in points:  # each point's value on its own victim set (rows without one: f0)
+            vs = _victim_sets(problem, p)
+            v = f0.copy()
+            for S in set(vs) - {()}:
+                rows = np.array([x == S for x in vs])
+                v[rows] = objective64(problem.restricted(S), S, p)[rows]
+            vals_all.append(v)
+        vals = np.stack(vals_all)
+        viol = int(np.sum(lb[None] > vals + 1e-9 * (np.abs(vals) + 1)))
+        greedy_sets = _victim_sets(problem, points[0])
+        best_sets = [sets[k] for k in res["best_set"]]
+        extra = {
+            "victim_sets": {",".join(map(str, S)): {"median_lower_bound": float(np.median(res["certificates"][S].lower_bound)),
+                                                      "median_upper_bound": float(np.median(res["certificates"][S].upper_bound)),
+                                                      "rows_best": int(sum(b == S for b in best_sets))}
+                            for S in sets},
+            "best_set_certified": float(np.mean(res["best_set_certified"])),
+            "greedy_set_is_best": float(np.mean([g == b for g, b in zip(greedy_sets, best_sets)])),
+            "greedy_set_certified_optimal": float(np.mean([g == b and c for g, b, c in
+                                                          zip(greedy_sets, best_sets, res["best_set_certified"])])),
+            "first_rows": [{"best_set": list(best_sets[r]), "certified": bool(res["best_set_certified"][r]),
+                            "greedy_set": list(greedy_sets[r]),
+                            "intervals": {",".join(map(str, S)): [float(res["certificates"][S].lower_bound[r]),
+                                                                  float(res["certificates"][S].upper_bound[r])]
+                                          for S in sets}} for r in range(min(3, B))],
+        }  # fmt: skip
+    finite = gaps[np.isfinite(gaps)]
+    counts = dict(zip(*np.unique(method, return_counts=True)))
+    return {
+        "options": {k: v for k, v in options.items()},
+        "seconds": seconds,
+        "ms_per_row": 1000 * seconds / B,
+        "median_certified_gap": float(np.median(finite)) if finite.size else None,
+        "p90_certified_gap": float(np.percentile(finite, 90)) if finite.size else None,
+        "share_within_1pct": float(np.mean(gaps <= 0.01)),
+        "share_within_10pct": float(np.mean(gaps <= 0.1)),
+        "bound_methods": {str(k): int(v) for k, v in counts.items()},
+        "valid": {"points_checked": int(vals.size), "violations": viol},
+        **extra,
+        "rows": [{"lower_bound": float(lb[r]), "upper_bound": float(ub[r]), "f0": float(f0[r]),
+                  "certified_gap": float(gaps[r]), "method": str(method[r])} for r in range(B)],
+    }  # fmt: skip
