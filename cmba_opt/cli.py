@@ -102,7 +102,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
                          dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
                          solver_options=solver_options, adversary=args.adversary, target=args.target,
-                         horizon=args.horizon)  # fmt: skip
+                         horizon=args.horizon, fraction=args.fraction)  # fmt: skip
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)
     res = evaluate(
@@ -115,6 +115,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     summary = {"agents": args.agents, **res.summary()}
+    if "attacked" in res.solver_stats:  # the timed attack: the realised share of attacked steps
+        import numpy as np
+
+        summary["attacked_fraction"] = float(np.nanmean(res.solver_stats["attacked"]))
     if args.json:
         print(json.dumps(summary))
         return 0
@@ -283,7 +287,7 @@ def cmd_gap(args: argparse.Namespace) -> int:
                   backends=backends, options=options, reference=not args.no_reference,
                   certify=_certify_options(args))  # fmt: skip
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps(out, default=_plain))
         return 0
     print(f"{task.name}: {out['states']} states, {out['problem']} problem, victims {out['victims']}, "
           f"norm {out['norm']}, eps {out['eps']:g}; median best decrease {100 * out['median_relative_decrease']:.3g}% of the clean objective")
@@ -312,12 +316,27 @@ def cmd_gap(args: argparse.Namespace) -> int:
             print(f"victim set certified optimal in {100 * c['best_set_certified']:.0f}% of rows; greedy's set is "
                   f"the best in {100 * c['greedy_set_is_best']:.0f}%, certified optimal in "
                   f"{100 * c['greedy_set_certified_optimal']:.0f}%")
+            for r, row in enumerate(c["first_rows"]):
+                hi = row["intervals"][",".join(map(str, row["best_set"]))][1]
+                lo = min(v[0] for v in row["intervals"].values())
+                print(f"  row {r}: best set {row['best_set']}, optimum of problem (5) in [{lo:.6g}, {hi:.6g}]"
+                      f"{' (certified optimal set)' if row['certified'] else ' (not certified: another set may do better)'}; "
+                      f"greedy chose {row['greedy_set']}")
     if "exact" in out:
         for r in out["exact"]["first_rows"]:
             print(f"exact (MIQP on the linearisation): set {r['set']}, certified linearised optimum "
                   f"{r['linearized_optimum']:.6g}, relaxation bound {r['lower_bound']:.6g}, true objective "
                   f"{r['true_objective']:.6g} (clean {r['f0']:.6g})")
     return 0
+
+
+def _plain(value):
+    """numpy scalars and arrays as JSON numbers and lists (for ``--json`` output)."""
+    import numpy as np
+
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
 def _certify_options(args: argparse.Namespace) -> dict | None:
@@ -451,6 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--horizon", type=int, default=1,
                    help="cmba: predicted steps the target distance is summed over (default 1, the paper's; pgd only)")
     e.add_argument("--adversary", default="zoo", help="adversarial-policy attack: zoo | PATH of an adversary")
+    e.add_argument("--fraction", type=float, default=None,
+                   help="cmba: attack only this fraction of each episode's steps, chosen online by the predicted "
+                        "decrease (the timed attack; default: every step)")
     e.set_defaults(func=cmd_evaluate)
 
     b = sub.add_parser("bounds", help="derive a task's observation box from rollouts")

@@ -1,4 +1,4 @@
-"""Writes the three notebooks from these cell sources (kept as code so diffs stay readable).
+"""Writes the four notebooks from these cell sources (kept as code so diffs stay readable).
 
     python notebooks/make_notebooks.py
 """
@@ -130,6 +130,41 @@ for method in sorted({k[:2] for k in cells}):
 ]
 
 
+CERTIFY = [
+    ("md", "# Certify one state: from interval bounds to MILP\n\nProblem (1)/(2) at a real state of "
+     "HalfCheetah-6x1 (victim 0, linf eps 0.05): the best objective an attack finds is an upper bound of "
+     "the optimum; each bounding method of `cmba_opt.certify` gives a valid lower bound. We watch the "
+     "certified interval shrink from interval arithmetic to linear relaxations, to branch and bound over "
+     "the victim's action, to the same with the action's exact range from a MILP."),
+    ("code", SETUP.replace('TASK = "HalfCheetah-2x3"', 'TASK = "HalfCheetah-6x1"')),
+    ("code", """from cmba_opt.experiments.gap import sample_states
+from cmba_opt.formulations.problems import FixedVictimProblem
+from cmba_opt.solvers import get_solver
+from cmba_opt.solvers.presets import pgd_options
+obs, state = sample_states(task, team, n=8, seed=0, episodes=1)
+prob = FixedVictimProblem.build(task, team, dyn, obs, state, eps=0.05, norm="inf", victims=(0,))
+best = get_solver("pgd").solve(prob, **pgd_options({"preset": "reference" if not SMALL else "default"}))
+f0 = prob.clean_value()
+row = int(np.argmax(f0 - best.objective))   # the state where the attack moves the objective most
+print("row", row, "objective at dx = 0:", f0[row], "best found:", best.objective[row])"""),
+    ("code", """from cmba_opt.certify import certify_fixed
+one = FixedVictimProblem.build(task, team, dyn, obs[row:row + 1], state[row:row + 1], eps=0.05, norm="inf",
+                               victims=(0,))
+budget = 2.0 if SMALL else 20.0
+ladder = [("interval",), ("interval", "linear"), ("interval", "linear", "split"),
+          ("interval", "linear", "split", "milp")]
+for methods in ladder:
+    c = certify_fixed(one, (0,), best.dx[row:row + 1], methods=methods, time_limit=budget)
+    print(f"{'+'.join(methods):<30} lower bound {c.lower_bound[0]:12.6f}  best {c.upper_bound[0]:12.6f}  "
+          f"certified gap {c.certified_gap[0]:.4f}  ({sum(c.seconds.values()):.1f} s)")
+    assert c.lower_bound[0] <= c.upper_bound[0] + 1e-9"""),
+    ("md", "The certified gap `(best - LB) / (f0 - LB)` is 1 when the bound proves nothing beyond the clean "
+     "objective and 0 when the best point found is certified optimal. Interval bounds are vacuous here: "
+     "the 3 x 1000 model widens any interval; the linear relaxation of the whole chain is tighter, and "
+     "branching over the victim's one action dimension (its tanh output) closes most of the rest."),
+]
+
+
 def write(name: str, cells: list[tuple[str, str]]) -> None:
     nb = nbf.v4.new_notebook()
     nb.cells = [nbf.v4.new_markdown_cell(src) if kind == "md" else nbf.v4.new_code_cell(src) for kind, src in cells]
@@ -141,3 +176,4 @@ if __name__ == "__main__":
     write("01_explore_formulation.ipynb", EXPLORE)
     write("02_compare_solvers.ipynb", COMPARE)
     write("03_table_from_store.ipynb", TABLE)
+    write("04_certify_one_state.ipynb", CERTIFY)

@@ -299,8 +299,9 @@ def test_victim_selection_intervals(cheetah6):
 
 
 def test_cli_certify_json_and_bad_input(tmp_path):
-    """``cmba gap --certify --json``: per-row bounds, the summary and zero validity violations;
-    a bad --certify-time or method is one line and exit 2."""
+    """``cmba gap --certify --json``: per-row bounds, the summary and zero validity violations; for
+    problem (5) each victim set's interval and the best set (JSON-serialisable); a bad
+    --certify-time or method is one line and exit 2."""
     import subprocess
     import sys
 
@@ -315,6 +316,32 @@ def test_cli_certify_json_and_bad_input(tmp_path):
     assert c["valid"]["violations"] == 0 and c["valid"]["points_checked"] == 4
     assert len(c["rows"]) == 4 and all(r["lower_bound"] <= r["upper_bound"] + 1e-9 for r in c["rows"])
     assert 0.0 <= c["share_within_1pct"] <= c["share_within_10pct"] <= 1.0
+    sel = subprocess.run([sys.executable, "-m", "cmba_opt.cli", "gap", "--task", "HalfCheetah-6x1", "--states", "2",
+                          "--eps", "0.05", "--victims", "choose:1", "--backends", "pgd", "--no-reference", "--certify",
+                          "--certify-time", "1", "--certify-methods", "linear,split", "--json"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert sel.returncode == 0, sel.stderr
+    row = json.loads(sel.stdout)["certificate"]["first_rows"][0]
+    assert len(row["intervals"]) == 6 and all(lo <= hi + 1e-9 for lo, hi in row["intervals"].values())
+    assert row["best_set"] in ([i] for i in range(6))
     for extra in (("--certify", "--certify-time", "0"), ("--certify", "--certify-methods", "crown9")):
         bad = run(*extra)
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+
+
+def test_certification_refuses_teams_it_cannot_bound_before_solving(cheetah6):
+    """A team of plain nn.Sequential actors (not the engine's MLPs) gets the one-line reason, raised
+    by run_gap before any backend runs."""
+    from unittest import mock
+
+    import examples.sequential_team as st
+    from cmba_opt.agents import load_agents
+    from cmba_opt.errors import CmbaError
+    from cmba_opt.experiments import gap
+
+    task, _, dyn, _, _ = cheetah6
+    team = load_agents("examples.sequential_team:make_team", task)
+    assert st is not None and not team.exportable
+    with mock.patch.object(gap, "get_solver", side_effect=AssertionError("a backend ran")):
+        with pytest.raises(CmbaError, match="engine's MLP"):
+            gap.run_gap(task, team, dyn, states=2, eps=0.05, norm="inf", victims="0", backends=["pgd"], certify={})

@@ -1,4 +1,4 @@
-"""The three notebooks execute top to bottom on small budgets."""
+"""The four notebooks execute top to bottom on small budgets."""
 
 from __future__ import annotations
 
@@ -21,6 +21,6 @@ def test_notebook_runs(path, monkeypatch):
     assert not errors
 
 
-def test_there_are_three_notebooks():
-    assert len(NOTEBOOKS) == 3
+def test_there_are_four_notebooks():
+    assert len(NOTEBOOKS) == 4
     assert os.path.exists(NOTEBOOKS[0])

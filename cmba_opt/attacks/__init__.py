@@ -41,6 +41,7 @@ def make_attack(
     attack_options: dict | None = None,
     target: str | None = None,
     horizon: int = 1,
+    fraction: float | None = None,
 ) -> Attack:
     """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``; ``cmba`` needs ``team`` and ``dynamics``.
 
@@ -49,8 +50,20 @@ def make_attack(
     ``step``, ``init``, ``seed``) come from ``attack_options``, never from the cmba ``solver_options``.
     ``target`` (cmba only): ``paper`` (Appendix A, the default) or ``KEY=VALUE`` pairs
     (:meth:`~cmba_opt.formulations.problems.Target.parse`); ``horizon``: the number of predicted
-    steps the distance to it is summed over (1 = the paper's problem (1)).
+    steps the distance to it is summed over (1 = the paper's problem (1)). ``fraction`` (cmba only):
+    attack only that fraction of each episode's steps, chosen online by the predicted decrease
+    (:class:`~cmba_opt.attacks.timed.TimedAttack`); ``None`` attacks every step.
     """
+    if fraction is not None:
+        if name != "cmba":
+            raise CmbaError(f"an attacked fraction is an option of the cmba attack, not of {name!r}")
+        from cmba_opt.attacks.timed import TimedAttack
+
+        base = make_attack(name, task, eps=eps, norm=norm, victims=victims, budget=budget, team=team,
+                           dynamics=dynamics, solver=solver, selection=selection, n_victims=n_victims,
+                           solver_options=solver_options, adversary=adversary, attack_options=attack_options,
+                           target=target, horizon=horizon)  # fmt: skip
+        return TimedAttack(base, fraction)
     if (target not in (None, "paper") or horizon != 1) and name != "cmba":
         raise CmbaError(f"a target state and its horizon are options of the cmba attack, not of {name!r}")
     if name == "none":

@@ -219,18 +219,19 @@ def objective_lower_bound(lb: LinearBounds, iset: InputSet, t: torch.Tensor, w: 
     best = torch.maximum(best, interval_objective_bound(lb.lower, lb.upper, t, w))
     scale = (mu_l0 + mu_u0).amax(-1, keepdim=True).clamp_min(1e-3) + 2 * w * (lb.upper - lb.lower).abs()
     raw = torch.stack([mu_l0, mu_u0]).div(scale).clone().requires_grad_(True)
-    opt = torch.optim.Adam([raw], lr=0.1)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.01 ** (k / max(steps, 1)))  # 0.1 -> 0.001
-    for _ in range(steps):
-        q, g = dual_value(raw[0] * scale, raw[1] * scale, lb, iset, t, w)
-        with torch.no_grad():
-            better = q > best
-            best = torch.where(better, q, best)
-            g_best = torch.where(better.unsqueeze(-1), g, g_best)
-        opt.zero_grad()
-        (-q.sum()).backward()
-        opt.step()
-        with torch.no_grad():
-            raw.clamp_(min=0)  # the projection onto mu >= 0 (a clamp in the graph would freeze mu at 0)
-        sched.step()
+    with torch.enable_grad():  # the ascent differentiates q, also when called under no_grad
+        opt = torch.optim.Adam([raw], lr=0.1)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.01 ** (k / max(steps, 1)))  # 0.1 -> 0.001
+        for _ in range(steps):
+            q, g = dual_value(raw[0] * scale, raw[1] * scale, lb, iset, t, w)
+            with torch.no_grad():
+                better = q > best
+                best = torch.where(better, q, best)
+                g_best = torch.where(better.unsqueeze(-1), g, g_best)
+            opt.zero_grad()
+            (-q.sum()).backward()
+            opt.step()
+            with torch.no_grad():
+                raw.clamp_(min=0)  # the projection onto mu >= 0 (a clamp in the graph would freeze mu at 0)
+            sched.step()
     return best.detach(), g_best.detach()

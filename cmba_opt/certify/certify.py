@@ -31,7 +31,7 @@ import torch
 
 from cmba_opt.certify.bab import branch_and_bound, certified_gap
 from cmba_opt.certify.bounds import interval_bounds, interval_objective_bound, linear_bounds, objective_lower_bound
-from cmba_opt.certify.chain import Chain, InputSet, composite_chain, split_at_actions
+from cmba_opt.certify.chain import Activation, Chain, InputSet, composite_chain, split_at_actions
 from cmba_opt.certify.milp import output_range
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import AttackProblem, VictimSelectionProblem
@@ -55,6 +55,7 @@ class Certificate:
     converged: np.ndarray | None = None
     leaves: np.ndarray | None = None
     milp: dict | None = None
+    unstable: dict[str, np.ndarray] | None = None  # per relu layer of the whole chain: unstable neurons per row
 
 
 def _objective64(chain: Chain, x: torch.Tensor, t: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -92,14 +93,13 @@ def certify_fixed(problem: AttackProblem, victims: tuple[int, ...], best_dx: np.
     if not problem.cset.is_feasible(torch.as_tensor(best_dx, dtype=torch.float64, device=problem.cset.lo.device),
                                     tol=1e-6).all():  # fmt: skip
         raise CmbaError("the best point given is not feasible for the problem: its value is no upper bound")
-    torch.set_grad_enabled(True)
     chain, iset = composite_chain(problem, victims)
     t, w = _targets(problem)
     ub = _objective64(chain, _victim_x(problem, victims, best_dx), t, w)
     f0 = _objective64(chain, torch.zeros_like(iset.lo), t, w)
     ub = torch.minimum(ub, f0)
     bounds, seconds = {}, {}
-    conv = leaves = milp_stats = None
+    conv = leaves = milp_stats = unstable = None
     with torch.no_grad():
         if "interval" in methods:
             t0 = time.perf_counter()
@@ -111,6 +111,14 @@ def certify_fixed(problem: AttackProblem, victims: tuple[int, ...], best_dx: np.
         lb = linear_bounds(chain, iset)
         bounds["linear"] = objective_lower_bound(lb, iset, t, w)[0]
         seconds["linear"] = time.perf_counter() - t0
+        kinds = [op.kind for op in chain.ops if isinstance(op, Activation)]
+        cut = kinds.index("tanh") if "tanh" in kinds else len(kinds)
+        unstable, n_layer = {}, {"actor": 0, "model": 0}
+        for i, (k, (lo_, up_)) in enumerate(zip(kinds, lb.pre)):
+            if k == "relu":  # layers named actor.1, actor.2 (the victims' actors), model.1, ... (f_d)
+                part = "actor" if i < cut else "model"
+                n_layer[part] += 1
+                unstable[f"{part}.{n_layer[part]}"] = ((lo_ < 0) & (up_ > 0)).sum(-1).numpy()
     parts = split_at_actions(chain) if "split" in methods else None
     if parts is not None:
         t0 = time.perf_counter()
@@ -131,7 +139,8 @@ def certify_fixed(problem: AttackProblem, victims: tuple[int, ...], best_dx: np.
             open_rows = torch.as_tensor(np.flatnonzero(~conv))
             sub = iset.rows(open_rows)
             a_lo, a_hi, mstats = output_range(actor.rows(open_rows), sub, [(lo_[open_rows], up_[open_rows]) for lo_, up_ in a.pre],
-                                              time_limit=milp_time_limit)  # fmt: skip
+                                              time_limit=milp_time_limit,
+                                              fallback=(a.lower[open_rows], a.upper[open_rows]))  # fmt: skip
             a_lo, a_hi = torch.maximum(a_lo, a.lower[open_rows]), torch.minimum(a_hi, a.upper[open_rows])
             tsub = InputSet(torch.tanh(a_lo), torch.tanh(a_hi), torch.full((open_rows.numel(),), np.inf), "inf",
                             ((0, actor.out_dim),))  # fmt: skip
@@ -154,8 +163,15 @@ def certify_fixed(problem: AttackProblem, victims: tuple[int, ...], best_dx: np.
         lower_bound=lbest.numpy(), upper_bound=ub.numpy(), f0=f0.numpy(),
         method=np.asarray(names)[which.numpy()], certified_gap=certified_gap(ub, lbest, f0).numpy(),
         bounds={n: b.detach().numpy() for n, b in bounds.items()}, seconds=seconds, converged=conv, leaves=leaves,
-        milp=milp_stats,
+        milp=milp_stats, unstable=unstable,
     )  # fmt: skip
+
+
+def check_certifiable(problem: AttackProblem) -> None:
+    """Raise the one-line reason why ``problem`` cannot be bounded (a team or model that is not the
+    engine's MLPs, a horizon), before anything is computed for it."""
+    victims = tuple(int(i) for i in np.flatnonzero(problem.cset.victims[0].cpu().numpy()))
+    composite_chain(problem, victims[:1] or (0,))
 
 
 def certify_selection(problem: VictimSelectionProblem, best_dx_per_set: dict[tuple[int, ...], np.ndarray],

@@ -83,17 +83,18 @@ def _model(chain: Chain, row: int, lo: np.ndarray, hi: np.ndarray, pre: list):
             np.concatenate(integ), prev, last.weight.numpy(), last.bias[row].numpy())  # fmt: skip
 
 
-def output_range(
-    chain: Chain, iset: InputSet, pre: list, time_limit: float = 10.0
-) -> tuple[torch.Tensor, torch.Tensor, dict]:
+def output_range(chain: Chain, iset: InputSet, pre: list, time_limit: float = 10.0,
+                 fallback: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, dict]:  # fmt: skip
     """Valid ``(lower, upper)`` ``(B, m)`` of the chain's outputs over the box (see module docstring),
-    and counts: MILPs solved to optimality, stopped at the limit, unstable neurons per row."""
+    and counts: MILPs solved to optimality, stopped at the limit with a dual bound, stopped without
+    one (their bound is ``fallback``'s, e.g. the linear bounds; without it that is an error), and the
+    binaries per row."""
     if iset.norm != "inf":
         raise CmbaError("the MILP range is implemented for the linf box")
     B, m = iset.batch, chain.out_dim
     lower = torch.empty(B, m, dtype=torch.float64)
     upper = torch.empty(B, m, dtype=torch.float64)
-    stats = {"optimal": 0, "time_limit": 0, "binaries": []}
+    stats = {"optimal": 0, "time_limit": 0, "no_bound": 0, "binaries": []}
     for r in range(B):
         A, rl, rh, vl, vh, integ, last_h, W, b = _model(chain, r, iset.lo[r].numpy(), iset.hi[r].numpy(), pre)
         stats["binaries"].append(int(integ.sum()))
@@ -112,11 +113,15 @@ def output_range(
                 elif res.mip_dual_bound is not None and np.isfinite(res.mip_dual_bound):
                     stats["time_limit"] += 1
                     bound = res.mip_dual_bound
+                elif fallback is not None:
+                    stats["no_bound"] += 1
+                    (lower if sign > 0 else upper)[r, j] = fallback[0 if sign > 0 else 1][r, j]
+                    continue
                 else:
-                    raise CmbaError(f"the MILP of row {r} gave no bound ({res.message})")
-                val = sign * (bound - SLACK * (1 + abs(bound))) + b[j]  # sign * bound = bound of W h
+                    raise CmbaError(f"the MILP of row {r} gave no bound ({res.message}); give it more time")
+                bound = bound - SLACK * (1 + abs(bound))  # a bound of sign * (W h) from below
                 if sign > 0:
-                    lower[r, j] = val
+                    lower[r, j] = bound + b[j]
                 else:
-                    upper[r, j] = -(bound - SLACK * (1 + abs(bound))) + b[j]
+                    upper[r, j] = -bound + b[j]
     return lower, upper, stats

@@ -123,6 +123,10 @@ def run_gap(
         problem = FixedVictimProblem.build(task, team, dynamics, obs, st, victims=spec, **common)
     else:
         problem = VictimSelectionProblem.build(task, team, dynamics, obs, st, n_victims=spec, **common)
+    if certify is not None:  # refuse before solving anything: a failure later would lose the solves
+        from cmba_opt.certify.certify import check_certifiable
+
+        check_certifiable(problem)
     names = backends or list(DEFAULT_BACKENDS)
     options = options or {}
     unknown = sorted(set(options) - set(names) - {"reference", "pgd"})
@@ -241,7 +245,7 @@ def run_gap(
 
 def _victim_sets(problem, dx: np.ndarray) -> list[tuple[int, ...]]:
     nz = np.stack([np.abs(dx[:, a:b]).max(1) > 0 for a, b in problem.cset.groups], 1)
-    return [tuple(np.flatnonzero(r)) for r in nz]
+    return [tuple(int(i) for i in np.flatnonzero(r)) for r in nz]
 
 
 def certificate_report(problem, points: list[np.ndarray], options: dict[str, Any]) -> dict[str, Any]:
@@ -277,6 +281,9 @@ def certificate_report(problem, points: list[np.ndarray], options: dict[str, Any
                                  "milp": {k: v for k, v in (cert.milp or {}).items() if k != "binaries"}}  # fmt: skip
         if cert.milp:
             extra["milp"]["median_binaries"] = float(np.median(cert.milp["binaries"]))
+        if cert.unstable:
+            # what a big-M MIQP of the whole chain would need: one binary per unstable relu
+            extra["unstable_relus_median"] = {k: float(np.median(v)) for k, v in cert.unstable.items()}
         if cert.converged is not None:
             extra["branch_and_bound"] = {"rows_converged": int(cert.converged.sum()),
                                          "median_leaves": float(np.median(cert.leaves)),

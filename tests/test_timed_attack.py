@@ -1,0 +1,68 @@
+"""The timed attack: cMBA on a fraction k of each episode's steps, chosen online by the predicted
+decrease (cmba_opt/attacks/timed.py), on the real Walker2d-2x3 team and model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmba_opt.agents import load_agents
+from cmba_opt.attacks import make_attack
+from cmba_opt.dynamics import load_dynamics
+from cmba_opt.errors import CmbaError
+from cmba_opt.evaluation import evaluate
+from cmba_opt.tasks import get_task
+
+STEPS = 60
+
+
+@pytest.fixture(scope="module")
+def walker():
+    task = get_task("Walker2d-2x3")
+    return task, load_agents("zoo", task), load_dynamics("zoo", task)
+
+
+def _run(walker, fraction):
+    task, team, dyn = walker
+    attack = make_attack("cmba", task, eps=0.1, victims=(0,), team=team, dynamics=dyn,
+                         solver_options={"preset": "paper"}, fraction=fraction)  # fmt: skip
+    return evaluate(task, team, attack, episodes=2, seed=3, max_steps=STEPS)
+
+
+def test_attacked_share_and_choice(walker):
+    """At k = 0.25: at most k + 1/T of each episode's steps are attacked, unattacked steps get
+    dx = 0 (the clean observation, bit for bit), and every attacked step's predicted decrease is
+    at least the running (1 - k)-quantile of the episode's decreases so far."""
+    k = 0.25
+    res = _run(walker, k)
+    att, crit = res.solver_stats["attacked"], res.solver_stats["predicted_decrease"]
+    for e, length in enumerate(res.lengths):
+        a, c = att[e, :length], crit[e, :length]
+        assert a.sum() <= k * length + 1 and a.sum() >= 1
+        for t in np.flatnonzero(a):
+            assert c[t] >= np.quantile(c[: t + 1], 1 - k)
+        assert np.all(res.norms["linf"][e, :length][a == 0] == 0)
+        assert np.all(res.norms["linf"][e, :length][a == 1] > 0)
+
+
+def test_fraction_one_is_the_base_attack_and_zero_is_clean(walker):
+    """k = 1 attacks every step (the same returns as plain cMBA, same path); k = 0 none (the clean
+    returns)."""
+    task, team, dyn = walker
+    full = _run(walker, 1.0)
+    plain = evaluate(task, team, make_attack("cmba", task, eps=0.1, victims=(0,), team=team, dynamics=dyn,
+                                             solver_options={"preset": "paper"}),
+                     episodes=2, seed=3, max_steps=STEPS)  # fmt: skip
+    assert np.all(full.solver_stats["attacked"][~np.isnan(full.solver_stats["attacked"])] == 1)
+    np.testing.assert_array_equal(full.returns, plain.returns)
+    none = _run(walker, 0.0)
+    clean = evaluate(task, team, None, episodes=2, seed=3, max_steps=STEPS)
+    np.testing.assert_array_equal(none.returns, clean.returns)
+
+
+def test_bad_fraction_and_base(walker):
+    task, team, dyn = walker
+    with pytest.raises(CmbaError, match=r"in \[0, 1\]"):
+        make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=1.5)
+    with pytest.raises(CmbaError, match="option of the cmba attack"):
+        make_attack("uniform", task, eps=0.1, fraction=0.5)
