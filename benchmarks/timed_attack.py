@@ -1,0 +1,89 @@
+"""The timed attack's curve: the team's return against the attacked fraction (``--fraction``).
+
+    python benchmarks/timed_attack.py --task Walker2d-2x3 --eps 0.1 --episodes 16 [--fractions 0.1,0.25,0.5]
+
+Runs the clean team, cMBA (``default`` preset, victim 0, linf) on every step, and the timed attack at
+each fraction, all on the same reset seeds ``0 .. episodes-1`` (paired). Results go to
+``docs/results/timed/<task>_eps<eps>_E<episodes>.json``. A finished row is kept, so a rerun resumes.
+The script then prints the table of ``docs/experiments.md``: the realised share of attacked steps,
+the mean return, and the paired difference to the clean team and to every-step cMBA with 95%
+bootstrap intervals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cmba_opt.agents import load_agents
+from cmba_opt.attacks import make_attack
+from cmba_opt.dynamics import load_dynamics
+from cmba_opt.evaluation import evaluate
+from cmba_opt.report.tables import paired_difference_ci
+from cmba_opt.tasks import get_task
+
+
+def run(task_name: str, eps: float, episodes: int, fractions: list[float], out: Path) -> dict:
+    task = get_task(task_name)
+    team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
+    res = json.loads(out.read_text()) if out.exists() else {}
+    for frac in ["clean", *fractions, None]:
+        key = str(frac)
+        if key in res:
+            continue
+        t0 = time.time()
+        if frac == "clean":
+            r, att = evaluate(task, team, None, episodes=episodes, seed=0), None
+        else:
+            a = make_attack("cmba", task, eps=eps, victims=(0,), team=team, dynamics=dyn,
+                            solver_options={"preset": "default"}, fraction=frac)  # fmt: skip
+            r = evaluate(task, team, a, episodes=episodes, seed=0)
+            att = float(np.nanmean(r.solver_stats["attacked"])) if "attacked" in r.solver_stats else 1.0
+        res[key] = {"returns": r.returns.tolist(), "lengths": r.lengths.tolist(), "attacked_fraction": att,
+                    "seconds": time.time() - t0}  # fmt: skip
+        out.write_text(json.dumps(res, indent=1))
+    return res
+
+
+def table(res: dict) -> str:
+    clean, full = res["clean"]["returns"], res.get("None", {}).get("returns")
+
+    def fmt(x):
+        return "-" if x is None else f"{x[0]:+.0f} [{x[1]:+.0f}, {x[2]:+.0f}]"
+
+    lines = ["| attacked fraction (asked) | realised | mean return (std) | minus clean, paired [95% CI] | "
+             "minus every-step cMBA, paired [95% CI] | s |", "|" + " --- |" * 6]  # fmt: skip
+    keys = ["clean", *sorted((k for k in res if k not in ("clean", "None")), key=float), "None"]
+    for key in (k for k in keys if k in res):
+        r, real = res[key]["returns"], res[key]["attacked_fraction"]
+        asked = {"clean": "0 (clean)", "None": "1 (every step)"}.get(key, key)
+        c = paired_difference_ci(r, clean) if key != "clean" else None
+        f = paired_difference_ci(r, full) if full is not None and key not in ("None", "clean") else None
+        lines.append(f"| {asked} | {'-' if real is None else f'{real:.3f}'} | {np.mean(r):.0f} ({np.std(r):.0f}) | "
+                     f"{fmt(c)} | {fmt(f)} | {res[key]['seconds']:.0f} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="Walker2d-2x3")
+    ap.add_argument("--eps", type=float, default=0.1)
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--fractions", default="0.1,0.25,0.5")
+    ap.add_argument("--dir", default="docs/results/timed")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    out = Path(a.dir) / f"{a.task}_eps{a.eps:g}_E{a.episodes}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fractions = [float(f) for f in a.fractions.split(",") if f.strip()]
+    print(table(run(a.task, a.eps, a.episodes, fractions, out)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
