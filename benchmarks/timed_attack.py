@@ -3,7 +3,8 @@
     python benchmarks/timed_attack.py --task Walker2d-2x3 --eps 0.1 --episodes 16 [--fractions 0.1,0.25,0.5]
 
 Runs the clean team, cMBA (``default`` preset, victim 0, linf) on every step, and the timed attack at
-each fraction, all on the same reset seeds ``0 .. episodes-1`` (paired). Results go to
+each fraction (``--timing random``: the blind baseline at the same fractions, added to the same file),
+all on the same reset seeds ``0 .. episodes-1`` (paired). Results go to
 ``docs/results/timed/<task>_eps<eps>_E<episodes>.json``. A finished row is kept, so a rerun resumes.
 The script then prints the table of ``docs/experiments.md``: the realised share of attacked steps,
 the mean return, and the paired difference to the clean team and to every-step cMBA with 95%
@@ -28,12 +29,12 @@ from cmba_opt.report.tables import paired_difference_ci
 from cmba_opt.tasks import get_task
 
 
-def run(task_name: str, eps: float, episodes: int, fractions: list[float], out: Path) -> dict:
+def run(task_name: str, eps: float, episodes: int, fractions: list[float], out: Path, timing: str = "decrease") -> dict:
     task = get_task(task_name)
     team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
     res = json.loads(out.read_text()) if out.exists() else {}
     for frac in ["clean", *fractions, None]:
-        key = str(frac)
+        key = f"random {frac}" if timing == "random" and isinstance(frac, float) else str(frac)
         if key in res:
             continue
         t0 = time.time()
@@ -41,7 +42,7 @@ def run(task_name: str, eps: float, episodes: int, fractions: list[float], out: 
             r, att = evaluate(task, team, None, episodes=episodes, seed=0), None
         else:
             a = make_attack("cmba", task, eps=eps, victims=(0,), team=team, dynamics=dyn,
-                            solver_options={"preset": "default"}, fraction=frac)  # fmt: skip
+                            solver_options={"preset": "default"}, fraction=frac, timing=timing)  # fmt: skip
             r = evaluate(task, team, a, episodes=episodes, seed=0)
             att = float(np.nanmean(r.solver_stats["attacked"])) if "attacked" in r.solver_stats else 1.0
         res[key] = {"returns": r.returns.tolist(), "lengths": r.lengths.tolist(), "attacked_fraction": att,
@@ -57,15 +58,20 @@ def table(res: dict) -> str:
         return "-" if x is None else f"{x[0]:+.0f} [{x[1]:+.0f}, {x[2]:+.0f}]"
 
     lines = ["| attacked fraction (asked) | realised | mean return (std) | minus clean, paired [95% CI] | "
-             "minus every-step cMBA, paired [95% CI] | s |", "|" + " --- |" * 6]  # fmt: skip
-    keys = ["clean", *sorted((k for k in res if k not in ("clean", "None")), key=float), "None"]
-    for key in (k for k in keys if k in res):
+             "minus every-step cMBA, paired [95% CI] | random minus criterion timing, paired [95% CI] | s |",
+             "|" + " --- |" * 7]  # fmt: skip
+    timed = sorted((k for k in res if k not in ("clean", "None") and not k.startswith("random")), key=float)
+    blind = sorted((k for k in res if k.startswith("random")), key=lambda k: float(k.split()[1]))
+    for key in (k for k in ["clean", *timed, *blind, "None"] if k in res):
         r, real = res[key]["returns"], res[key]["attacked_fraction"]
-        asked = {"clean": "0 (clean)", "None": "1 (every step)"}.get(key, key)
+        asked = {"clean": "0 (clean)", "None": "1 (every step)"}.get(key, key.replace("random ", "") + " (random)"
+                                                                     if key.startswith("random") else key)  # fmt: skip
         c = paired_difference_ci(r, clean) if key != "clean" else None
         f = paired_difference_ci(r, full) if full is not None and key not in ("None", "clean") else None
+        same = key.split()[1] if key.startswith("random") else None
+        v = paired_difference_ci(r, res[same]["returns"]) if same in res else None
         lines.append(f"| {asked} | {'-' if real is None else f'{real:.3f}'} | {np.mean(r):.0f} ({np.std(r):.0f}) | "
-                     f"{fmt(c)} | {fmt(f)} | {res[key]['seconds']:.0f} |")  # fmt: skip
+                     f"{fmt(c)} | {fmt(f)} | {fmt(v)} | {res[key]['seconds']:.0f} |")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -76,12 +82,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--fractions", default="0.1,0.25,0.5")
     ap.add_argument("--dir", default="docs/results/timed")
+    ap.add_argument("--timing", default="decrease", choices=("decrease", "random"),
+                    help="random: the blind baseline at the same fractions (rows 'K (random)')")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     out = Path(a.dir) / f"{a.task}_eps{a.eps:g}_E{a.episodes}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     fractions = [float(f) for f in a.fractions.split(",") if f.strip()]
-    print(table(run(a.task, a.eps, a.episodes, fractions, out)))
+    print(table(run(a.task, a.eps, a.episodes, fractions, out, a.timing)))
     return 0
 
 

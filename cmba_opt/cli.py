@@ -102,7 +102,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
                          dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
                          solver_options=solver_options, adversary=args.adversary, target=args.target,
-                         horizon=args.horizon, fraction=args.fraction)  # fmt: skip
+                         horizon=args.horizon, fraction=args.fraction, timing=args.timing)  # fmt: skip
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)
     res = evaluate(
@@ -473,6 +473,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--fraction", type=float, default=None,
                    help="cmba: attack only this fraction of each episode's steps, chosen online by the predicted "
                         "decrease (the timed attack; default: every step)")
+    e.add_argument("--timing", default="decrease", choices=("decrease", "random"),
+                   help="with --fraction: choose the steps by the predicted decrease, or at random (the baseline)")
     e.set_defaults(func=cmd_evaluate)
 
     b = sub.add_parser("bounds", help="derive a task's observation box from rollouts")

@@ -22,10 +22,10 @@ def walker():
     return task, load_agents("zoo", task), load_dynamics("zoo", task)
 
 
-def _run(walker, fraction):
+def _run(walker, fraction, timing="decrease"):
     task, team, dyn = walker
     attack = make_attack("cmba", task, eps=0.1, victims=(0,), team=team, dynamics=dyn,
-                         solver_options={"preset": "paper"}, fraction=fraction)  # fmt: skip
+                         solver_options={"preset": "paper"}, fraction=fraction, timing=timing)  # fmt: skip
     return evaluate(task, team, attack, episodes=2, seed=3, max_steps=STEPS)
 
 
@@ -60,9 +60,25 @@ def test_fraction_one_is_the_base_attack_and_zero_is_clean(walker):
     np.testing.assert_array_equal(none.returns, clean.returns)
 
 
+def test_random_timing_keeps_the_share_and_ignores_the_criterion(walker):
+    """The blind baseline: the same share bound, and some attacked step below the running quantile
+    (so it is not the criterion's choice)."""
+    k = 0.25
+    res = _run(walker, k, timing="random")
+    att, crit = res.solver_stats["attacked"], res.solver_stats["predicted_decrease"]
+    below = 0
+    for e, length in enumerate(res.lengths):
+        a, c = att[e, :length], crit[e, :length]
+        assert 1 <= a.sum() <= k * length + 1
+        below += sum(c[t] < np.quantile(c[: t + 1], 1 - k) for t in np.flatnonzero(a))
+    assert below > 0
+
+
 def test_bad_fraction_and_base(walker):
     task, team, dyn = walker
     with pytest.raises(CmbaError, match=r"in \[0, 1\]"):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=1.5)
+    with pytest.raises(CmbaError, match="timing"):
+        make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=0.5, timing="often")
     with pytest.raises(CmbaError, match="option of the cmba attack"):
         make_attack("uniform", task, eps=0.1, fraction=0.5)

@@ -42,6 +42,7 @@ def make_attack(
     target: str | None = None,
     horizon: int = 1,
     fraction: float | None = None,
+    timing: str = "decrease",
 ) -> Attack:
     """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``; ``cmba`` needs ``team`` and ``dynamics``.
 
@@ -52,7 +53,8 @@ def make_attack(
     (:meth:`~cmba_opt.formulations.problems.Target.parse`); ``horizon``: the number of predicted
     steps the distance to it is summed over (1 = the paper's problem (1)). ``fraction`` (cmba only):
     attack only that fraction of each episode's steps, chosen online by the predicted decrease
-    (:class:`~cmba_opt.attacks.timed.TimedAttack`); ``None`` attacks every step.
+    (:class:`~cmba_opt.attacks.timed.TimedAttack`; ``timing="random"`` chooses them blindly, the
+    baseline); ``None`` attacks every step.
     """
     if fraction is not None:
         if name != "cmba":
@@ -63,7 +65,7 @@ def make_attack(
                            dynamics=dynamics, solver=solver, selection=selection, n_victims=n_victims,
                            solver_options=solver_options, adversary=adversary, attack_options=attack_options,
                            target=target, horizon=horizon)  # fmt: skip
-        return TimedAttack(base, fraction)
+        return TimedAttack(base, fraction, timing)
     if (target not in (None, "paper") or horizon != 1) and name != "cmba":
         raise CmbaError(f"a target state and its horizon are options of the cmba attack, not of {name!r}")
     if name == "none":

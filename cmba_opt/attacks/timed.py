@@ -7,7 +7,9 @@ perturbed step brings the team). The step is attacked, online and per episode, i
     n_t < k (t + 1)     and     c_t >= Q_{1-k}(c_0, ..., c_t),
 
 with ``n_t`` the steps attacked so far in the episode and ``Q_{1-k}`` the empirical ``(1 - k)``-quantile
-of the criterion values seen so far (``c_t`` included). The first condition keeps the attacked share
+of the criterion values seen so far (``c_t`` included). ``timing="random"`` is the baseline that says
+whether the criterion matters: the second condition becomes ``u_t < k`` with ``u_t`` uniform on
+[0, 1) from the evaluator's generator (the same share, steps chosen blindly). The first condition keeps the attacked share
 at most ``k + 1/T`` over any ``T`` steps; the second spends the budget on the steps the model rates
 best so far. An unattacked step gets ``dx = 0`` (the base attack still solves it: the criterion needs
 the solve). ``stats["attacked"]`` (0 or 1 per row) records the choice, so the evaluator's
@@ -29,10 +31,13 @@ class TimedAttack(Attack):
 
     name = "timed"
 
-    def __init__(self, base: Attack, fraction: float) -> None:
+    def __init__(self, base: Attack, fraction: float, timing: str = "decrease") -> None:
         f = float(fraction)
         if not np.isfinite(f) or not 0.0 <= f <= 1.0:
             raise CmbaError(f"the attacked fraction must be in [0, 1], got {fraction!r}")
+        if timing not in ("decrease", "random"):
+            raise CmbaError(f"timing {timing!r} is not 'decrease' (the predicted decrease) or 'random'")
+        self.timing = timing
         super().__init__(base.task, base.eps, base.norm, base.budget)
         self.base, self.fraction = base, f
         self.name = base.name
@@ -56,12 +61,16 @@ class TimedAttack(Attack):
                             "attack must report one (cmba does; the noise attacks do not)")  # fmt: skip
         crit = np.asarray(clean, dtype=np.float64) - np.asarray(step.objective, dtype=np.float64)
         go = np.zeros(B, dtype=bool)
+        draws = rng.random(B) if self.timing == "random" else None
         for r, e in enumerate(episodes):
             hist = self._history[e]
             hist.append(float(crit[r]))
             t = len(hist) - 1
             if self.fraction > 0 and self._attacked[e] < self.fraction * (t + 1):
-                go[r] = crit[r] >= np.quantile(hist, 1.0 - self.fraction)
+                if draws is None:
+                    go[r] = crit[r] >= np.quantile(hist, 1.0 - self.fraction)
+                else:
+                    go[r] = draws[r] < self.fraction
             self._attacked[e] += int(go[r])
         dx = np.where(go[:, None], step.dx, 0.0)
         objective = np.where(go, step.objective, clean)
@@ -69,4 +78,5 @@ class TimedAttack(Attack):
                                                          "predicted_decrease": crit})  # fmt: skip
 
     def config(self) -> dict[str, Any]:
-        return {**self.base.config(), "attacked_fraction": self.fraction}
+        timing = {} if self.timing == "decrease" else {"timing": self.timing}
+        return {**self.base.config(), "attacked_fraction": self.fraction, **timing}
