@@ -31,7 +31,7 @@ import torch
 
 from cmba_opt.certify.bab import branch_and_bound, certified_gap
 from cmba_opt.certify.bounds import interval_bounds, interval_objective_bound, linear_bounds, objective_lower_bound
-from cmba_opt.certify.chain import Activation, Chain, InputSet, composite_chain, split_at_actions
+from cmba_opt.certify.chain import Activation, Chain, InputSet, composite_chain, split_at_actions, victim_cols
 from cmba_opt.certify.milp import output_range
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import AttackProblem, VictimSelectionProblem
@@ -63,8 +63,7 @@ def _objective64(chain: Chain, x: torch.Tensor, t: torch.Tensor, w: torch.Tensor
 
 
 def _victim_x(problem: AttackProblem, victims: tuple[int, ...], dx: np.ndarray) -> torch.Tensor:
-    cols = np.concatenate([np.arange(*problem.cset.groups[i]) for i in victims])
-    return torch.as_tensor(np.asarray(dx, dtype=np.float64)[:, cols])
+    return torch.as_tensor(np.asarray(dx, dtype=np.float64)[:, victim_cols(problem, victims)])
 
 
 def objective64(problem: AttackProblem, victims: tuple[int, ...], dx: np.ndarray) -> np.ndarray:

@@ -238,11 +238,16 @@ def _mlp64(m: MLP, x: torch.Tensor) -> torch.Tensor:
     return h * _f64(m.out_std) + _f64(m.out_mean)
 
 
+def victim_cols(problem: AttackProblem, victims: tuple[int, ...]) -> np.ndarray:
+    """The columns of ``dx`` that ``x = dx_V`` holds, in the order of ``victims``."""
+    return np.concatenate([np.arange(*problem.cset.groups[i]) for i in victims])
+
+
 def input_set(problem: AttackProblem, victims: tuple[int, ...]) -> InputSet:
     """The set of ``x = dx_V`` for every row: the problem's box on the victims' columns, cut to
     ``[-eps, eps]``, and the lp ball (see :class:`InputSet`)."""
     cs = problem.cset
-    cols = np.concatenate([np.arange(*cs.groups[i]) for i in victims])
+    cols = victim_cols(problem, victims)
     eps = cs.eps.detach().cpu().to(torch.float64)
     lo = torch.maximum(cs.lo.detach().cpu()[:, cols], -eps[:, None])
     hi = torch.minimum(cs.hi.detach().cpu()[:, cols], eps[:, None])
@@ -256,8 +261,7 @@ def input_set(problem: AttackProblem, victims: tuple[int, ...]) -> InputSet:
 
 def embed(problem: AttackProblem, victims: tuple[int, ...], x: torch.Tensor) -> np.ndarray:
     """``dx`` ``(B, D)`` with ``x`` on the victims' columns and zeros elsewhere."""
-    cs = problem.cset
-    cols = np.concatenate([np.arange(*cs.groups[i]) for i in victims])
+    cols = victim_cols(problem, victims)
     dx = np.zeros((x.shape[0], problem.task.obs_dim))
     dx[:, cols] = x.detach().cpu().numpy()
     return dx
