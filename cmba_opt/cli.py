@@ -101,7 +101,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     solver_options = _solver_options(args.solver_options)
     attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
                          dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
-                         solver_options=solver_options, adversary=args.adversary, target=args.target,
+                         solver_options=solver_options, adversary=args.adversary, critic=args.critic, target=args.target,
                          horizon=args.horizon, fraction=args.fraction, timing=args.timing)  # fmt: skip
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)
@@ -212,6 +212,46 @@ def cmd_collect(args: argparse.Namespace) -> int:
     out = collect(task, args.policy, args.steps, args.seed, Path(args.out), action_noise=args.action_noise,
                   progress=not args.no_progress, device=args.device)  # fmt: skip
     print(f"transitions in {out}")
+    return 0
+
+
+def cmd_fit_critic(args: argparse.Namespace) -> int:
+    from cmba_opt.agents import load_agents
+    from cmba_opt.agents.critic import NOISE_EPS, collect, critic_report, fit, save_critic
+    from cmba_opt.agents.zoo import ZOO_DIR
+    from cmba_opt.tasks import get_task
+
+    task = get_task(args.task)
+    if args.episodes < 1 or args.holdout < 1 or args.steps < 1:
+        raise CmbaError(f"--episodes, --holdout and --steps must be >= 1, got {args.episodes}, {args.holdout}, {args.steps}")
+    out = Path(args.out) if args.out else ZOO_DIR / task.name / "critic"
+    team = load_agents(args.agents, task)
+    data = collect(task, team, args.episodes, args.seed, max_steps=args.max_steps)
+    q, record = fit(task, data, progress=not args.no_progress, steps=args.steps, seed=args.seed)
+    held = collect(task, team, args.holdout, args.seed + 10_000, max_steps=args.max_steps, noise_eps=(0.0,))
+    report = critic_report(q, held, record["gamma"])
+    save_critic(out, q, task, {"agents": args.agents, "fit": record, "holdout": report,
+                               "data": {"episodes_per_noise_level": args.episodes, "noise_eps": list(NOISE_EPS),
+                                        "seed": args.seed}})  # fmt: skip
+    print(json.dumps({"task": task.name, "critic": str(out), "transitions": record["transitions"], **report}))
+    return 0
+
+
+def cmd_failure_state(args: argparse.Namespace) -> int:
+    from cmba_opt.agents import load_agents
+    from cmba_opt.agents.critic import NOISE_EPS, collect
+    from cmba_opt.formulations.failure import failure_state, write_failure_state
+    from cmba_opt.tasks import get_task
+
+    task = get_task(args.task)
+    if args.episodes < 1:
+        raise CmbaError(f"--episodes must be >= 1, got {args.episodes}")
+    data = collect(task, load_agents("zoo", task), args.episodes, args.seed, max_steps=args.max_steps)
+    rec = {**failure_state(task, data), "data": {"agents": "zoo", "episodes_per_noise_level": args.episodes,
+                                                "noise_eps": list(NOISE_EPS), "seed": args.seed}}  # fmt: skip
+    if args.write:
+        print(f"wrote {write_failure_state(task, rec)}")
+    print(json.dumps({k: v for k, v in rec.items() if k not in ("state", "weights")}))
     return 0
 
 
@@ -445,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint | DIR of TorchScript "
                    "agent_{i}.pt | PATTERN with {i} | package.module:function (default zoo)")
     e.add_argument("--attack", default="none",
-                   help="none | uniform | gaussian | uniform-raw | gaussian-raw | cmba | adversarial-policy | mad")
+                   help="none | uniform | gaussian | uniform-raw | gaussian-raw | cmba | adversarial-policy | mad | critic")
     e.add_argument("--solver", default="pgd", help="cmba solver backend: pgd | casadi | miqp (default pgd)")
     e.add_argument("--selection", default="fixed", help="cmba victim selection: fixed | random | greedy | learned | exact")
     e.add_argument("--n-victims", type=int, default=None, help="victims per step for random/greedy/learned/exact")
@@ -465,11 +505,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     e.add_argument("--no-progress", action="store_true")
     e.add_argument("--target", default="paper",
-                   help="cmba target state: paper (Appendix A) or KEY=VALUE pairs, KEY a state index or a name "
+                   help="cmba target state: paper (Appendix A), data (cMBA-D's failure state) or KEY=VALUE pairs, KEY a state index or a name "
                         "of `cmba tasks`, e.g. 8=0 or torso_angle=3.14")
     e.add_argument("--horizon", type=int, default=1,
-                   help="cmba: predicted steps the target distance is summed over (default 1, the paper's; pgd only)")
+                   help="cmba: predicted steps the target distance is summed over (default 1, the paper's; pgd or casadi; "
+                        "T > 1 warm-starts each step from the previous answer)")
     e.add_argument("--adversary", default="zoo", help="adversarial-policy attack: zoo | PATH of an adversary")
+    e.add_argument("--critic", default="zoo", help="critic attack: zoo | PATH of a critic made by `cmba fit-critic`")
     e.add_argument("--fraction", type=float, default=None,
                    help="cmba: attack only this fraction of each episode's steps, chosen online by the predicted "
                         "decrease (the timed attack; default: every step)")
@@ -521,6 +563,26 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--action-noise", type=float, default=0.1, help="Gaussian action noise std for a trained policy")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=cmd_collect)
+
+    fc = sub.add_parser("fit-critic", help="fit the Q-function of the frozen team (the critic attack's critic)")
+    fc.add_argument("--task", required=True)
+    fc.add_argument("--agents", default="zoo", help="zoo | PATH of a team checkpoint (default zoo)")
+    fc.add_argument("--episodes", type=int, default=16, help="episodes per observation-noise level (default 16)")
+    fc.add_argument("--holdout", type=int, default=4, help="held-out clean episodes for the check (default 4)")
+    fc.add_argument("--steps", type=int, default=30_000, help="FQE gradient steps (default 30000)")
+    fc.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's)")
+    fc.add_argument("--seed", type=int, default=0)
+    fc.add_argument("--out", default=None, help="checkpoint stem (default: the zoo's critic of the task)")
+    fc.add_argument("--no-progress", action="store_true")
+    fc.set_defaults(func=cmd_fit_critic)
+
+    fs = sub.add_parser("failure-state", help="derive cMBA-D's data-driven failure state (--target data) from rollouts")
+    fs.add_argument("--task", required=True)
+    fs.add_argument("--episodes", type=int, default=16, help="episodes per observation-noise level (default 16)")
+    fs.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's)")
+    fs.add_argument("--seed", type=int, default=0)
+    fs.add_argument("--write", action="store_true", help="write cmba_opt/data/failure/<task>.json")
+    fs.set_defaults(func=cmd_failure_state)
 
     d = sub.add_parser("train-dynamics", parents=[device], help="fit the dynamics model f_d on collected transitions")
     d.add_argument("--task", required=True)

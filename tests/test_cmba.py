@@ -244,7 +244,7 @@ def test_a_user_target_is_parsed_checked_and_minimised():
     assert np.mean(prob.value(step.dx) < prob.clean_value() - 1e-6) > 0.5
 
 
-def test_horizon_objective_is_the_model_rollout_and_only_pgd_takes_it():
+def test_horizon_objective_is_the_model_rollout_and_the_miqp_checker_refuses_it():
     """Target horizon T: the distance summed over T predicted states, the team acting on the
     predicted observations o(s) after the perturbed first step; o(s) is what the real env shows."""
     from cmba_opt.formulations.problems import FixedVictimProblem, Target
@@ -274,10 +274,9 @@ def test_horizon_objective_is_the_model_rollout_and_only_pgd_takes_it():
     sol = get_solver("pgd").solve(prob, steps=20)
     assert np.all(sol.violation <= 1e-9) and np.all(sol.objective <= prob.clean_value() + 1e-9)
     assert np.mean(sol.objective < prob.clean_value() - 1e-6) > 0.5
-    for name in ("casadi", "miqp"):
-        with pytest.raises(CmbaError, match="one-step targets only"):
-            get_solver(name).solve(prob)
-    with pytest.raises(CmbaError, match="horizon > 1 needs the pgd solver"):
+    with pytest.raises(CmbaError, match="one-step targets only"):  # casadi takes it too (tests/test_horizon.py)
+        get_solver("miqp").solve(prob)
+    with pytest.raises(CmbaError, match="does not go with selection 'exact'"):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, selection="exact", horizon=3)
     with pytest.raises(CmbaError, match="horizon must be an integer >= 1"):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, horizon=0)

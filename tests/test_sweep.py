@@ -160,7 +160,7 @@ def test_a_sweep_target_is_its_own_cell_and_the_paper_target_keeps_old_hashes(tm
         cells(load_spec(p))
 
 
-def test_a_sweep_horizon_is_its_own_cell_and_needs_pgd(tmp_path):
+def test_a_sweep_horizon_is_its_own_cell_and_needs_pgd_or_casadi(tmp_path):
     from cmba_opt.experiments.store import config_hash
     from cmba_opt.report.tables import label
 
@@ -173,7 +173,9 @@ def test_a_sweep_horizon_is_its_own_cell_and_needs_pgd(tmp_path):
     assert len(cs) == 2 * len(one) and {config_hash(c) for c in cs if "horizon" not in c} == one
     assert label(next(c for c in cs if c.get("horizon") == 3), 2) == "cMBA [T=3] (agent 0)"
     p.write_text(cmba.replace("seeds = [0]", 'seeds = [0]\nhorizons = [3]\nsolver = ["casadi"]'))
-    with pytest.raises(CmbaError, match="need solver"):
+    assert [c["solver"] for c in cells(load_spec(p))] == ["casadi"] * len(one)
+    p.write_text(cmba.replace("seeds = [0]", 'seeds = [0]\nhorizons = [3]\nsolver = ["miqp"]'))
+    with pytest.raises(CmbaError, match="need solver.*MIQP checker"):
         cells(load_spec(p))
     p.write_text(cmba.replace("seeds = [0]", "seeds = [0]\nhorizons = [0]"))
     with pytest.raises(CmbaError, match="integers >= 1"):

@@ -20,7 +20,7 @@ __all__ = [
     "victim_mask",
 ]
 
-ATTACKS = ("none", "uniform", "gaussian", "uniform-raw", "gaussian-raw", "cmba", "adversarial-policy", "mad")
+ATTACKS = ("none", "uniform", "gaussian", "uniform-raw", "gaussian-raw", "cmba", "adversarial-policy", "mad", "critic")
 
 
 def make_attack(
@@ -38,6 +38,7 @@ def make_attack(
     n_victims: int | None = None,
     solver_options: dict | None = None,
     adversary: str = "zoo",
+    critic: str = "zoo",
     attack_options: dict | None = None,
     target: str | None = None,
     horizon: int = 1,
@@ -47,8 +48,9 @@ def make_attack(
     """Build attack ``name`` (one of :data:`ATTACKS`) on ``task``; ``cmba`` needs ``team`` and ``dynamics``.
 
     ``adversarial-policy`` needs ``team`` and loads ``adversary`` (``zoo``: ``cmba_opt/zoo/<task>/adversary``,
-    or a checkpoint path) for the seat of its one victim; its inner-loop options (``steps``, ``update``,
-    ``step``, ``init``, ``seed``) come from ``attack_options``, never from the cmba ``solver_options``.
+    or a checkpoint path) for the seat of its one victim; ``critic`` needs ``team`` and loads ``critic``
+    (``zoo`` or a checkpoint of ``cmba fit-critic``); the inner-loop options of these and of ``mad``
+    come from ``attack_options``, never from the cmba ``solver_options``.
     ``target`` (cmba only): ``paper`` (Appendix A, the default) or ``KEY=VALUE`` pairs
     (:meth:`~cmba_opt.formulations.problems.Target.parse`); ``horizon``: the number of predicted
     steps the distance to it is summed over (1 = the paper's problem (1)). ``fraction`` (cmba only):
@@ -103,4 +105,12 @@ def make_attack(
         if team is None:
             raise CmbaError("the mad attack needs the team (the victims' policies)")
         return MADAttack(task, team, eps, norm, victims=victims, budget=budget, **(attack_options or {}))
+    if name == "critic":
+        from cmba_opt.agents.critic import load_critic
+        from cmba_opt.attacks.critic import CriticAttack
+
+        if team is None:
+            raise CmbaError("the critic attack needs the team (the victims' policies)")
+        return CriticAttack(task, team, load_critic(critic, task), eps, norm, victims=victims, budget=budget,
+                            **(attack_options or {}))  # fmt: skip
     raise CmbaError(f"unknown attack {name!r}: choose one of {', '.join(ATTACKS)}")

@@ -16,6 +16,17 @@ backend by name (``pgd``, ``casadi``, ``miqp``):
 
 (The paper's *best fixed* variant is a choice between fixed-set evaluations, made where episodes
 are run: :func:`cmba_opt.experiments.variants.best_fixed`.)
+
+A target horizon ``T > 1`` (``d_T = sum_{k=1..T} d(s_hat_{t+k}, s_target)``, see
+:class:`~cmba_opt.formulations.problems.Target`) is solved with ``pgd`` or ``casadi``; the MIQP
+checker and the ``exact`` selection built on it are one-step. The attack re-solves the T-step
+problem at every step (receding horizon), and for ``T > 1`` it warm-starts each episode's solve
+from that episode's answer ``dx_{t-1}`` of the previous step (``warm_start``; default: on iff
+``T > 1``; an episode's first step, and every step after :meth:`reset`, has none and uses zeros):
+for ``pgd`` it is one more start of ``initial`` ``(S + 1, B, D)`` (PGD keeps the best of all
+starts, so the extra start can only lower the answer); for ``casadi`` it is ``x0`` of the rows where
+``d_T(proj_C(dx_{t-1})) < d_T(0)`` (and a candidate answer there). Learned selection keeps its
+``theta`` across steps instead and takes no warm start.
 """
 
 from __future__ import annotations
@@ -78,6 +89,7 @@ class CMBAAttack(Attack):
         budget: str = "shared",
         solver_options: dict[str, Any] | None = None,
         theta_persist: str = "episode",
+        warm_start: bool | None = None,
     ) -> None:
         super().__init__(task, eps=eps, norm=norm, budget=budget)
         check_state_map(task)
@@ -99,9 +111,20 @@ class CMBAAttack(Attack):
         self.solver_options = {**PRESETS[self.preset], **rest} if self.preset else rest
         self.target = target or Target.paper(task)
         self.target.check(task)
-        if self.target.horizon > 1 and (solver != "pgd" or selection == "exact"):
-            raise CmbaError(f"a target horizon > 1 needs the pgd solver and a selection other than exact "
-                            f"(got solver {solver!r}, selection {selection!r})")  # fmt: skip
+        if self.target.horizon > 1 and not self.solver.multi_step:
+            raise CmbaError(f"a target horizon > 1 needs the pgd or casadi solver, got {solver!r} (the MIQP checker "
+                            "linearises the one-step objective)")  # fmt: skip
+        if self.target.horizon > 1 and selection == "exact":
+            raise CmbaError("a target horizon > 1 does not go with selection 'exact' (its victim set comes from the "
+                            "one-step MIQP checker): use selection 'greedy', which solves every set at horizon T")  # fmt: skip
+        self.warm_start = (
+            (self.target.horizon > 1 and selection != "learned") if warm_start is None else bool(warm_start)
+        )
+        if self.warm_start and selection in ("learned", "exact"):
+            raise CmbaError(f"warm_start takes selection fixed, random or greedy, not {selection!r} (learned keeps "
+                            "theta across steps; exact solves on the MIQP checker's set): leave warm_start unset")  # fmt: skip
+        self._prev: np.ndarray | None = None  # (episodes, D): each episode's answer of the previous step
+        self._has_prev: np.ndarray | None = None  # (episodes,) bool
         self.theta_persist = theta_persist
         self._theta: dict[str, torch.Tensor] | None = None
         if selection == "exact":
@@ -114,6 +137,43 @@ class CMBAAttack(Attack):
             if self.theta_persist == "episode" or stale:
                 self._theta = self._fresh_theta(n_episodes, rng)
         self._n_episodes = n_episodes
+        self._prev, self._has_prev = None, None  # new episodes: no previous answers
+        if self.warm_start:
+            self._prev = np.zeros((n_episodes, self.task.obs_dim))
+            self._has_prev = np.zeros(n_episodes, dtype=bool)
+
+    def _warm(self, episodes: np.ndarray) -> np.ndarray | None:
+        """The previous step's answers ``(B, D)`` of these episodes (zeros where an episode has none),
+        or None without the warm start."""
+        if not self.warm_start:
+            return None
+        episodes = np.asarray(episodes, dtype=np.int64)
+        if self._prev is None or self._prev.shape[0] <= episodes.max(initial=-1):  # perturb without reset
+            n = max(int(episodes.max(initial=-1)) + 1, 0 if self._prev is None else self._prev.shape[0])
+            prev = np.zeros((n, self.task.obs_dim))
+            has = np.zeros(n, dtype=bool)
+            if self._prev is not None:
+                prev[: self._prev.shape[0]], has[: self._prev.shape[0]] = self._prev, self._has_prev
+            self._prev, self._has_prev = prev, has
+        return np.where(self._has_prev[episodes, None], self._prev[episodes], 0.0)
+
+    def _keep(self, dx: np.ndarray, episodes: np.ndarray) -> None:
+        """Keep this step's answers of these episodes for their next step's warm start."""
+        if self.warm_start:
+            self._warm(episodes)  # makes room
+            self._prev[episodes] = dx
+            self._has_prev[episodes] = True
+
+    @staticmethod
+    def _casadi_start(problem, warm: np.ndarray | None) -> np.ndarray | None:
+        """The casadi start ``x0`` ``(B, D)``: the previous answers projected onto this step's set,
+        in the rows where they score below ``dx = 0``; zeros elsewhere (None when no row has one)."""
+        if warm is None or not np.any(warm):
+            return None
+        cset = problem.cset.to("cpu")
+        start = cset.project(torch.from_numpy(np.asarray(warm, dtype=np.float64))).numpy()
+        better = problem.value(start) < problem.clean_value()
+        return np.where(better[:, None], start, 0.0) if better.any() else None
 
     def _fresh_theta(self, rows: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         return init_theta(rows, self.task.state_dim, self.task.n_agents, (200, 200), int(rng.integers(2**31)))
@@ -146,23 +206,28 @@ class CMBAAttack(Attack):
                 mask[b, rng.choice(n, size=self.n_victims, replace=False)] = True
         return mask
 
-    def _solve_options(self, B: int, rng: np.random.Generator) -> tuple[np.ndarray | None, dict[str, Any]]:
+    def _solve_options(
+        self, B: int, rng: np.random.Generator, warm: np.ndarray | None = None
+    ) -> tuple[np.ndarray | None, dict[str, Any]]:
         """``(initial, options)``: PGD's random starts (``init`` = ``random`` / ``sign``) are drawn here
         from the cell's generator, per row, so a row's answer does not depend on which other rows
-        share its batch (:meth:`perturb_group`)."""
+        share its batch (:meth:`perturb_group`). ``warm`` ``(B, D)`` (pgd): the previous answers,
+        appended as one more start, ``(S + 1, B, D)``; the drawn starts are the same with or without it."""
         opts = dict(self.solver_options)
         if self.solver_name != "pgd":
             return None, opts
         full = {**BASE, **opts}
         S = 1 if self.selection == "learned" else int(full["restarts"])
         kinds = [full["init"]] + [restart_kind(full["restart_init"], j) for j in range(1, S)]
-        if all(k == "zero" for k in kinds):
+        if all(k == "zero" for k in kinds) and warm is None:
             return None, opts
         starts = np.zeros((S, B, self.task.obs_dim))
         for j, kind in enumerate(kinds):
             if kind != "zero":
                 u = rng.uniform(-1.0, 1.0, size=(B, self.task.obs_dim))
                 starts[j] = (np.sign(u) if kind == "sign" else u) * self.eps
+        if warm is not None:
+            return np.concatenate([starts, np.asarray(warm, dtype=np.float64)[None]]), opts
         return (starts[0] if S == 1 else starts), opts
 
     def batch_key(self) -> Any:
@@ -174,7 +239,7 @@ class CMBAAttack(Attack):
         else:
             kind = ("fixed",)
         return ("cmba", id(self.team), id(self.dynamics), self.solver_name, self.norm, self.budget, self.target,
-                opts, kind)  # fmt: skip
+                opts, kind, self.warm_start)  # fmt: skip
 
     @classmethod
     def perturb_group(cls, items) -> list[AttackStep]:
@@ -182,11 +247,13 @@ class CMBAAttack(Attack):
         eps and victim masks, one solve."""
         first = items[0][0]
         t0 = time.perf_counter()
-        masks, inits, opts = [], [], {}
-        for attack, obs, _, rng, _ in items:
+        masks, inits, warms, opts = [], [], [], {}
+        for attack, obs, _, rng, ep in items:
             if first.selection != "greedy":
                 masks.append(attack._masks(obs.shape[0], rng))
-            init, opts = attack._solve_options(obs.shape[0], rng)
+            warm = attack._warm(ep)
+            warms.append(warm)
+            init, opts = attack._solve_options(obs.shape[0], rng, warm)
             inits.append(init)
         obs = np.concatenate([it[1] for it in items])
         state = np.concatenate([it[2] for it in items])
@@ -208,12 +275,15 @@ class CMBAAttack(Attack):
                 problem = VictimSelectionProblem.build(*args, n_victims=first.n_victims, **kw)
             else:
                 problem = FixedVictimProblem.build(*args, victims=np.concatenate(masks), **kw)
+            if first.solver_name == "casadi" and first.warm_start:
+                initial = cls._casadi_start(problem, np.concatenate(warms))
             sol = first.solver.solve(problem, initial=initial, **opts)
         wall = time.perf_counter() - t0
         out, start = [], 0
         for it in items:
             rows = slice(start, start + it[1].shape[0])
             start = rows.stop
+            it[0]._keep(sol.dx[rows], it[4])
             out.append(_step(sol, rows, wall / obs.shape[0]))
         return out
 
@@ -222,13 +292,19 @@ class CMBAAttack(Attack):
         episodes = np.arange(B) if episodes is None else np.asarray(episodes)
         t0 = time.perf_counter()
         args = (self.task, self.team, self.dynamics, obs, state)
+        warm = self._warm(episodes)
         if self.selection in ("fixed", "random"):
             mask = self._masks(B, rng)
-            initial, opts = self._solve_options(B, rng)
-            sol = self.solver.solve(FixedVictimProblem.build(*args, victims=mask, **self._kw()), initial=initial, **opts)
+            initial, opts = self._solve_options(B, rng, warm)
+            problem = FixedVictimProblem.build(*args, victims=mask, **self._kw())
+            if self.solver_name == "casadi" and self.warm_start:
+                initial = self._casadi_start(problem, warm)
+            sol = self.solver.solve(problem, initial=initial, **opts)
         elif self.selection == "greedy":
             problem = VictimSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
-            initial, opts = self._solve_options(B, rng)
+            initial, opts = self._solve_options(B, rng, warm)
+            if self.solver_name == "casadi" and self.warm_start:
+                initial = self._casadi_start(problem, warm)
             sol = self.solver.solve(problem, initial=initial, **opts)
         elif self.selection == "exact":
             problem = VictimSelectionProblem.build(*args, n_victims=self.n_victims, **self._kw())
@@ -243,9 +319,13 @@ class CMBAAttack(Attack):
             theta = self._theta_rows(B, rng, episodes)
             sol = self.solver.solve(problem, initial=initial, theta=theta, **opts)
             self._keep_theta(sol.extra["theta"], episodes)
+        self._keep(sol.dx, episodes)
         return _step(sol, slice(0, B), (time.perf_counter() - t0) / B)
 
     def config(self) -> dict[str, Any]:
+        """The attack's settings; ``warm_start`` only when it is on (so, by default, only for ``T > 1``:
+        one-step cells keep the configs they had before it existed)."""
+        warm = {"warm_start": "previous"} if self.warm_start else {}
         return {
             **super().config(),
             "solver": self.solver_name,
@@ -256,4 +336,6 @@ class CMBAAttack(Attack):
             "solver_options": {k: v for k, v in self.solver_options.items() if k != "theta"},
             "target": {str(i): v for i, v in zip(self.target.indices, self.target.values)},
             "horizon": self.target.horizon,
+            **({"target_weights": list(self.target.weights)} if self.target.weights is not None else {}),
+            **warm,
         }

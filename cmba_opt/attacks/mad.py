@@ -14,7 +14,7 @@ vertices ``eps * sign(u)`` and uniform points alternating, each run for ``steps`
 steps ``y_{k+1} = proj_C(y_k + alpha_k D(grad D(y_k)))`` with the steepest direction of the budget
 norm (``sign`` for linf, as FGSM/PGD), ``alpha = step * eps`` decayed by a cosine, the exact
 projection of :class:`~cmba_opt.formulations.sets.ConstraintSet` after every step and the best
-iterate of all starts kept (:func:`cmba_opt.solvers.pgd.descend` on ``-D``). The step's
+iterate of all starts kept (:func:`cmba_opt.attacks.search.ball_descend` on ``-D``). The step's
 ``objective`` is ``D`` at the answer, measured on the float32 input the evaluator feeds the agents.
 """
 
@@ -27,10 +27,9 @@ import numpy as np
 import torch
 
 from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
+from cmba_opt.attacks.search import ball_descend, check_search_options
 from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
-from cmba_opt.formulations.sets import ConstraintSet
-from cmba_opt.solvers.pgd import UPDATES, Direction, descend
 from cmba_opt.tasks import TaskSpec
 
 OPTIONS: dict[str, Any] = {"steps": 30, "restarts": 8, "update": "steepest", "step": 0.2, "schedule": "cosine"}
@@ -47,14 +46,7 @@ class MADAttack(Attack):
         if not getattr(team, "differentiable", True):
             raise CmbaError("MAD ascends the victims' policies and this team's actions carry no gradient (a detached "
                             "or non-torch policy): use the uniform or gaussian attacks")  # fmt: skip
-        unknown = set(options) - set(OPTIONS)
-        if unknown:
-            raise CmbaError(f"mad has no option {sorted(unknown)[0]!r}; its options are {', '.join(OPTIONS)}")
-        self.options = {**OPTIONS, **options}
-        if self.options["update"] not in UPDATES:
-            raise CmbaError(f"mad option update={self.options['update']!r} is not one of {UPDATES}")
-        if int(self.options["steps"]) < 0 or int(self.options["restarts"]) < 1 or float(self.options["step"]) <= 0:
-            raise CmbaError(f"mad needs steps >= 0, restarts >= 1 and step > 0, got {self.options}")
+        self.options = check_search_options("mad", OPTIONS, options)
         self.team = team
         self.victims = task.check_victims(victims)
         self._cols = [c for i in self.victims for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
@@ -74,29 +66,17 @@ class MADAttack(Attack):
 
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
         t0 = time.perf_counter()
-        B, D = obs.shape
-        S, opts = int(self.options["restarts"]), self.options
+        B = obs.shape[0]
         mask = victim_mask(self.task, self.victims, B)
-        reps = np.tile(obs, (S, 1))
         dev = module_device(self.team)
-        cset = ConstraintSet.build(reps, self._obs_low, self._obs_high, self.eps, self.norm, np.tile(mask, (S, 1)),
-                                   self.task.obs_dims, self.budget).to(dev)  # fmt: skip
-        u = rng.uniform(-1.0, 1.0, size=(S, B, D))
-        u[0::2] = np.sign(u[0::2])  # vertices and uniform points alternating
-        y0 = cset.project(torch.as_tensor((u * self.eps).reshape(S * B, D), device=dev))
-        base = torch.arange(B, device=dev).repeat(S)
         o = torch.as_tensor(obs, dtype=torch.float64, device=dev)
         with torch.no_grad():  # the clean actions, once for every step and start
             clean = self.team(o.to(torch.float32))[:, self._cols]
 
-        def neg(y: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
-            return -self._deviation(o, y, base if rows is None else base[rows], clean)
+        def neg(y: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+            return -self._deviation(o, y, rows, clean)
 
-        best, best_f = descend(neg, cset, y0, int(opts["steps"]), (float(opts["step"]) * cset.eps).reshape(-1, 1),
-                               Direction(opts["update"], cset.norm, y0.shape, device=dev), schedule=opts["schedule"],
-                               best=torch.zeros_like(y0), best_f=torch.zeros(S * B, dtype=torch.float64, device=dev))  # fmt: skip
-        pick = best_f.reshape(S, B).argmin(0)
-        dx = best.reshape(S, B, D)[pick, torch.arange(B, device=dev)]
+        dx, _ = ball_descend(self, obs, mask, neg, torch.zeros(B, dtype=torch.float64), rng, self.options, dev)
         with torch.no_grad():
             deviation = self.deviation(obs, dx).double().cpu().numpy()
         ms = 1000.0 * (time.perf_counter() - t0) / B

@@ -73,7 +73,7 @@ def model_id(kind: str, spec: str, task_name: str, fresh: bool = False) -> str:
 
     if spec == "random":
         return "random"
-    if kind not in ("agents", "dynamics", "adversary"):
+    if kind not in ("agents", "dynamics", "adversary", "critic"):
         raise CmbaError(f"unknown model kind {kind!r}")
     if kind == "agents":
         from cmba_opt.agents.outside import is_outside_spec, outside_files
@@ -148,10 +148,14 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             # the paper's target and horizon 1 are left out of the config, so cells stored before they
             # were grid keys keep their hash
             tgt, horizon = c.pop("target"), c.pop("horizon")
-            if c["attack"] == "cmba" and tgt != "paper":
+            if c["attack"] == "cmba" and str(tgt).strip() == "data":  # weighted, from a file: pin the file
+                from cmba_opt.formulations.failure import failure_id
+
+                c["target"] = failure_id(get_task(c["task"]))
+            elif c["attack"] == "cmba" and tgt != "paper":
                 c["target"] = Target.parse(tgt, get_task(c["task"])).describe()
-            if c["attack"] == "cmba" and horizon != 1:
-                c["horizon"] = horizon
+            if c["attack"] == "cmba" and horizon != 1:  # T > 1 warm-starts from the previous answer: another cell
+                c["horizon"], c["warm_start"] = horizon, "previous"  # than the T = 10 probe stored before it
             cell = {**base, **c}
             if cell["attack"] != "cmba":  # solver options mean nothing to the other attacks
                 cell["solver_options"] = {}
@@ -204,8 +208,9 @@ def _check_grid(lists: dict[str, list]) -> None:
             except CmbaError as exc:
                 raise CmbaError(f"[[grid]] target {tgt!r} on {t}: {exc} (set targets = [\"KEY=VALUE\"])") from None
     if any(h != 1 for h in lists["horizon"]):
-        if any(s != "pgd" for s in lists["solver"]):
-            raise CmbaError("[[grid]] horizons > 1 need solver = [\"pgd\"] (the other backends solve one-step targets)")
+        if any(s not in ("pgd", "casadi") for s in lists["solver"]):
+            raise CmbaError("[[grid]] horizons > 1 need solver = [\"pgd\"] or [\"casadi\"] (the MIQP checker "
+                            "linearises the one-step objective)")  # fmt: skip
         if "exact" in lists["selection"]:
             raise CmbaError("[[grid]] horizons > 1 do not go with selection \"exact\" (the MIQP checker is one-step)")
 
@@ -217,6 +222,8 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
     c["dynamics"] = model_id("dynamics", cell["dynamics"], cell["task"]) if cell["attack"] == "cmba" else None
     if cell["attack"] == "adversarial-policy":  # the adversary's weights are part of the cell
         c["adversary"] = model_id("adversary", "zoo", cell["task"])
+    if cell["attack"] == "critic":  # so is the fitted critic's
+        c["critic"] = model_id("critic", "zoo", cell["task"])
     return c
 
 
@@ -243,7 +250,7 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
         raise CmbaError("run_cells takes cells of one task, agents, episodes, max_steps and device")
     task = get_task(head["task"])
     for cell in group:
-        for kind in ("agents", "dynamics", "adversary"):  # the files must still be the ones the cell was planned with
+        for kind in ("agents", "dynamics", "adversary", "critic"):  # the files must still be the ones the cell was planned with
             spec = cell.get(kind)
             if spec and "@" in spec and model_id(kind, spec.rsplit("@", 1)[0], cell["task"], fresh=True) != spec:
                 raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")

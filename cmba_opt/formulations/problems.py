@@ -67,12 +67,27 @@ class Target:
         return Target(task.target_indices, task.target_values)
 
     @staticmethod
+    def data(task: TaskSpec, expect: str | None = None) -> Target:
+        """cMBA-D's target: the shipped data-driven failure state of ``task``, every coordinate, scaled
+        (:mod:`cmba_opt.formulations.failure`; ``expect``: its ``data@sha`` as a sweep planned it)."""
+        from cmba_opt.formulations.failure import load_failure_state
+
+        rec = load_failure_state(task, expect)
+        return Target(tuple(range(task.state_dim)), tuple(float(v) for v in rec["state"]),
+                      tuple(float(v) for v in rec["weights"]))  # fmt: skip
+
+    @staticmethod
     def parse(text: str, task: TaskSpec, horizon: int = 1) -> Target:
-        """A target written ``paper`` or ``KEY=VALUE[,KEY=VALUE...]``, each KEY a state index or a
+        """A target written ``paper``, ``data`` (cMBA-D's failure state; ``data@sha`` pins its file) or
+        ``KEY=VALUE[,KEY=VALUE...]``, each KEY a state index or a
         named quantity of the task's layout (``cmba tasks``), e.g. ``8=0`` or ``torso_angle=3.14``."""
         text = str(text).strip()
         if text == "paper":
             target = replace(Target.paper(task), horizon=horizon)
+            target.check(task)
+            return target
+        if text == "data" or text.startswith("data@"):
+            target = replace(Target.data(task, None if text == "data" else text), horizon=horizon)
             target.check(task)
             return target
         idx, vals = [], []

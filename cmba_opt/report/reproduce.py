@@ -1,6 +1,7 @@
 """``cmba reproduce NAME``: run an experiment of the paper into the results store and write its report.
 
-Names: ``linf-grid`` (issue 6's claim, every task and single victim), ``table1`` / ``table2``
+Names: ``linf-grid`` (issue 6's claim, every task and single victim), ``attack-suite`` (every
+attack family on the linf grid's cells, judged by paired intervals: :func:`tables.attack_suite_table`), ``table1`` / ``table2``
 (the paper's Ant-4x2 tables, beside the paper's numbers), ``figure1``, ``figure4``, ``figure11``
 (the Lin et al. baseline), ``traces`` (Figures 3, 6, 7) and ``frames`` (Figure 2). Sweep-based
 reports compute only the cells their store lacks (kill and rerun to resume) and read every number
@@ -19,7 +20,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.report import specs
 from cmba_opt.report.paper_tables import TABLE1, TABLE1_EPS, TABLE2, TABLE2_EPS
 
-NAMES = ("linf-grid", "table1", "table2", "figure1", "figure4", "figure11", "traces", "frames")
+NAMES = ("linf-grid", "attack-suite", "table1", "table2", "figure1", "figure4", "figure11", "traces", "frames")
 DEFAULT_OUT = Path("docs/results")
 QUICK = {"episodes": 2, "max_steps": 30}
 
@@ -96,7 +97,25 @@ def reproduce(
     summary: dict[str, Any] = {"name": name, "episodes": E, "max_steps": T, "quick": quick, "store": str(db),
                                "solver_preset": preset}  # fmt: skip
 
-    if name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
+    if name == "attack-suite":  # the linf grid under both presets, and the suite's other attacks
+        parts = {}
+        for part, (spec_name, part_preset) in {"extra": ("attack-suite", "paper"), "paper": ("linf-grid", "paper"),
+                                              "default": ("linf-grid", "default")}.items():  # fmt: skip
+            t_part = time.perf_counter()
+            counts, parts[part] = _sweep(spec_name, db, E, T, workers, progress, tasks, batch_rows, run, 1, part_preset,
+                                         device=device)  # fmt: skip
+            summary.setdefault("cells", {})[part] = {**counts, "wall_s": time.perf_counter() - t_part}
+        md, rows, stats = tables.attack_suite_table(parts["paper"], parts["default"], parts["extra"])
+        head = (f"# The attack suite: linf, every paper task and single victim, {E} episodes per cell (seed 0)\n\n"
+                "The strongest cMBA is the `default` preset (cmba_opt/solvers/presets.py), one-step target "
+                "(Appendix A); cMBA paper is the authors' settings. The critic is the fitted Q-function of the "
+                "frozen team (`cmba fit-critic`, cmba_opt/agents/critic.py); Lin et al. only on the seat the zoo "
+                "has an adversary for.\n\n")  # fmt: skip
+        stem = "attack_suite" + (f"_E{E}" if E != 64 and not quick else "")
+        (out_dir / f"{stem}.md").write_text(head + md)
+        tables.write_csv(out_dir / f"{stem}.csv", rows)
+        summary.update(stats)
+    elif name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
         counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, horizon, preset, device=device)
         summary["cells"] = counts
         if name == "linf-grid":

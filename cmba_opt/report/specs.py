@@ -75,7 +75,35 @@ def figure11() -> list[dict[str, Any]]:
              "victims": [[0]]}, {"tasks": [t], "attacks": ["none"]}]  # fmt: skip
 
 
-SPECS = {"linf-grid": linf_grid, "figure11": figure11, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
+SUITE_EXTRA = ["mad", "critic"]  # the suite's attacks beyond the linf grid's, on every single victim
+
+
+def adversary_seat(task: str) -> int | None:
+    """The seat of the zoo's adversarial policy of ``task`` (None when none is shipped)."""
+    import json
+
+    from cmba_opt.agents.zoo import ZOO_DIR
+
+    path = ZOO_DIR / task / "adversary.json"
+    return int(json.loads(path.read_text())["agent"]) if path.exists() else None
+
+
+def attack_suite(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
+    """The attack suite's cells beyond the linf grid's (whose Uniform, Gaussian and cMBA cells, under
+    the ``paper`` and the ``default`` presets, the suite reads from the two linf-grid specs): MAD and
+    the critic attack on every single victim at the linf budgets, Lin et al.'s adversarial policy on
+    the seat the zoo has an adversary for, and the clean runs."""
+    blocks = [{"tasks": [t], "attacks": SUITE_EXTRA, "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t)}
+              for t in tasks]  # fmt: skip
+    for t in tasks:
+        seat = adversary_seat(t)
+        if seat is not None:
+            blocks.append({"tasks": [t], "attacks": ["adversarial-policy"], "eps": LINF_EPS[t], "norms": ["inf"],
+                           "victims": [[seat]]})  # fmt: skip
+    return blocks + [{"tasks": list(tasks), "attacks": ["none"]}]
+
+
+SPECS = {"linf-grid": linf_grid, "attack-suite": attack_suite, "figure11": figure11, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
 
 
 def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, horizon: int = 1,
@@ -92,5 +120,5 @@ def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, ho
     if name == "linf-grid":
         grid = linf_grid(tasks if tasks is not None else PAPER_TASKS, horizon)
     else:
-        grid = build(tasks) if tasks is not None and name in ("figure1", "figure4") else build()
+        grid = build(tasks) if tasks is not None and name in ("figure1", "figure4", "attack-suite") else build()
     return {"sweep": {"episodes": episodes, "max_steps": max_steps, "solver_options": preset}, "grid": grid}

@@ -35,7 +35,7 @@ def label(cell: dict[str, Any], n_agents: int) -> str:
     who = f"agent {victims[0]}" if len(victims) == 1 else (
         f"{len(victims)} agents" if len(victims) == n_agents else "agents " + ",".join(map(str, victims)))
     name = {"uniform": "Uniform noise", "gaussian": "Gaussian noise", "cmba": "cMBA",
-            "adversarial-policy": "Lin et al. (2020)", "mad": "MAD"}.get(attack, attack)  # fmt: skip
+            "adversarial-policy": "Lin et al. (2020)", "mad": "MAD", "critic": "critic"}.get(attack, attack)  # fmt: skip
     return f"{name} ({who})"
 
 
@@ -131,7 +131,7 @@ def variant_table(rows: list[dict[str, Any]], eps_of: dict[str, list[float]], ti
 
 def write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    keys = list(rows[0]) if rows else []
+    keys = list(dict.fromkeys(k for r in rows for k in r))  # every row's columns, in order of appearance
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
@@ -270,3 +270,88 @@ def replicate_check(records: list[dict[str, Any]], grid16: list[dict[str, Any]],
             f"{stats['cmba_mean_moved_median']:.0f} (median over cells, at most "
             f"{stats['cmba_mean_moved_max']:.0f}).\n\n")  # fmt: skip
     return text, stats
+
+
+SUITE_COLUMNS = ("Uniform", "Gaussian", "MAD", "critic", "Lin et al.", "cMBA paper", "cMBA default")
+STRONGEST = "cMBA default"
+
+
+def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]],
+                       extra: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]], dict[str, Any]]:  # fmt: skip
+    """The verdict of the attack suite, cell by cell (task, single victim, eps of the linf grid).
+
+    ``paper`` / ``default``: the linf grid's records under the ``paper`` and ``default`` presets
+    (Uniform, Gaussian, cMBA, clean); ``extra``: the suite's MAD, critic and Lin et al. cells.
+    For every attack A of a cell, ``A - clean`` is the paired difference of episode returns over
+    the same reset seeds with its 95% bootstrap interval (:func:`paired_difference_ci`); a cell in
+    which no attack's interval excludes 0 is **"no attack moves the team"**, and is not counted as
+    a win or a loss. In every other cell the strongest cMBA (:data:`STRONGEST`, the ``default``
+    preset) is compared, paired, with every other attack present: ``lower`` when the interval of
+    ``strongest - A`` lies below 0, ``higher`` above 0, else ``no``. Returns the Markdown, one row
+    per cell, and the counts per attack.
+    """
+    from cmba_opt.report.specs import LINF_EPS, N_AGENTS
+
+    others = [a for a in SUITE_COLUMNS if a != STRONGEST]
+    head_means = ["| task | victim | eps | clean | " + " | ".join(SUITE_COLUMNS) + " | moves the team |",
+                  "|---|---|---|---|" + "---|" * len(SUITE_COLUMNS) + "---|"]  # fmt: skip
+    head_cmp = ["| task | victim | eps | " + " | ".join(f"{STRONGEST} - {a} [95% CI]" for a in others) + " |",
+                "|---|---|---|" + "---|" * len(others)]  # fmt: skip
+    rows: list[dict[str, Any]] = []
+    counts = {a: {"lower": 0, "higher": 0, "no": 0} for a in others}
+    quiet = compared = 0
+    for task, eps_list in LINF_EPS.items():
+        clean = lookup(paper, task, "No attack", 0.0) or lookup(extra, task, "No attack", 0.0)
+        for i in range(N_AGENTS[task]):
+            for e in eps_list:
+                who = f"(agent {i})"
+                cell = {"Uniform": lookup(paper, task, f"Uniform noise {who}", e),
+                        "Gaussian": lookup(paper, task, f"Gaussian noise {who}", e),
+                        "MAD": lookup(extra, task, f"MAD {who}", e), "critic": lookup(extra, task, f"critic {who}", e),
+                        "Lin et al.": lookup(extra, task, f"Lin et al. (2020) {who}", e),
+                        "cMBA paper": lookup(paper, task, f"cMBA {who}", e),
+                        "cMBA default": lookup(default, task, f"cMBA {who}", e)}  # fmt: skip
+                if not any(cell.values()):
+                    continue
+                row: dict[str, Any] = {"task": task, "victim": i, "eps": e,
+                                       "clean_mean": clean["mean"] if clean else None}  # fmt: skip
+                moved = []
+                for a, rec in cell.items():
+                    row[f"{a} mean"] = rec["mean"] if rec else None
+                    if rec and clean and rec["episodes"] == clean["episodes"]:
+                        d, lo, hi = paired_difference_ci(rec["returns"], clean["returns"])
+                        row[f"{a} - clean"], row[f"{a} - clean low"], row[f"{a} - clean high"] = d, lo, hi
+                        moved.append(hi < 0 or lo > 0)
+                row["moves"] = any(moved) if moved else None
+                strong = cell[STRONGEST]
+                cmp = []
+                for a in others:
+                    rec = cell[a]
+                    if strong is None or rec is None or rec["episodes"] != strong["episodes"]:
+                        cmp.append("n/a")
+                        continue
+                    d, lo, hi = paired_difference_ci(strong["returns"], rec["returns"])
+                    verdict = "lower" if hi < 0 else ("higher" if lo > 0 else "no")
+                    row.update({f"vs {a}": d, f"vs {a} low": lo, f"vs {a} high": hi, f"vs {a} verdict": verdict})
+                    if row["moves"]:
+                        counts[a][verdict] += 1
+                    cmp.append(f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]" + (" **lower**" if verdict == "lower" else ""))
+                if row["moves"] is False:
+                    quiet += 1
+                elif row["moves"] and strong is not None:
+                    compared += 1
+                status = {True: "yes", False: "**no attack moves the team**", None: "n/a"}[row["moves"]]
+                means = " | ".join(fmt(r["mean"], r["std"]) if r else "n/a" for r in cell.values())
+                head_means.append(f"| {task} | {i} | {e:g} | {fmt(clean['mean'], clean['std']) if clean else 'n/a'} | "
+                                  f"{means} | {status} |")  # fmt: skip
+                head_cmp.append(f"| {task} | {i} | {e:g} | " + " | ".join(cmp) + " |")
+                rows.append(row)
+    stats = {"suite_cells": len(rows), "cells_no_attack_moves": quiet, "cells_compared": compared, "counts": counts}
+    lines = [f"{STRONGEST} is significantly lower than " + ", ".join(
+        f"{a} in **{c['lower']}** (higher in {c['higher']}) of {c['lower'] + c['higher'] + c['no']}"
+        for a, c in counts.items()) + f" cells where some attack moves the team; in {quiet} cells no attack's "
+        "paired interval against the clean return excludes 0 (\"no attack moves the team\")."]  # fmt: skip
+    md = ("\n".join(lines) + "\n\n## Mean (std) return per attack\n\n" + "\n".join(head_means)
+          + f"\n\n## {STRONGEST} against every other attack: paired difference of returns [95% CI]\n\n"
+          + "\n".join(head_cmp) + "\n")  # fmt: skip
+    return md, rows, stats

@@ -6,7 +6,9 @@ defaults (``options``), and implements ``_solve``. :meth:`Solver.solve` rejects 
 backend: a row whose answer is not finite, or (problems (5)/(7)) does not perturb exactly ``n_a``
 agents, is ``failed`` and gets ``dx = 0``; the violation of the constraint set is measured and an
 infeasible answer is projected back onto the set (status ``repaired``, and ``extra["repaired"]``);
-the objective is recomputed with :meth:`AttackProblem.value`.
+the objective is recomputed with :meth:`AttackProblem.value`. A backend that solves one-step
+targets only (``multi_step = False``) is refused a target horizon ``T > 1`` here, with its own
+reason when it gives one (``multi_step_refusal``).
 """
 
 from __future__ import annotations
@@ -61,6 +63,8 @@ class Solver(ABC):
     norms: ClassVar[frozenset] = frozenset({1, 2, "inf"})
     options: ClassVar[dict[str, Any]] = {}
     multi_step: ClassVar[bool] = False  # solves targets with a horizon T > 1 (the objective through T model steps)
+    # why a one-step backend refuses T > 1 and what to use instead (None: the generic advice to use pgd)
+    multi_step_refusal: ClassVar[str | None] = None
     multi_start: ClassVar[bool] = False  # takes several starts at once: ``initial`` of shape (S, B, D)
 
     @classmethod
@@ -81,8 +85,9 @@ class Solver(ABC):
         if not self.can_solve(problem):
             raise CmbaError(f"solver {self.name!r} cannot solve a {problem.kind} problem with norm {problem.norm}")
         if problem.target.horizon > 1 and not self.multi_step:
+            why = self.multi_step_refusal or "use solver 'pgd' for a horizon > 1"
             raise CmbaError(f"solver {self.name!r} solves one-step targets only (this target's horizon is "
-                            f"{problem.target.horizon}); use solver 'pgd' for a horizon > 1")  # fmt: skip
+                            f"{problem.target.horizon}); {why}")  # fmt: skip
         if initial is not None:
             initial = np.asarray(initial, dtype=np.float64)
             multi = self.multi_start and initial.ndim == 3 and initial.shape[0] >= 1

@@ -1,23 +1,40 @@
 """CasADi NLP backend: the attack problem with the policy and dynamics MLPs exported into CasADi.
 
-For one batch row with victim columns ``V`` (``x = dx_V``, every other coordinate 0)::
+For one batch row with victim columns ``V`` (``x = dx_V``, every other coordinate 0) and the
+target's horizon ``T`` (``T = 1``: problem (1)/(2))::
 
-    min_x   sum_{j in J} w_j (f_d(s, a(x))_j - t_j)^2
-    a(x)_i = pi_i(o_i + x_i)  for victims i,   a_i = pi_i(o_i) (a parameter) otherwise
+    min_x   sum_{k=1..T} sum_{j in J} w_j (s_hat_k(x)_j - t_j)^2
+    s_hat_1(x) = f_d(s, a(x)),   a(x)_i = pi_i(o_i + x_i) for victims i,  a_i = pi_i(o_i) (a parameter) otherwise
+    s_hat_{k+1}(x) = f_d(s_hat_k, (pi_1(s_hat_k[I_1]), ..., pi_n(s_hat_k[I_n])))     (k = 1..T-1)
     lo_V <= x <= hi_V,   and   ||x||_inf <= eps  (as bounds)
                          or    ||x||_2^2 <= eps^2
                          or    -u <= x <= u, sum(u) <= eps, u >= 0   (l1 through auxiliary variables)
 
-(per-agent budgets give one norm constraint per victim). The MLPs enter as CasADi ``MX``
-expressions of their own weights (:meth:`cmba_opt.nn.MLP.to_casadi`): derivatives are exact
-algorithmic derivatives, no finite differences. Each NLP is built once per structure (task,
-models, victim set, norm, budget, target indices) and reused: observations, states, the other
-agents' actions and the target enter as parameters, bounds and eps as solve-time bounds.
+(per-agent budgets give one norm constraint per victim). ``I_i`` are agent ``i``'s observation
+columns of the global state (``TaskSpec.obs_index``), so ``o(s) = s[I_1 ++ ... ++ I_n]`` is the
+``o(s)`` of :meth:`AttackProblem.objective`: the perturbation acts on step ``t``'s action only, and
+the T - 1 later steps are the unperturbed team acting on the model's predicted observations. The
+rollout is unrolled inside the NLP (the actors and ``f_d`` of the later steps are CasADi
+``Function`` s called ``T - 1`` times, so the graph grows linearly in ``T`` and the first step is
+the one-step NLP's expression unchanged). The objective is evaluated in float64 here
+(:meth:`CasadiSolver.nlp_objective`) and in float32 by :meth:`AttackProblem.value`: on the zoo
+models at ``T = 3`` they agree to a relative 1e-6 (``tests/test_horizon.py`` asserts 1e-4), and
+every answer is re-scored by ``value`` anyway.
+
+The MLPs enter as CasADi ``MX`` expressions of their own weights (:meth:`cmba_opt.nn.MLP.to_casadi`):
+derivatives are exact algorithmic derivatives, no finite differences. Each NLP is built once per
+structure (task, models, victim set, norm, budget, target indices, horizon) and reused:
+observations, states, the other agents' actions and the target enter as parameters, bounds and
+eps as solve-time bounds.
 
 ``method="ipopt"`` (default) or ``"sqpmethod"`` (CasADi's SQP with the ``qrqp`` QP solver), both
 with a limited-memory Hessian by default (the exact Hessian through a 3 x 1000 network is about
 0.5 s per evaluation). Native statuses are mapped to the shared set. Problem (5) is solved by
-enumerating the victim subsets (one NLP structure each) and keeping the best.
+enumerating the victim subsets (one NLP structure each) and keeping the best. ``initial``
+``(B, D)`` is the start ``x0`` of every row (clipped into the box; zero when not given); a given
+nonzero start inside the norm ball is also a candidate, returned when the NLP's answer scores worse
+(``extra["kept_start"]``), so a start can only help. The cMBA attack passes the previous step's
+answer there under its receding-horizon warm start.
 """
 
 from __future__ import annotations
@@ -39,11 +56,20 @@ _IPOPT_STATUS = {
 }
 
 
+def _in_ball(x: np.ndarray, norm: object, eps: float, blocks: list[tuple[int, int]]) -> bool:
+    """Whether ``x`` meets the norm constraint(s) of the NLP (the box is met by clipping)."""
+    if norm == "inf":
+        return True
+    p = 1 if norm == 1 else 2
+    return all(np.linalg.norm(x[b0:b1], p) <= eps * (1 + 1e-12) for b0, b1 in blocks)
+
+
 class CasadiSolver(Solver):
     """See module docstring."""
 
     name: ClassVar[str] = "casadi"
     problems: ClassVar[frozenset[str]] = frozenset({"fixed", "selection"})
+    multi_step: ClassVar[bool] = True  # the T-step rollout is unrolled inside the NLP
     options: ClassVar[dict[str, Any]] = {"method": "ipopt", "max_iter": 50, "tol": 1e-6, "hessian": "limited-memory"}
 
     def __init__(self) -> None:
@@ -61,7 +87,7 @@ class CasadiSolver(Solver):
     def _build(self, problem: AttackProblem, victims: tuple[int, ...], opts: dict[str, Any]):
         key = (
             id(problem.team), id(problem.dynamics), problem.task.name, problem.task.agent_obsk, victims, problem.norm, problem.cset.budget,
-            tuple(problem.target_index.tolist()), problem.target_weight.tobytes(),
+            tuple(problem.target_index.tolist()), problem.target_weight.tobytes(), int(problem.target.horizon),
             opts["method"], opts["max_iter"], opts["tol"], opts["hessian"],
         )  # fmt: skip
         hit = self._cache.get(key)
@@ -95,9 +121,26 @@ class CasadiSolver(Solver):
         s_hat = problem.dynamics.to_casadi(s, a)
         idx = [int(j) for j in problem.target_index]
         w = problem.target_weight
-        obj = 0
-        for j in range(k):
-            obj = obj + float(w[j]) * (s_hat[idx[j]] - t[j]) ** 2
+
+        def distance(sh):
+            d = 0
+            for j in range(k):
+                d = d + float(w[j]) * (sh[idx[j]] - t[j]) ** 2
+            return d
+
+        obj = distance(s_hat)
+        if problem.target.horizon > 1:  # the later steps: the clean team on o(s_hat), then f_d
+            sv, av = ca.MX.sym("s_k", task.state_dim), ca.MX.sym("a_k", task.act_dim)
+            step = ca.Function("f_d", [sv, av], [problem.dynamics.to_casadi(sv, av)])
+            actors = []
+            for i in range(task.n_agents):
+                ov = ca.MX.sym(f"o_{i}", task.obs_dims[i])
+                actors.append((ca.Function(f"pi_{i}", [ov], [problem.team.actors[i].to_casadi(ov)]),
+                               [int(c) for c in task.obs_index[i]]))  # fmt: skip
+            for _ in range(problem.target.horizon - 1):
+                a_k = ca.vertcat(*[pi(ca.vertcat(*[s_hat[c] for c in cols_i])) for pi, cols_i in actors])
+                s_hat = step(s_hat, a_k)
+                obj = obj + distance(s_hat)
         blocks = [(0, nv)] if problem.cset.budget == "shared" else [offsets[i] for i in victims]
         g, z = [], x
         if problem.norm == 1:
@@ -140,13 +183,37 @@ class CasadiSolver(Solver):
             raise CmbaError(f"casadi option hessian={opts['hessian']!r} is not 'limited-memory' or 'exact'")
         solver = ca.nlpsol(f"cmba_{len(self._cache)}", opts["method"], nlp, sopts)
         cols = np.concatenate([np.arange(sl[i].start, sl[i].stop) for i in victims])
-        built = (solver, cols, nv, len(blocks))
+        objective = ca.Function("objective", [x, p], [obj])  # the NLP's own objective, for checks
+        built = (solver, cols, nv, blocks, objective)
         self._cache[key] = (*built, (problem.team, problem.dynamics))
         return built
 
+    def nlp_objective(self, problem: AttackProblem, dx: np.ndarray, **options: Any) -> np.ndarray:
+        """The NLP's own objective (float64 CasADi, the module docstring's ``sum_k d(s_hat_k(x), t)``)
+        at ``dx`` ``(B, D)`` of a fixed-victim problem, row by row; ``dx`` outside the victims' columns
+        is ignored. :meth:`AttackProblem.value` is the same function in float32 torch."""
+        if isinstance(problem, VictimSelectionProblem):
+            raise CmbaError("nlp_objective takes a fixed-victim problem: restrict the selection problem to a set first")
+        dx = np.asarray(dx, dtype=np.float64)
+        if dx.shape != problem.obs.shape:
+            raise CmbaError(f"dx has shape {dx.shape}, expected {problem.obs.shape}")
+        opts = {**self.options, **options}
+        masks = problem.cset.victims.cpu().numpy()
+        n = problem.task.n_agents
+        with torch.no_grad():
+            a_clean = problem.team(torch.as_tensor(problem.obs, dtype=torch.float32)).double().numpy()
+        out = np.empty(problem.batch)
+        for pattern in {tuple(np.flatnonzero(m)) for m in masks}:
+            _, cols, _, _, objective = self._build(problem, pattern, opts)
+            for b in np.flatnonzero((masks == np.isin(np.arange(n), pattern)).all(1)):
+                p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[b], problem.target_value[b]])
+                out[b] = float(objective(dx[b, cols], p))
+        return out
+
     # ------------------------------------------------------------------ solving
     def _solve_rows(self, problem: AttackProblem, rows: np.ndarray, victims: tuple[int, ...], initial, opts):
-        solver, cols, nv, nblocks = self._build(problem, victims, opts)
+        solver, cols, nv, blocks, objective = self._build(problem, victims, opts)
+        nblocks = len(blocks)
         with torch.no_grad():
             a_clean = problem.team(torch.as_tensor(problem.obs[rows], dtype=torch.float32)).double().numpy()
         lo_all, hi_all = problem.cset.lo.numpy(), problem.cset.hi.numpy()
@@ -154,6 +221,7 @@ class CasadiSolver(Solver):
         dx = np.zeros((len(rows), problem.task.obs_dim))
         status = np.empty(len(rows), dtype=object)
         iters = np.zeros(len(rows), dtype=np.int64)
+        kept = np.zeros(len(rows), dtype=bool)
         for r, b in enumerate(rows):
             e = float(eps[b])
             lo, hi = lo_all[b, cols], hi_all[b, cols]
@@ -179,6 +247,11 @@ class CasadiSolver(Solver):
                 st = solver.stats()
                 x = np.asarray(res["x"]).reshape(-1)[:nv]
                 dx[r, cols] = x
+                if initial is not None and np.any(x0) and _in_ball(x0, problem.norm, e, blocks):
+                    # a given start is a candidate too: never return a point worse than it
+                    f_x = float(objective(x, p)) if np.all(np.isfinite(x)) else np.inf
+                    if float(objective(x0, p)) < f_x:
+                        dx[r, cols], kept[r] = x0, True
                 if opts["method"] == "ipopt":
                     status[r] = _IPOPT_STATUS.get(st.get("return_status", ""), FAILED)
                 else:
@@ -187,7 +260,7 @@ class CasadiSolver(Solver):
                 iters[r] = int(st.get("iter_count", 0))
             except RuntimeError:
                 status[r] = FAILED
-        return dx, status, iters
+        return dx, status, iters, kept
 
     def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
         if problem.device.type != "cpu":
@@ -200,7 +273,7 @@ class CasadiSolver(Solver):
             subsets = problem.subsets()
             cands = []
             for sub in subsets:
-                dx, st, it = self._solve_rows(problem, np.arange(B), sub, initial, opts)
+                dx, st, it, _ = self._solve_rows(problem, np.arange(B), sub, initial, opts)
                 mask = np.zeros((B, n), dtype=bool)
                 mask[:, list(sub)] = True
                 ok = np.all(np.isfinite(dx), axis=1) & (st != FAILED)
@@ -223,8 +296,10 @@ class CasadiSolver(Solver):
         dx = np.zeros((B, problem.task.obs_dim))
         status = np.empty(B, dtype=object)
         iters = np.zeros(B, dtype=np.int64)
+        kept = np.zeros(B, dtype=bool)
         for pattern in {tuple(np.flatnonzero(m)) for m in masks}:
             rows = np.flatnonzero((masks == np.isin(np.arange(n), pattern)).all(1))
-            d, st, it = self._solve_rows(problem, rows, pattern, initial, opts)
-            dx[rows], status[rows], iters[rows] = d, st, it
-        return {"dx": dx, "status": status, "iterations": iters}
+            d, st, it, kp = self._solve_rows(problem, rows, pattern, initial, opts)
+            dx[rows], status[rows], iters[rows], kept[rows] = d, st, it, kp
+        extra = {} if initial is None else {"kept_start": kept}  # rows whose given start beat the NLP's answer
+        return {"dx": dx, "status": status, "iterations": iters, "extra": extra}

@@ -19,7 +19,9 @@ exhaustion; ``method="miqp"`` solves the MIQP with SCIP (pyscipopt). The continu
 reports, per row: the certified optimum of the linearised problem and its victim set
 (``extra["linearized_optimum"]``, ``victims``), the bound (``extra["lower_bound"]``), and the true
 nonlinear objective at that ``dx`` (``Solution.objective``, recomputed outside as always). For a
-fixed-victim problem (1) it solves the single QP of that set.
+fixed-victim problem (1) it solves the single QP of that set. It solves one-step targets only: a
+target horizon ``T > 1`` is refused (``multi_step_refusal``), the T-step rollout being outside the
+linearisation.
 """
 
 from __future__ import annotations
@@ -88,6 +90,10 @@ class MIQPSolver(Solver):
     name: ClassVar[str] = "miqp"
     problems: ClassVar[frozenset[str]] = frozenset({"fixed", "selection"})
     options: ClassVar[dict[str, Any]] = {"method": "auto", "linearize_at": "zero", "bound": True}
+    multi_step_refusal: ClassVar[str | None] = (
+        "the MIQP checker linearises the one-step model objective g(dx) = f_d(s, pi(o + dx))_J at dx_0, and a "
+        "T-step rollout through the team is not in its formulation: use solver 'pgd' or 'casadi' for a horizon > 1"
+    )
 
     def __init__(self) -> None:
         self._qps: dict[tuple, _QP] = {}

@@ -1,0 +1,65 @@
+"""The attack suite: its cells (every family on every single victim, Lin et al. on the zoo's seat,
+sharing the linf grid's cells), and the verdict rule of its report (paired intervals; a cell where
+no attack moves the team is neither a win nor a loss)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cmba_opt.experiments.sweep import cells
+from cmba_opt.report.specs import LINF_EPS, N_AGENTS, adversary_seat, spec
+from cmba_opt.report.tables import attack_suite_table
+
+
+def test_suite_cells():
+    got = cells(spec("attack-suite", episodes=64))
+    by = {}
+    for c in got:
+        by.setdefault(c["attack"], []).append(c)
+    n_single = sum(N_AGENTS[t] * len(LINF_EPS[t]) for t in LINF_EPS)
+    assert len(by["mad"]) == len(by["critic"]) == n_single == 46
+    lin = by["adversarial-policy"]
+    assert {(c["task"], tuple(c["victims"])) for c in lin} == {
+        (t, (adversary_seat(t),)) for t in LINF_EPS if adversary_seat(t) is not None}
+    assert len(by["none"]) == 4 and all(c["episodes"] == 64 for c in got)
+    # the suite's Uniform, Gaussian and cMBA cells are the linf grid's (same configs, so the same store rows)
+    grid = {(c["task"], c["attack"], c["eps"], tuple(c["victims"])) for c in cells(spec("linf-grid", episodes=64))}
+    assert ("Ant-4x2", "cmba", 0.1, (2,)) in grid and not any(c["attack"] in ("mad", "critic") for c in
+                                                              cells(spec("linf-grid", episodes=64)))
+
+
+def _rec(task, label, eps, returns):
+    r = np.asarray(returns, dtype=float)
+    return {"task": task, "label": label, "eps": eps, "episodes": len(r), "returns": r.tolist(), "mean": r.mean(),
+            "std": r.std()}  # fmt: skip
+
+
+def test_verdict_rule():
+    rng = np.random.default_rng(0)
+    clean = 1000 + rng.normal(0, 5, 64)
+    t = "Walker2d-2x3"
+    paper = [_rec(t, "No attack", 0.0, clean)]
+    default, extra = [], []
+    def zero_mean(scale):
+        z = rng.normal(0, scale, 64)
+        return z - z.mean()
+
+    # eps 0.05: nothing moves the team (every attack is the clean return plus noise of mean 0)
+    for lab in ("Uniform noise", "Gaussian noise", "cMBA"):
+        paper.append(_rec(t, f"{lab} (agent 0)", 0.05, clean + zero_mean(1)))
+    default.append(_rec(t, "cMBA (agent 0)", 0.05, clean + zero_mean(1)))
+    # eps 0.1: the default preset lowers the return by 300, the others by 100
+    for lab in ("Uniform noise", "Gaussian noise", "cMBA"):
+        paper.append(_rec(t, f"{lab} (agent 0)", 0.1, clean - 100 + rng.normal(0, 5, 64)))
+    extra.append(_rec(t, "MAD (agent 0)", 0.1, clean - 100 + rng.normal(0, 5, 64)))
+    default.append(_rec(t, "cMBA (agent 0)", 0.1, clean - 300 + rng.normal(0, 5, 64)))
+    md, rows, stats = attack_suite_table(paper, default, extra)
+    quiet = next(r for r in rows if r["eps"] == 0.05)
+    loud = next(r for r in rows if r["eps"] == 0.1)
+    assert quiet["moves"] is False and loud["moves"] is True
+    assert stats["cells_no_attack_moves"] == 1 and stats["cells_compared"] == 1
+    assert loud["vs Uniform verdict"] == loud["vs MAD verdict"] == loud["vs cMBA paper verdict"] == "lower"
+    # the quiet cell is counted for no attack, whatever its (noise) verdicts
+    assert stats["counts"]["Uniform"] == {"lower": 1, "higher": 0, "no": 0}
+    assert stats["counts"]["critic"] == {"lower": 0, "higher": 0, "no": 0}  # absent: not compared
+    assert "no attack moves the team" in md

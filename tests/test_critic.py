@@ -1,0 +1,92 @@
+"""The critic attack (Pattanaik et al. 2018) with the fitted team critic: the critic predicts the
+team's discounted return on fresh episodes, the attack is feasible, never raises Q above no attack,
+lowers Q far more than noise of the same budget, is deterministic, and fails clearly."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from cmba_opt.agents import load_agents
+from cmba_opt.agents.critic import collect, critic_report, discounted_returns, fit, load_critic
+from cmba_opt.attacks import make_attack
+from cmba_opt.errors import CmbaError
+from cmba_opt.experiments.gap import sample_states
+from cmba_opt.tasks import get_task
+
+TASK = "Walker2d-2x3"
+
+
+def test_discounted_returns():
+    g = discounted_returns(np.array([1.0, 2.0, 3.0]), 0.5)
+    np.testing.assert_allclose(g, [1 + 0.5 * 2 + 0.25 * 3, 2 + 0.5 * 3, 3])
+
+
+def test_shipped_critic_predicts_the_return_of_fresh_episodes():
+    task = get_task(TASK)
+    team = load_agents("zoo", task)
+    critic = load_critic("zoo", task)
+    held = collect(task, team, 2, 777, noise_eps=(0.0,))  # seeds the fit never saw
+    rep = critic_report(critic.q, held, critic.meta["fit"]["gamma"])
+    assert rep["steps_checked"] > 500
+    # a critic with random weights gives r2 far below 0; the shipped one explains most of the variance
+    # (sidecar: 4 held-out episodes; 0.60 / 0.50 measured on these two)
+    assert rep["r2"] > 0.3 and rep["spearman"] > 0.3, rep
+
+
+def test_fqe_learns_a_constant_reward_value():
+    """On data whose reward is 1 at every step and that never terminates, Q^pi = 1 / (1 - gamma)."""
+    task = get_task(TASK)
+    team = load_agents("zoo", task)
+    data = collect(task, team, 1, 0, max_steps=60, noise_eps=(0.0, 0.1))
+    data["r"] = np.ones_like(data["r"])
+    data["term"][:] = False
+    q, _ = fit(task, data, steps=1500, gamma=0.9, hidden=(64, 64))
+    with torch.no_grad():
+        pred = q(torch.as_tensor(np.concatenate([data["s"], data["a"]], 1), dtype=torch.float32))[:, 0].numpy()
+    np.testing.assert_allclose(pred.mean(), 10.0, rtol=0.05)
+
+
+@pytest.mark.parametrize("norm,eps", [("inf", 0.1), (2, 0.3)])
+def test_critic_attack_is_feasible_and_lowers_q_more_than_noise(norm, eps):
+    task = get_task(TASK)
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 32, seed=0, episodes=1)
+    attack = make_attack("critic", task, eps=eps, norm=norm, victims=(0,), team=team)
+    step = attack.perturb(obs, st, np.random.default_rng(0))
+    cset = attack.constraint_set(obs, step.victims)
+    assert bool(cset.is_feasible(torch.as_tensor(step.dx)).all())
+    assert np.all(step.dx[:, task.obs_slices[1]] == 0)  # the other agent is not perturbed
+    q0 = step.stats["q_clean"]
+    assert np.all(step.objective <= q0 + 1e-9)  # never above no attack
+    noise = make_attack("uniform", task, eps=eps, norm=norm, victims=(0,)).perturb(obs, st, np.random.default_rng(0))
+    q_noise = attack.value(obs, st, noise.dx)
+    assert (q0 - step.objective).mean() > 3 * (q0 - q_noise).mean()
+    again = attack.perturb(obs, st, np.random.default_rng(0))
+    np.testing.assert_array_equal(again.dx, step.dx)  # one path twice: exact
+
+
+def test_critic_attack_bad_input():
+    task = get_task(TASK)
+    team = load_agents("zoo", task)
+    with pytest.raises(CmbaError, match="critic has no option 'stepz'"):
+        make_attack("critic", task, eps=0.1, team=team, attack_options={"stepz": 1})
+    with pytest.raises(CmbaError, match="needs the team"):
+        make_attack("critic", task, eps=0.1)
+    with pytest.raises(CmbaError, match="neither 'zoo' nor an existing checkpoint"):
+        make_attack("critic", task, eps=0.1, team=team, critic="/nonexistent/critic")
+
+
+def test_cli_evaluate_critic_and_a_missing_critic():
+    base = [sys.executable, "-m", "cmba_opt.cli", "evaluate", "--task", TASK, "--attack", "critic", "--eps", "0.1",
+            "--episodes", "1", "--max-steps", "5", "--no-progress"]  # fmt: skip
+    out = subprocess.run([*base, "--json"], capture_output=True, text=True, check=True)
+    summary = json.loads(out.stdout)
+    assert summary["attack"] == "critic" and summary["critic_sha256"] and summary["mean_objective"] < summary["mean_q_clean"]
+    bad = subprocess.run([*base, "--critic", "/nonexistent/critic"], capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
