@@ -20,7 +20,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.report import specs
 from cmba_opt.report.paper_tables import TABLE1, TABLE1_EPS, TABLE2, TABLE2_EPS
 
-NAMES = ("linf-grid", "attack-suite", "table1", "table2", "figure1", "figure4", "figure11", "traces", "frames")
+NAMES = ("linf-grid", "attack-suite", "cmba-d", "table1", "table2", "figure1", "figure4", "figure11", "traces", "frames")
 DEFAULT_OUT = Path("docs/results")
 QUICK = {"episodes": 2, "max_steps": 30}
 
@@ -115,6 +115,18 @@ def reproduce(
         (out_dir / f"{stem}.md").write_text(head + md)
         tables.write_csv(out_dir / f"{stem}.csv", rows)
         summary.update(stats)
+    elif name == "cmba-d":
+        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, 1, preset, device=device)
+        _, grid = _sweep("linf-grid", db, E, T, workers, progress, tasks, batch_rows, False, 1, preset, device=device)
+        summary["cells"] = counts
+        md, rows = tables.target_comparison(records, grid)
+        head = (f"# cMBA-D: the data-driven failure state against the paper's target ({E} episodes, cMBA preset "
+                f"`{preset}`, seed 0)\n\nThe failure states and their rule: cmba_opt/formulations/failure.py, "
+                "cmba_opt/data/failure/. Paired over the same reset seeds.\n\n")  # fmt: skip
+        stem = f"cmba_d_E{E}{tag}"
+        (out_dir / f"{stem}.md").write_text(head + md)
+        tables.write_csv(out_dir / f"{stem}.csv", rows)
+        summary["rows"] = rows
     elif name in ("linf-grid", "figure1", "figure4", "table1", "table2", "figure11"):
         counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, horizon, preset, device=device)
         summary["cells"] = counts

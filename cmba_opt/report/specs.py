@@ -103,7 +103,18 @@ def attack_suite(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
     return blocks + [{"tasks": list(tasks), "attacks": ["none"]}]
 
 
-SPECS = {"linf-grid": linf_grid, "attack-suite": attack_suite, "figure11": figure11, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
+CMBA_D_EPS = {"Walker2d-2x3": 0.1, "HalfCheetah-2x3": 0.1, "HalfCheetah-6x1": 0.1, "Ant-4x2": 0.05}
+
+
+def cmba_d(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
+    """cMBA-D: cMBA with the data-driven failure state (``--target data``) on agent 0 of every task
+    at one linf eps of the grid (:data:`CMBA_D_EPS`), each beside the linf grid's cell of the paper's
+    target (same preset, episodes and reset seeds)."""
+    return [{"tasks": [t], "attacks": ["cmba"], "eps": [CMBA_D_EPS[t]], "norms": ["inf"], "victims": [[0]],
+             "targets": ["data"]} for t in tasks]  # fmt: skip
+
+
+SPECS = {"linf-grid": linf_grid, "attack-suite": attack_suite, "cmba-d": cmba_d, "figure11": figure11, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
 
 
 def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, horizon: int = 1,
@@ -120,5 +131,5 @@ def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, ho
     if name == "linf-grid":
         grid = linf_grid(tasks if tasks is not None else PAPER_TASKS, horizon)
     else:
-        grid = build(tasks) if tasks is not None and name in ("figure1", "figure4", "attack-suite") else build()
+        grid = build(tasks) if tasks is not None and name in ("figure1", "figure4", "attack-suite", "cmba-d") else build()
     return {"sweep": {"episodes": episodes, "max_steps": max_steps, "solver_options": preset}, "grid": grid}

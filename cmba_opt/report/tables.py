@@ -355,3 +355,30 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
           + f"\n\n## {STRONGEST} against every other attack: paired difference of returns [95% CI]\n\n"
           + "\n".join(head_cmp) + "\n")  # fmt: skip
     return md, rows, stats
+
+
+def target_comparison(data: list[dict[str, Any]], grid: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
+    """cMBA-D's cells (``data``: the ``--target data`` cells) beside the linf grid's cells of the
+    paper's target (``grid``, same preset and reset seeds): the means, the clean and noise means,
+    and the paired difference ``cMBA-D - cMBA`` of episode returns with its 95% interval."""
+    lines = ["| task | agent | eps | clean | Uniform | Gaussian | cMBA, paper target | cMBA-D | cMBA-D - cMBA, paired "
+             "[95% CI] | resolved |", "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    rows = []
+    for d in data:
+        who = d["label"].rsplit(" (", 1)[1]
+        paper = lookup(grid, d["task"], f"cMBA ({who}", d["eps"])
+        near = {k: lookup(grid, d["task"], f"{k} ({who}", d["eps"]) for k in ("Uniform noise", "Gaussian noise")}
+        clean = lookup(grid, d["task"], "No attack", 0.0)
+        cells_ = [clean, near["Uniform noise"], near["Gaussian noise"], paper, d]
+        row = {"task": d["task"], "victims": d["victims"], "eps": d["eps"], "cmba_d_mean": d["mean"],
+               "cmba_mean": paper["mean"] if paper else None}  # fmt: skip
+        cmp, verdict = "n/a", "n/a"
+        if paper is not None and paper["episodes"] == d["episodes"]:
+            diff, lo, hi = paired_difference_ci(d["returns"], paper["returns"])
+            verdict = "lower" if hi < 0 else ("higher" if lo > 0 else "no")
+            cmp = f"{diff:+.0f} [{lo:+.0f}, {hi:+.0f}]"
+            row.update({"paired_diff": diff, "ci_low": lo, "ci_high": hi, "verdict": verdict})
+        means = " | ".join(fmt(c["mean"], c["std"]) if c else "n/a" for c in cells_)
+        lines.append(f"| {d['task']} | {','.join(map(str, d['victims']))} | {d['eps']:g} | {means} | {cmp} | {verdict} |")
+        rows.append(row)
+    return "\n".join(lines) + "\n", rows
