@@ -217,7 +217,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 def cmd_fit_critic(args: argparse.Namespace) -> int:
     from cmba_opt.agents import load_agents
-    from cmba_opt.agents.critic import NOISE_EPS, collect, critic_report, fit, save_critic
+    from cmba_opt.agents.critic import NOISE_EPS, collect, critic_report, fit, save_critic, team_fingerprint
     from cmba_opt.agents.zoo import ZOO_DIR
     from cmba_opt.tasks import get_task
 
@@ -230,7 +230,8 @@ def cmd_fit_critic(args: argparse.Namespace) -> int:
     q, record = fit(task, data, progress=not args.no_progress, steps=args.steps, seed=args.seed)
     held = collect(task, team, args.holdout, args.seed + 10_000, max_steps=args.max_steps, noise_eps=(0.0,))
     report = critic_report(q, held, record["gamma"])
-    save_critic(out, q, task, {"agents": args.agents, "fit": record, "holdout": report,
+    save_critic(out, q, task, {"agents": args.agents, "team_fingerprint": team_fingerprint(team, task).tolist(),
+                               "fit": record, "holdout": report,
                                "data": {"episodes_per_noise_level": args.episodes, "noise_eps": list(NOISE_EPS),
                                         "seed": args.seed}})  # fmt: skip
     print(json.dumps({"task": task.name, "critic": str(out), "transitions": record["transitions"], **report}))

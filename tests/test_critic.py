@@ -90,3 +90,9 @@ def test_cli_evaluate_critic_and_a_missing_critic():
     assert summary["attack"] == "critic" and summary["critic_sha256"] and summary["mean_objective"] < summary["mean_q_clean"]
     bad = subprocess.run([*base, "--critic", "/nonexistent/critic"], capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+
+
+def test_critic_of_another_team_is_refused():
+    task = get_task(TASK)
+    with pytest.raises(CmbaError, match="fitted for another team"):
+        make_attack("critic", task, eps=0.1, team=load_agents("random", task))

@@ -159,6 +159,25 @@ def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str
             "mean_q": float(qv.mean())}  # fmt: skip
 
 
+def team_fingerprint(team, task: TaskSpec) -> np.ndarray:
+    """The team's joint actions on 8 fixed probe observations (standard normal, seed 0): what a critic
+    records of the team it values, so that it is not used for another team."""
+    probe = np.random.default_rng(0).normal(size=(8, task.obs_dim))
+    with torch.no_grad():
+        dev = next(iter(team.parameters()), torch.zeros(0)).device
+        return team(torch.as_tensor(probe, dtype=torch.float32, device=dev)).double().cpu().numpy()
+
+
+def check_critic_team(critic: Critic, team) -> None:
+    """Refuse a critic fitted for another team (its recorded :func:`team_fingerprint` differs)."""
+    want = critic.meta.get("team_fingerprint")
+    got = team_fingerprint(team, critic.task)
+    if want is None or np.asarray(want).shape != got.shape or not np.allclose(got, want, atol=1e-4):
+        raise CmbaError(f"critic {critic.path} was fitted for another team than this one (its actions differ on the "
+                        f"probe observations): fit one with `cmba fit-critic --task {critic.task.name} --agents SPEC "
+                        "--out PATH` and pass --critic PATH")  # fmt: skip
+
+
 class Critic:
     """A fitted team critic ``Q(s, a)`` with where it came from (``path``, ``sha256``, ``meta``)."""
 

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cmba_opt.agents.critic import check_critic_team
 from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
 from cmba_opt.attacks.search import ball_descend, check_search_options
 from cmba_opt.device import module_device
@@ -45,6 +46,7 @@ class CriticAttack(Attack):
                             "no gradient (a detached or non-torch policy): use the uniform or gaussian attacks")  # fmt: skip
         if task.state_dim == 0:
             raise CmbaError(f"the critic attack values the global state, and {task.name} has none")
+        check_critic_team(critic, team)
         self.options = check_search_options("critic", OPTIONS, options)
         self.team, self.critic = team, critic.to(module_device(team))
         self.victims = task.check_victims(victims)
