@@ -570,7 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     fc.add_argument("--agents", default="zoo", help="zoo | PATH of a team checkpoint (default zoo)")
     fc.add_argument("--episodes", type=int, default=16, help="episodes per observation-noise level (default 16)")
     fc.add_argument("--holdout", type=int, default=4, help="held-out clean episodes for the check (default 4)")
-    fc.add_argument("--steps", type=int, default=30_000, help="FQE gradient steps (default 30000)")
+    fc.add_argument("--steps", type=int, default=100_000, help="FQE gradient steps (default 100000)")
     fc.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's)")
     fc.add_argument("--seed", type=int, default=0)
     fc.add_argument("--out", default=None, help="checkpoint stem (default: the zoo's critic of the task)")

@@ -39,7 +39,7 @@ from cmba_opt.nn import MLP, file_sha256, load_models, save_models, weights_path
 from cmba_opt.tasks import TaskSpec
 
 NOISE_EPS = (0.0, 0.05, 0.1, 0.2)
-FIT: dict[str, Any] = {"gamma": 0.99, "steps": 30_000, "batch": 256, "lr": 3e-4, "tau": 0.005,
+FIT: dict[str, Any] = {"gamma": 0.99, "steps": 100_000, "batch": 256, "lr": 3e-4, "tau": 0.005,
                        "hidden": (256, 256), "seed": 0}  # fmt: skip
 
 
