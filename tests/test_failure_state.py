@@ -74,3 +74,20 @@ def test_cmba_d_decreases_the_distance_to_the_failure_state():
     sol = get_solver("pgd").solve(p, **pgd_options("default"))
     assert np.all(sol.objective <= sol.objective_clean + 1e-6)
     assert (sol.objective_clean - sol.objective).sum() > 0
+
+
+def test_target_comparison_pairs_the_cells():
+    from cmba_opt.report.tables import target_comparison
+
+    rng = np.random.default_rng(0)
+    base = 1000 + rng.normal(0, 50, 16)
+
+    def rec(label, eps, r):
+        return {"task": "Walker2d-2x3", "label": label, "eps": eps, "episodes": 16, "returns": list(r),
+                "mean": float(np.mean(r)), "std": float(np.std(r)), "victims": [0]}  # fmt: skip
+
+    grid = [rec("No attack", 0.0, base + 500), rec("cMBA (agent 0)", 0.1, base)]
+    data = [rec("cMBA [data@0123] (agent 0)", 0.1, base + 100 + rng.normal(0, 1, 16))]
+    md, rows = target_comparison(data, grid)
+    assert rows[0]["verdict"] == "higher" and 95 < rows[0]["paired_diff"] < 105  # paired: the episode noise cancels
+    assert "| Walker2d-2x3 | 0 | 0.1 |" in md
