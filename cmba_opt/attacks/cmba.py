@@ -60,6 +60,13 @@ def check_state_map(task: TaskSpec) -> None:
                         "gaussian attacks run on it")  # fmt: skip
 
 
+def default_warm_start(horizon: int, selection: str) -> bool:
+    """Whether cMBA warm-starts each step from the episode's previous answer by default: for a
+    target horizon ``T > 1`` (receding horizon), except learned selection, whose ``theta`` already
+    carries over the steps."""
+    return horizon > 1 and selection != "learned"
+
+
 def _step(sol, rows: slice, seconds_per_row: float) -> AttackStep:
     """The evaluator's view of rows ``rows`` of a solution, with per-row solver statistics."""
     B = rows.stop - rows.start
@@ -117,9 +124,7 @@ class CMBAAttack(Attack):
         if self.target.horizon > 1 and selection == "exact":
             raise CmbaError("a target horizon > 1 does not go with selection 'exact' (its victim set comes from the "
                             "one-step MIQP checker): use selection 'greedy', which solves every set at horizon T")  # fmt: skip
-        self.warm_start = (
-            (self.target.horizon > 1 and selection != "learned") if warm_start is None else bool(warm_start)
-        )
+        self.warm_start = default_warm_start(self.target.horizon, selection) if warm_start is None else bool(warm_start)
         if self.warm_start and selection in ("learned", "exact"):
             raise CmbaError(f"warm_start takes selection fixed, random or greedy, not {selection!r} (learned keeps "
                             "theta across steps; exact solves on the MIQP checker's set): leave warm_start unset")  # fmt: skip

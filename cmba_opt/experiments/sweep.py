@@ -50,6 +50,7 @@ import numpy as np
 import tomllib
 from tqdm.auto import tqdm
 
+from cmba_opt.attacks.cmba import default_warm_start
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore, config_hash
 from cmba_opt.formulations.problems import Target
@@ -154,8 +155,11 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
                 c["target"] = failure_id(get_task(c["task"]))
             elif c["attack"] == "cmba" and tgt != "paper":
                 c["target"] = Target.parse(tgt, get_task(c["task"])).describe()
-            if c["attack"] == "cmba" and horizon != 1:  # T > 1 warm-starts from the previous answer: another cell
-                c["horizon"], c["warm_start"] = horizon, "previous"  # than the T = 10 probe stored before it
+            if c["attack"] == "cmba" and horizon != 1:
+                c["horizon"] = horizon
+                # as the attack records it: a warm-started cell is another cell than the T = 10 probe stored before
+                if default_warm_start(horizon, c["selection"] or "fixed"):
+                    c["warm_start"] = "previous"
             cell = {**base, **c}
             if cell["attack"] != "cmba":  # solver options mean nothing to the other attacks
                 cell["solver_options"] = {}
