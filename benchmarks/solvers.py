@@ -88,7 +88,10 @@ SETTINGS: dict[str, object] = {
                                             "screen": 1, "keep": 2},
     "adam 32x30 cos 0.5, screen 1 keep 2": {"preset": "default", "step": 0.5},
     "adam 16x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 16},
+    "adam 48x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 48},
     "adam 64x30 cos, screen 1 keep 2": {"preset": "default", "restarts": 64},
+    "adam 48x30 cos, screen 1 keep 3": {"preset": "default", "restarts": 48, "keep": 3},
+    "adam 32x30 cos, screen 1 keep 3": {"preset": "default", "keep": 3},
     "adam 32x30 cos, screen 1 keep 1": {"preset": "default", "keep": 1},
     "adam 32x30 cos, screen 1 keep 4": {"preset": "default", "keep": 4},
     "adam 32x40 cos, screen 1 keep 2": {"preset": "default", "steps": 40},
@@ -96,6 +99,16 @@ SETTINGS: dict[str, object] = {
     "adam 32x30 cos, screen 0 keep 2": {"preset": "default", "screen": 0},
     "adam 32x30 cos, screen 0 keep 4": {"preset": "default", "screen": 0, "keep": 4},
     "default + warm": "default",
+    "action 32x30 as4, screen 0 keep 2": {"preset": "default", "init": "zero", "restarts": 1, "action_starts": 32,
+                                          "action_steps": 4, "screen": 0, "keep": 2},
+    "action 32x30 as4, screen 0 keep 1": {"preset": "default", "init": "zero", "restarts": 1, "action_starts": 32,
+                                          "action_steps": 4, "screen": 0, "keep": 1},
+    "action 16 + drawn 16, screen 1 keep 2": {"preset": "default", "restarts": 16, "action_starts": 16,
+                                              "action_steps": 4},
+    "action 24x25 as4, screen 0 keep 1": {"preset": "default", "init": "zero", "restarts": 1, "action_starts": 24,
+                                          "action_steps": 4, "screen": 0, "keep": 1, "steps": 25},
+    "action 16x20 as4, screen 0 keep 1": {"preset": "default", "init": "zero", "restarts": 1, "action_starts": 16,
+                                          "action_steps": 4, "screen": 0, "keep": 1, "steps": 20},
 }
 
 

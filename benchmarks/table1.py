@@ -2,7 +2,7 @@
 
     python benchmarks/table1.py [--steps 40] [--episodes 16]      # ratio on a short horizon
     python benchmarks/table1.py --full [--workers 2] [--solver-options default]   # the whole table, 1000-step episodes
-    python benchmarks/table1.py --presets [--steps 10]            # the default preset against the paper's
+    python benchmarks/table1.py --presets [--steps 10]            # the default presets against the paper's
 
 Default: the 69 cells of Table 1 (Ant-4x2, linf, shipped team and dynamics model), ``--episodes``
 each, cut at ``--steps`` steps, run twice in this process with one torch thread: (a) as the sweep
@@ -12,7 +12,9 @@ and (a) scaled to 1000 steps per episode (an upper bound: attacked Ant episodes 
 ``--full`` runs ``reproduce("table1")`` into a fresh store and prints its wall time, with cMBA's
 pgd preset ``--solver-options`` (``paper``, the paper's settings, or the engine's ``default``).
 ``--presets`` runs the table's cells batched, cut at ``--steps``, once with each preset in this
-process, and prints both wall times, their ratio and each scaled to the full table on 2 workers.
+process (``paper``; ``default-drawn``, the drawn-start ``default`` options; ``default``, which on
+Ant-4x2 is ``default-action``), and prints the wall times, their ratios to ``paper`` and each
+scaled to the full table on 2 workers.
 """
 
 from __future__ import annotations
@@ -50,17 +52,18 @@ def main() -> None:
         return
     if args.presets:
         walls = {}
-        for preset in ("paper", "default"):
+        for preset in ("paper", "default-drawn", "default"):
             todo = [with_model_ids(c) for c in cells(spec("table1", episodes=args.episodes, max_steps=args.steps,
                                                           preset=preset))]  # fmt: skip
             t0 = time.perf_counter()
             for job in plan_jobs(todo, 1, 1024):
                 run_cells(job)
             walls[preset] = time.perf_counter() - t0
-            print(f"table1, cMBA preset {preset:>7}: {len(todo)} cells x {args.episodes} episodes x {args.steps} steps, "
+            print(f"table1, cMBA preset {preset:>13}: {len(todo)} cells x {args.episodes} episodes x {args.steps} steps, "
                   f"1 thread: {walls[preset]:7.1f} s (scaled to 1000 steps on 2 workers: "
                   f"{walls[preset] * 1000 / args.steps / 2 / 60:.1f} min, an upper bound)")  # fmt: skip
-        print(f"default / paper: {walls['default'] / walls['paper']:.2f} x")
+        for preset in ("default-drawn", "default"):
+            print(f"{preset} / paper: {walls[preset] / walls['paper']:.2f} x")
         return
     todo = [with_model_ids(c) for c in cells(spec("table1", episodes=args.episodes, max_steps=args.steps))]
     t0 = time.perf_counter()

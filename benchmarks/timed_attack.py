@@ -26,6 +26,7 @@ from cmba_opt.attacks import make_attack
 from cmba_opt.dynamics import load_dynamics
 from cmba_opt.evaluation import evaluate
 from cmba_opt.report.tables import paired_difference_ci
+from cmba_opt.solvers.presets import resolve_preset
 from cmba_opt.tasks import get_task
 
 
@@ -33,9 +34,12 @@ def run(task_name: str, eps: float, episodes: int, fractions: list[float], out: 
     task = get_task(task_name)
     team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
     res = json.loads(out.read_text()) if out.exists() else {}
+    # the preset `default` means on this task (default-action on Ant-4x2); a row kept from a run under
+    # another preset (rows without the field were computed with the drawn-start default) is run again
+    preset = resolve_preset("default", "inf", task.name)
     for frac in ["clean", *fractions, None]:
         key = f"random {frac}" if timing == "random" and isinstance(frac, float) else str(frac)
-        if key in res:
+        if key in res and (frac == "clean" or res[key].get("solver_preset", "default") == preset):
             continue
         t0 = time.time()
         if frac == "clean":
@@ -47,6 +51,8 @@ def run(task_name: str, eps: float, episodes: int, fractions: list[float], out: 
             att = float(np.nanmean(r.solver_stats["attacked"])) if "attacked" in r.solver_stats else 1.0
         res[key] = {"returns": r.returns.tolist(), "lengths": r.lengths.tolist(), "attacked_fraction": att,
                     "seconds": time.time() - t0}  # fmt: skip
+        if frac != "clean":
+            res[key]["solver_preset"] = preset
         out.write_text(json.dumps(res, indent=1))
     return res
 

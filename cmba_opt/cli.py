@@ -64,7 +64,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _solver_options(text: str | None) -> str | dict | None:
-    """``--solver-options``: a preset name (``paper``, ``default``, ``reference``) or a JSON object."""
+    """``--solver-options``: a preset name (:data:`cmba_opt.solvers.presets.PRESETS`) or a JSON object."""
     from cmba_opt.solvers.presets import PRESETS
 
     if not text:
@@ -332,7 +332,9 @@ def cmd_gap(args: argparse.Namespace) -> int:
         return 0
     print(f"{task.name}: {out['states']} states, {out['problem']} problem, victims {out['victims']}, "
           f"norm {out['norm']}, eps {out['eps']:g}; median best decrease {100 * out['median_relative_decrease']:.3g}% of the clean objective")
-    rows = [{"backend": k, **v} for k, v in out["backends"].items()]
+    # a pgd entry names the preset it ran where the name does not say it (pgd: the task's default)
+    rows = [{"backend": f"{k} ({v['preset']})" if v.get("preset") and k != f"pgd:{v['preset']}" else k, **v}
+            for k, v in out["backends"].items()]  # fmt: skip
     if "learned" in out:
         rows.append({"backend": "pgd (learned, Alg. 3)", **out["learned"]})
     if "reference" in out:
@@ -492,7 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--n-victims", type=int, default=None, help="victims per step for random/greedy/learned/exact")
     e.add_argument("--dynamics", default="zoo", help="cmba dynamics model: zoo | PATH (default zoo)")
     e.add_argument("--solver-options", default=None,
-                   help='a pgd preset (paper, default, reference) or options as JSON, e.g. {"preset": "paper", "steps": 50}')
+                   help='a pgd preset (paper, default, default-l1, default-action, default-drawn, reference; default means '
+                        'default-l1 under l1 and default-action on Ant-4x2) or options as JSON, e.g. {"preset": "paper", "steps": 50}')
     e.add_argument("--eps", type=float, default=0.1, help="budget eps >= 0 (default 0.1)")
     e.add_argument("--norm", default="inf", help="budget norm: inf, 1 or 2 (default inf)")
     e.add_argument(

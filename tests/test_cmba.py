@@ -101,6 +101,8 @@ def test_gap_reports_every_backend_and_the_exact_set():
     out = run_gap(task, team, dyn, states=4, eps=0.1, norm="inf", victims="choose:1",
                   options={"pgd": {"steps": 10}, "casadi": {"max_iter": 15}, "reference": {"restarts": 8, "steps": 20}})  # fmt: skip
     assert set(out["backends"]) == {"pgd", "pgd:paper", "casadi", "miqp"}
+    # the JSON names the preset each pgd entry ran: on Ant-4x2 (linf) the default is default-action
+    assert out["backends"]["pgd"]["preset"] == "default-action" and out["backends"]["pgd:paper"]["preset"] == "paper"
     ref = out["reference"]
     # the reference starts from every backend's answer (and Algorithm 3's), so no backend beats it
     assert ref["starts_from_backends"] == 5 and ref["starts"] == 8 and ref["steps"] == 20

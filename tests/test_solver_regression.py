@@ -3,7 +3,8 @@
 The fixture (``tests/data/reference_objectives.*``, written by ``make_reference_fixture.py`` beside
 it) holds real states of every paper task on which the reference solve decreases problem (1)
 (linf, eps 0.1, victim agent 0, the paper's target), with ``f_0`` and the reference's objective
-``f_ref``. The engine's ``default`` preset must reach ``SHARE`` of the total reference decrease,
+``f_ref``. The engine's ``default`` preset (as it resolves on each task: ``default-action`` on
+Ant-4x2) must reach ``SHARE`` of the total reference decrease,
 ``sum (f_0 - f) / sum (f_0 - f_ref)``, on every task. A weakened solver (one start, the solver's
 neutral options) must fail the same check: that is what shows the test can fail.
 """
@@ -23,7 +24,8 @@ from cmba_opt.experiments.gap import decrease_shares
 from cmba_opt.experiments.sweep import model_id
 from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.solvers import get_solver
-from cmba_opt.solvers.presets import pgd_options
+from cmba_opt.solvers.pgd import action_directions, action_vertices, initial_point
+from cmba_opt.solvers.presets import pgd_options, resolve_preset
 from cmba_opt.tasks import PAPER_TASKS, get_task
 
 FIXTURE = Path(__file__).parent / "data" / "reference_objectives"
@@ -31,7 +33,8 @@ FIXTURE = Path(__file__).parent / "data" / "reference_objectives"
 # reference; 0.9 leaves room for float32 rounding on other CPUs and fails any solver that loses a
 # tenth of the decrease (one zero start reaches 0.57-0.82 of it, the paper settings 0.48-0.87).
 SHARE = 0.9
-WEAKENED = {"restarts": 1, "screen": None, "init": "zero"}  # the default's rule from one zero start
+# the default's rule from one zero start (no drawn starts, no action-space starts)
+WEAKENED = {"restarts": 1, "screen": None, "init": "zero", "action_starts": 0}
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +43,7 @@ def fixture():
     return meta, load_file(str(FIXTURE.with_suffix(".safetensors")))
 
 
-def _share(fixture, name: str, options) -> float:
+def _problem(fixture, name: str) -> FixedVictimProblem:
     meta, data = fixture
     task = get_task(name)
     for kind in ("agents", "dynamics"):
@@ -49,8 +52,17 @@ def _share(fixture, name: str, options) -> float:
                         "run python tests/data/make_reference_fixture.py")  # fmt: skip
     team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
     obs, st = data[f"{name}/obs"], data[f"{name}/state"]
-    prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=meta["eps"], norm=meta["norm"],
+    return FixedVictimProblem.build(task, team, dyn, obs, st, eps=meta["eps"], norm=meta["norm"],
                                     victims=tuple(meta["victims"]))  # fmt: skip
+
+
+def _default(fixture, name: str) -> str:
+    return resolve_preset("default", fixture[0]["norm"], name)
+
+
+def _share(fixture, name: str, options) -> float:
+    meta, data = fixture
+    prob = _problem(fixture, name)
     f0 = prob.clean_value()
     np.testing.assert_allclose(f0, data[f"{name}/f0"], rtol=1e-5)  # the same problem as when it was made
     sol = get_solver("pgd").solve(prob, **pgd_options(options))
@@ -59,13 +71,13 @@ def _share(fixture, name: str, options) -> float:
 
 @pytest.mark.parametrize("name", PAPER_TASKS)
 def test_default_keeps_its_share_of_the_reference_decrease(fixture, name):
-    share = _share(fixture, name, "default")
+    share = _share(fixture, name, _default(fixture, name))
     assert share >= SHARE, f"{name}: the default solver reaches {share:.3f} of the reference decrease (< {SHARE})"
 
 
 @pytest.mark.parametrize("name", PAPER_TASKS)
 def test_a_weakened_solver_fails_the_check(fixture, name):
-    assert _share(fixture, name, {"preset": "default", **WEAKENED}) < SHARE
+    assert _share(fixture, name, {"preset": _default(fixture, name), **WEAKENED}) < SHARE
     assert _share(fixture, name, "paper") < SHARE  # the paper's settings are weaker too
 
 
@@ -76,19 +88,76 @@ def test_l1_budgets_get_the_l1_default_and_it_beats_adam_there():
     from cmba_opt.attacks import make_attack
     from cmba_opt.experiments.gap import sample_states
     from cmba_opt.experiments.sweep import cells
-    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_L1
+    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_ACTION, DEFAULT_L1
 
     task = get_task("Ant-4x2")
     team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
     assert make_attack("cmba", task, eps=2.0, norm=1, team=team, dynamics=dyn).config()["solver_preset"] == "default-l1"
-    assert make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn).config()["solver_preset"] == "default"
+    assert make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn).config()["solver_preset"] == "default-action"
+    walker = get_task("Walker2d-2x3")
+    assert make_attack("cmba", walker, eps=0.1, team=load_agents("zoo", walker), dynamics=load_dynamics("zoo", walker)
+                       ).config()["solver_preset"] == "default"  # fmt: skip
     spec = {"sweep": {"solver_options": "default"},
-            "grid": [{"tasks": ["Ant-4x2"], "attacks": ["cmba"], "norms": [1, "inf"], "eps": [0.1]}]}  # fmt: skip
-    assert {c["norm"]: c["solver_defaults"] == (DEFAULT_L1 if c["norm"] == "1" else DEFAULT) for c in cells(spec)} == {
-        "1": True, "inf": True}  # fmt: skip
+            "grid": [{"tasks": ["Ant-4x2", "Walker2d-2x3"], "attacks": ["cmba"], "norms": [1, "inf"], "eps": [0.1]}]}
+    want = {("Ant-4x2", "1"): DEFAULT_L1, ("Ant-4x2", "inf"): DEFAULT_ACTION, ("Walker2d-2x3", "1"): DEFAULT_L1,
+            ("Walker2d-2x3", "inf"): DEFAULT}  # fmt: skip
+    assert {(c["task"], c["norm"]): c["solver_defaults"] for c in cells(spec)} == want
     obs, st = sample_states(task, team, 32, seed=0, episodes=2)  # 1.29x here; 1.29-1.43x over the seeds tried
     prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=2.0, norm=1, victims=(0,))
     f0 = prob.clean_value()
     gain = {p: float((f0 - get_solver("pgd").solve(prob, **pgd_options(p)).objective).sum())
             for p in ("default", "default-l1")}  # fmt: skip
     assert gain["default-l1"] > 1.15 * gain["default"] > 0, gain
+
+
+def test_action_starts_are_feasible_and_push_the_victims_action_along_their_direction(fixture):
+    """The starts of ``action_starts`` (Ant-4x2's default) lie in the set, and each moves the joint
+    action along its direction ``u_j`` (``u_j . (pi(o + y_j) - pi(o)) > 0``), on average more than
+    twice as far as a random vertex of the same ball does: that is what makes them better starts
+    than drawn ones where the actors do not saturate."""
+    import torch
+
+    prob = _problem(fixture, "Ant-4x2")
+    obs = torch.as_tensor(prob.obs, dtype=torch.float32)
+    dirs = action_directions(8, prob.task.act_dim, seed=0)
+    ys = action_vertices(prob.team, obs, prob.cset, dirs, steps=4)
+    assert ys.shape == (8, prob.batch, prob.task.obs_dim)
+    with torch.no_grad():
+        a0 = prob.team(obs).double()
+        moved = torch.stack([(prob.team(obs + y.float()).double() - a0) @ u for y, u in zip(ys, dirs)])
+        gen = torch.Generator().manual_seed(0)
+        rand = torch.stack([(prob.team(obs + initial_point("sign", prob.cset, gen).float()).double() - a0) @ u
+                            for u in dirs])  # fmt: skip
+    assert all(bool(prob.cset.is_feasible(y).all()) for y in ys)
+    assert bool((moved > 0).all()), f"{int((moved <= 0).sum())} of {moved.numel()} starts do not move along u"
+    # 1.08 against 0.30 here; without the 4 ascent steps some starts move backwards (min -0.61)
+    assert float(moved.mean()) > 2 * float(rand.abs().mean()), (float(moved.mean()), float(rand.abs().mean()))
+
+
+def test_learned_selection_refuses_action_starts():
+    from cmba_opt.errors import CmbaError
+    from cmba_opt.solvers.presets import attack_preset
+
+    with pytest.raises(CmbaError, match="learned selection"):
+        attack_preset("pgd", "learned", "default-action", "inf", "Ant-4x2")
+    assert attack_preset("pgd", "learned", None, "inf", "Ant-4x2")[0] == "paper"
+
+
+def test_every_cell_runs_the_preset_it_records():
+    """A sweep cell records its preset's options (``solver_defaults``); the name the worker gives the
+    attack back must mean those options on that task and norm: on Ant-4x2, ``default`` means
+    ``default-action``, and a cell planned with ``default-drawn`` must not run it."""
+    from cmba_opt.experiments.sweep import cells
+    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_ACTION, PRESETS, attack_preset, preset_named
+
+    seen = {}
+    for options in ("default", "default-drawn", "default-action", "paper"):
+        spec = {"sweep": {"solver_options": options},
+                "grid": [{"tasks": ["Ant-4x2", "Walker2d-2x3"], "attacks": ["cmba"], "norms": [1, "inf"], "eps": [0.1]}]}
+        for c in cells(spec):
+            name = preset_named(c["solver_defaults"], c["norm"], c["task"])
+            ran, _ = attack_preset("pgd", "fixed", {"preset": name}, c["norm"], c["task"])
+            assert PRESETS[ran] == c["solver_defaults"], (options, c["task"], c["norm"], name, ran)
+            seen[(options, c["task"], c["norm"])] = c["solver_defaults"]
+    assert seen[("default", "Ant-4x2", "inf")] == DEFAULT_ACTION
+    assert seen[("default-drawn", "Ant-4x2", "inf")] == DEFAULT == seen[("default", "Walker2d-2x3", "inf")]

@@ -210,7 +210,7 @@ def test_csv_export_names_each_cells_target_and_horizon(tmp_path):
 
 def test_presets_in_a_spec_keep_the_paper_cells_and_learned_selection_single_start():
     from cmba_opt.report.specs import spec
-    from cmba_opt.solvers.presets import DEFAULT, PAPER
+    from cmba_opt.solvers.presets import DEFAULT_ACTION, PAPER
 
     paper = {config_hash(c) for c in cells(spec("table1"))}
     for c in cells(spec("table1", preset="default")):
@@ -219,4 +219,5 @@ def test_presets_in_a_spec_keep_the_paper_cells_and_learned_selection_single_sta
         elif c["selection"] == "learned":  # Algorithm 3 keeps the paper's single start: the same cells
             assert c["solver_defaults"] == PAPER and config_hash(c) in paper
         else:
-            assert c["solver_defaults"] == DEFAULT and config_hash(c) not in paper
+            # Table 1 is Ant-4x2's, where the default is default-action (docs/solvers.md)
+            assert c["solver_defaults"] == DEFAULT_ACTION and config_hash(c) not in paper

@@ -114,7 +114,7 @@ class CMBAAttack(Attack):
             raise CmbaError("learned victim selection (Algorithm 3) runs on the pgd solver only")
         self.solver = get_solver(solver)
         self.solver_name = solver
-        self.preset, rest = attack_preset(solver, selection, solver_options, self.norm)
+        self.preset, rest = attack_preset(solver, selection, solver_options, self.norm, task.name)
         self.solver_options = {**PRESETS[self.preset], **rest} if self.preset else rest
         self.target = target or Target.paper(task)
         self.target.check(task)

@@ -34,7 +34,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
 from cmba_opt.formulations.problems import FixedVictimProblem, LearnedSelectionProblem, VictimSelectionProblem
 from cmba_opt.solvers import SOLVERS, get_solver
-from cmba_opt.solvers.presets import PRESETS, for_norm, pgd_options
+from cmba_opt.solvers.presets import PRESETS, pgd_options, resolve_preset
 from cmba_opt.tasks import TaskSpec
 
 
@@ -132,7 +132,7 @@ def run_gap(
     unknown = sorted(set(options) - set(names) - {"reference", "pgd"})
     if unknown:
         raise CmbaError(f"--options names backend {unknown[0]!r}, which this run does not solve with ({', '.join(names)})")
-    sols, times = {}, {}
+    sols, times, presets = {}, {}, {}
     installed = {cls.name for cls in SOLVERS if cls.is_installed()}
     for entry in names:
         name, preset = _backend(entry)
@@ -143,7 +143,8 @@ def run_gap(
             continue
         opts = options.get(entry, {})
         if preset is not None:
-            opts = pgd_options({"preset": for_norm(preset, problem.norm), **opts})
+            presets[entry] = resolve_preset(preset, problem.norm, problem.task.name)
+            opts = pgd_options({"preset": presets[entry], **opts})
         t0 = time.perf_counter()
         sols[entry] = solver.solve(problem, **opts)
         times[entry] = time.perf_counter() - t0
@@ -206,6 +207,8 @@ def run_gap(
             "max_violation": float(np.max(sol.violation)),
             "status": dict(zip(statuses.tolist(), counts.tolist())),
         }
+        if name in presets:  # the preset a pgd entry ran (``pgd``: the task's default, e.g. default-action)
+            out["backends"][name]["preset"] = presets[name]
         if "gradient_steps" in sol.extra:
             out["backends"][name]["gradient_steps_per_row"] = float(np.mean(sol.extra["gradient_steps"]))
     if kind == "selection":
@@ -294,7 +297,7 @@ def certificate_report(problem, points: list[np.ndarray], options: dict[str, Any
         per_set, vals_all = {}, []
         for S in sets:
             sub = problem.restricted(S)
-            own = solver.solve(sub, **pgd_options({"preset": for_norm("default", problem.norm)})).dx
+            own = solver.solve(sub, **pgd_options({"preset": resolve_preset("default", problem.norm, problem.task.name)})).dx
             cands = [own] + [np.where(np.array([vs == S for vs in _victim_sets(problem, p)])[:, None], p, 0.0)
                              for p in points]  # fmt: skip
             v = np.stack([objective64(sub, S, c) for c in cands])

@@ -165,7 +165,7 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
                 cell["solver_options"] = {}
             else:  # the preset's options go to solver_defaults: a change of them is another cell
                 preset, rest = attack_preset(cell["solver"] or "pgd", cell["selection"] or "fixed",
-                                             cell["solver_options"] or None, cell["norm"])  # fmt: skip
+                                             cell["solver_options"] or None, cell["norm"], cell["task"])  # fmt: skip
                 cell["solver_options"], cell["solver_defaults"] = rest, PRESETS[preset] if preset else {}
             key = config_hash(cell)
             if key not in seen:
@@ -268,11 +268,16 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
             if cell["dynamics"] not in dyns:
                 dyns[cell["dynamics"]] = load_dynamics(cell["dynamics"].rsplit("@", 1)[0], task, device=device)
             dyn = dyns[cell["dynamics"]]
-        attacks.append(make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"],
-                                   victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
-                                   dynamics=dyn, solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed",
-                                   n_victims=cell["n_victims"], solver_options=_solver_options(cell),
-                                   target=cell.get("target"), horizon=cell.get("horizon", 1)))  # fmt: skip
+        attack = make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"],
+                             victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
+                             dynamics=dyn, solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed",
+                             n_victims=cell["n_victims"], solver_options=_solver_options(cell),
+                             target=cell.get("target"), horizon=cell.get("horizon", 1))  # fmt: skip
+        ran = PRESETS[attack.preset] if getattr(attack, "preset", None) else {}
+        if cell["attack"] == "cmba" and ran != (cell.get("solver_defaults") or {}):
+            raise CmbaError(f"a {cell['task']} cell planned with solver defaults {cell.get('solver_defaults')} would run "
+                            f"preset {attack.preset!r}: plan the sweep again")  # fmt: skip
+        attacks.append(attack)
     results = evaluate_many(task, team, attacks, episodes=[c["episodes"] for c in group],
                             seeds=[c["seed"] for c in group], max_steps=head["max_steps"])  # fmt: skip
     return [_rows(cell, res) for cell, res in zip(group, results)]
@@ -282,7 +287,7 @@ def _solver_options(cell: dict[str, Any]) -> dict[str, Any] | None:
     """The attack's solver options of a planned cell: its preset (from ``solver_defaults``) and overrides."""
     if cell["attack"] != "cmba" or not cell.get("solver_defaults"):
         return cell["solver_options"] or None
-    return {"preset": preset_named(cell["solver_defaults"]), **cell["solver_options"]}
+    return {"preset": preset_named(cell["solver_defaults"], cell["norm"], cell["task"]), **cell["solver_options"]}
 
 
 def _rows(cell: dict[str, Any], res) -> list[dict[str, Any]]:

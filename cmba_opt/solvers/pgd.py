@@ -16,11 +16,17 @@ Adam with the absolute rate 0.5, which with linf budgets of 0.025-0.2 jumps betw
 (``eps * sign(noise)``, projected); ``restarts > 1`` adds starts of kind ``restart_init``
 (``random``, ``sign`` or ``mixed``: alternating), and ``initial`` of shape ``(S, B, D)`` gives
 ``S`` starts (other backends' answers, or starts drawn by the caller). ``schedule = "cosine"``
-decays the step, ``alpha_k = alpha (1 + cos(pi k / K)) / 2``. ``screen = k_s`` with ``keep``
+decays the step, ``alpha_k = alpha (1 + cos(pi k / K)) / 2``. ``action_starts = S_a > 0`` adds
+``S_a`` starts aimed in the victims' action space (:func:`action_vertices`): the objective depends
+on ``dx`` only through the actions ``pi(o + dx)``, so each start pushes the actions as far as the
+budget allows along one of ``S_a`` fixed random directions ``u_j`` (the steepest point of the
+linearised ``u_j . pi(o + dx)`` over the ball, then ``action_steps`` ascent steps on the actors
+alone, which cost a few percent of a model pass). ``screen = k_s`` with ``keep``
 runs every start for ``k_s`` steps (0: by its start value) and only the ``keep`` best of each row
 after that. A row stops as soon as it cannot move again (a zero gradient that no momentum carries
 past), which changes no answer, and after ``patience`` steps without improvement when ``patience
-> 0``. The presets (``paper``, ``default``, ``reference``) are in :mod:`cmba_opt.solvers.presets`.
+> 0``. The presets (``paper``, ``default``, ``default-l1``, ``default-action``, ``reference``) are in
+:mod:`cmba_opt.solvers.presets`.
 Every iterate is feasible (the exact projection of :class:`ConstraintSet` after every step),
 every iterate's objective is measured, and the best iterate is returned, not the last; ``dx = 0``
 is always a candidate, so the answer is never worse than no attack.
@@ -65,6 +71,57 @@ def initial_point(kind: str, cset: ConstraintSet, gen: torch.Generator) -> torch
         u = (torch.rand(R, D, generator=gen, dtype=torch.float64) * 2 - 1).to(cset.lo.device)
         y = (torch.sign(u) if kind == "sign" else u) * cset.eps.unsqueeze(-1)
     return cset.project(y)
+
+
+def steepest(g: torch.Tensor, norm) -> torch.Tensor:
+    """The steepest-descent direction of the budget norm for the gradient ``g`` (unit in that norm):
+    ``sign(g)`` for linf, ``g / ||g||_2`` for l2, and for l1 the signed unit vector of the
+    coordinate of largest ``|g|``."""
+    if norm == "inf":
+        return torch.sign(g)
+    if norm == 1:
+        top = g.abs().argmax(dim=-1, keepdim=True)
+        return torch.zeros_like(g).scatter_(-1, top, torch.sign(g.gather(-1, top)))
+    return g / torch.linalg.vector_norm(g, dim=-1, keepdim=True).clamp_min(1e-30)
+
+
+def action_directions(count: int, act_dim: int, seed: int) -> torch.Tensor:
+    """``(count, act_dim)`` fixed random directions ``u_j ~ N(0, I)`` of the joint action space, drawn
+    from their own generator (the same for every row and batch, whatever else is drawn)."""
+    return torch.randn(count, act_dim, generator=torch.Generator().manual_seed(int(seed)), dtype=torch.float64)
+
+
+def action_vertices(team, obs: torch.Tensor, cset: ConstraintSet, directions: torch.Tensor,
+                    steps: int = 0) -> torch.Tensor:  # fmt: skip
+    """Starts aimed in action space, ``(S, R, D)``: for each direction ``u_j`` (``directions``, ``(S, A)``)
+    and row, the point of the set ``C`` (``cset``, ``R`` rows) that moves the joint action
+    ``pi(o + y)`` (``team`` on ``obs`` ``(R, D)``) furthest along ``u_j`` to first order,
+
+        y_j = proj_C(eps * steepest(J^T u_j)),   J = d pi(o + y) / dy at y = 0,
+
+    then ``steps`` projected ascent steps ``y <- proj_C(y + 0.5 eps steepest(grad_y u_j . pi(o + y)))``
+    on the actors alone. Coordinates the set cannot move get no step; a row whose actions do not
+    move (saturated actors, ``J = 0``) gets ``y = 0``."""
+    R, S = obs.shape[0], directions.shape[0]
+    o = obs.to(torch.float32)
+    y0 = torch.zeros_like(o, requires_grad=True)
+    a = team(o + y0)
+    A = a.shape[1]
+    jac = torch.stack([torch.autograd.grad(a[:, i].sum(), y0, retain_graph=i < A - 1)[0] for i in range(A)], 1)
+    u = directions.to(device=o.device)
+    # every direction's rows in one batch, laid out as direction j * R + row r
+    rows = torch.arange(R, device=o.device).repeat(S)
+    big = cset.subset(rows)
+    free, eps = big.hi > big.lo, big.eps.unsqueeze(-1)
+    uu = u.repeat_interleave(R, dim=0)  # (S R, A)
+    g = torch.where(free, torch.einsum("ra,rad->rd", uu, jac.double()[rows]), 0.0)
+    y = big.project(eps * steepest(g, cset.norm))
+    oo = o[rows]
+    for _ in range(int(steps)):
+        yt = y.to(torch.float32).requires_grad_(True)
+        (gy,) = torch.autograd.grad((team(oo + yt).double() * uu).sum(), yt)
+        y = big.project(y + 0.5 * eps * steepest(torch.where(free, gy.double(), 0.0), cset.norm))
+    return y.detach().reshape(S, R, -1)
 
 
 def restart_kind(restart_init: str, j: int) -> str:
@@ -117,12 +174,7 @@ class Direction:
         if self.rule == "gd":
             return g
         if self.rule == "steepest":
-            if self.norm == "inf":
-                return torch.sign(g)
-            if self.norm == 1:  # the l1-steepest direction: the coordinate of largest |g|
-                top = g.abs().argmax(dim=-1, keepdim=True)
-                return torch.zeros_like(g).scatter_(-1, top, torch.sign(g.gather(-1, top)))
-            return g / torch.linalg.vector_norm(g, dim=-1, keepdim=True).clamp_min(1e-30)
+            return steepest(g, self.norm)
         self.k += 1
         m_old, v_old = (self.m, self.v) if rows is None else (self.m[rows], self.v[rows])
         m = self.b1 * m_old + (1 - self.b1) * g
@@ -274,19 +326,24 @@ class PGDSolver(Solver):
         if opts["schedule"] not in SCHEDULES:
             raise CmbaError(f"pgd option schedule={opts['schedule']!r} is not one of {SCHEDULES}")
         K, restarts, patience = int(opts["steps"]), int(opts["restarts"]), int(opts["patience"])
-        if K < 0 or restarts < 1 or patience < 0:
-            raise CmbaError(f"pgd needs steps >= 0, restarts >= 1 and patience >= 0, got steps={K}, "
-                            f"restarts={restarts}, patience={patience}")  # fmt: skip
+        n_action, action_steps = int(opts["action_starts"]), int(opts["action_steps"])
+        if K < 0 or restarts < 1 or patience < 0 or n_action < 0 or action_steps < 0:
+            raise CmbaError(f"pgd needs steps >= 0, restarts >= 1, patience >= 0, action_starts >= 0 and "
+                            f"action_steps >= 0, got steps={K}, restarts={restarts}, patience={patience}, "
+                            f"action_starts={n_action}, action_steps={action_steps}")  # fmt: skip
         gen = torch.Generator().manual_seed(int(opts["seed"]))
         if isinstance(problem, LearnedSelectionProblem):
             if restarts != 1 or (initial is not None and initial.ndim == 3 and initial.shape[0] != 1):
                 raise CmbaError("pgd on the learned-selection problem (7) takes no restarts (theta carries the state)")
             if initial is not None and initial.ndim == 3:
                 initial = initial[0]
+            if n_action:
+                raise CmbaError("pgd on the learned-selection problem (7) takes no action_starts (one start, theta carries the state)")
             return self._learned(problem, initial, opts, gen)
         B, n, dev = problem.batch, problem.task.n_agents, problem.cset.lo.device
         given = [] if initial is None else list(initial if initial.ndim == 3 else initial[None])
-        restarts = max(restarts, len(given))  # the given starts first, then drawn ones up to `restarts`
+        drawn = max(restarts, len(given))  # the given starts first, then drawn ones up to `restarts`
+        restarts = drawn + n_action  # then the action-space starts
         if isinstance(problem, VictimSelectionProblem):
             subsets = problem.subsets()
         else:
@@ -305,14 +362,21 @@ class PGDSolver(Solver):
         mask = np.concatenate(masks, 0)
         cset = problem.cset.restrict(mask, rows)
         y0 = torch.zeros(C * restarts * B, problem.task.obs_dim, dtype=torch.float64, device=dev)
+        if n_action:
+            dirs = action_directions(n_action, problem.task.act_dim, opts["seed"])
+            obs = torch.as_tensor(problem.obs, dtype=torch.float32, device=dev)
         for j in range(C * restarts):
             block = torch.arange(j * B, (j + 1) * B, device=dev)
             sub = cset.subset(block)
             r = j % restarts
             if r < len(given):
                 y0[block] = sub.project(torch.as_tensor(given[r], device=dev))
-            else:
+            elif r < drawn:
                 y0[block] = initial_point(opts["init"] if r == 0 else restart_kind(opts["restart_init"], r), sub, gen)
+            elif r == drawn:  # one subset's action starts, all directions at once
+                ya = action_vertices(problem.team, obs, sub, dirs, action_steps)
+                for i in range(n_action):
+                    y0[block + i * B] = ya[i]
         direction = Direction(opts["update"], cset.norm, y0.shape, device=dev)
         steps_done = torch.zeros(C * restarts * B, dtype=torch.int64, device=dev)
         screen = opts["screen"]

@@ -20,6 +20,17 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   20 steps from the same 32 screened starts, best 2 kept. On Ant-4x2 at Table 2's eps 1.5-3 it
   reaches 0.84-0.89 of the reference against the Adam default's 0.51-0.76, at 2.1-2.4x the paper
   preset's time (``docs/solvers.md``): Adam's per-coordinate steps fight the l1 projection.
+- ``default-action``: the default for linf budgets on the tasks of :data:`TASK_DEFAULTS`
+  (Ant-4x2), whose actors do not saturate: 32 starts aimed in the victim's action space
+  (``action_starts``, ``action_steps = 4``, :func:`cmba_opt.solvers.pgd.action_vertices`) and
+  ``dx = 0``, screened by their values alone (``screen = 0``: no gradient), the best one on for
+  the default's 30 cosine-decayed Adam steps. On Ant-4x2 at eps 0.1 (200 states) it reaches
+  0.965 of the reference against the default's 0.943, at about 2x the paper preset's time
+  against 3x (``docs/solvers.md``). On the cheetahs, whose actors saturate, a start aimed by a
+  zero Jacobian is ``dx = 0``, and it reaches 0.21-0.64 of the reference at eps 0.05-0.2 on
+  HalfCheetah-2x3: there the drawn, one-step-screened starts of ``default`` stay.
+- ``default-drawn``: the ``default`` options by a name that never resolves to another preset
+  (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
 - ``reference``: the yardstick of ``cmba gap``, whose only job is to be hard to beat: 128 starts
   (vertices and uniform points, and the other backends' answers where the caller passes them)
   x 200 cosine-decayed steepest steps, the best iterate kept, rows stop when they cannot move
@@ -48,6 +59,8 @@ BASE: dict[str, Any] = {
     "seed": 0,
     "theta": None,
     "theta_lr": 1e-3,
+    "action_starts": 0,
+    "action_steps": 0,
 }
 
 # The exact key set of the paper's settings as cells recorded them before presets existed: the
@@ -80,14 +93,32 @@ REFERENCE: dict[str, Any] = {
 # the same 32 screened starts and 2 survivors, with the l1-steepest rule over 20 steps
 DEFAULT_L1: dict[str, Any] = {**DEFAULT, "update": "steepest", "step": 0.5, "steps": 20}
 
+# dx = 0 and 32 starts aimed in action space, screened by value, the best one on with the default's Adam
+DEFAULT_ACTION: dict[str, Any] = {**DEFAULT, "init": "zero", "restarts": 1, "action_starts": 32,
+                                  "action_steps": 4, "screen": 0, "keep": 1}  # fmt: skip
+
+# ``default-drawn`` names the ``default`` options where ``default`` itself resolves to another preset
+# (it is the same dict: a cell records it as ``default``)
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
+                                      "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
                                       "reference": REFERENCE}  # fmt: skip
 
+# The linf default per task where the frontier measured another preset better than ``default``
+# (every other task, and every outside config, keeps ``default``).
+TASK_DEFAULTS: dict[str, str] = {"Ant-4x2": "default-action"}
 
-def for_norm(name: str, norm: object) -> str:
-    """The preset ``name`` means under budget norm ``norm``: ``default`` is ``default-l1`` for l1
-    (measured there; linf and l2 keep ``default``), every other name is itself."""
-    return "default-l1" if name == "default" and str(norm) == "1" else name
+
+def resolve_preset(name: str, norm: object, task: str | None = None) -> str:
+    """The preset ``name`` means under budget norm ``norm`` on the task named ``task``: ``default``
+    is ``default-l1`` for l1 (measured there), :data:`TASK_DEFAULTS` of the task for linf, and
+    ``default`` otherwise (l2 was not measured); every other name is itself."""
+    if name != "default":
+        return name
+    if str(norm) == "1":
+        return "default-l1"
+    if str(norm) == "inf" and task in TASK_DEFAULTS:
+        return TASK_DEFAULTS[task]
+    return name
 
 
 def split_preset(options: str | dict[str, Any] | None) -> tuple[str, dict[str, Any]]:
@@ -112,19 +143,23 @@ def pgd_options(options: str | dict[str, Any] | None) -> dict[str, Any]:
     return {**BASE, **PRESETS[name], **rest}
 
 
-def preset_named(defaults: dict[str, Any]) -> str:
-    """The name of the preset whose options are ``defaults`` (a cell's recorded ``solver_defaults``)."""
+def preset_named(defaults: dict[str, Any], norm: object = "inf", task: str | None = None) -> str:
+    """The name of the preset whose options are ``defaults`` (a cell's recorded ``solver_defaults``)
+    and that means itself under ``norm`` on ``task`` (:func:`resolve_preset`: the ``default``
+    options of an Ant-4x2 cell are named ``default-drawn``, not ``default``, which means
+    ``default-action`` there)."""
     for name, opts in PRESETS.items():
-        if opts == defaults:
+        if opts == defaults and resolve_preset(name, norm, task) == name:
             return name
     raise CmbaError(f"solver defaults {defaults} are no preset of this version ({', '.join(PRESETS)}); "
                     "the cell was planned by another version: plan the sweep again")  # fmt: skip
 
 
 def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | None,
-                  norm: object = "inf") -> tuple[str | None, dict[str, Any]]:  # fmt: skip
-    """``(preset, overrides)`` a cmba attack runs with: the named preset (``default`` when none is
-    named, :func:`for_norm` of it under ``norm``) for ``pgd``, none for the other backends. Learned selection (Algorithm 3, problem (7))
+                  norm: object = "inf", task: str | None = None) -> tuple[str | None, dict[str, Any]]:  # fmt: skip
+    """``(preset, overrides)`` a cmba attack on the task named ``task`` runs with: the named preset
+    (``default`` when none is named, :func:`resolve_preset` of it under ``norm`` on ``task``) for
+    ``pgd``, none for the other backends. Learned selection (Algorithm 3, problem (7))
     runs one start whose ``theta`` carries over the timesteps, so the multi-start ``default`` does
     not apply there: its default (named or not) is the ``paper`` settings, and a multi-start preset
     named for it is an error."""
@@ -135,10 +170,10 @@ def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | N
             raise CmbaError(f"solver presets ({', '.join(PRESETS)}) are options of pgd, not of {solver!r}")
         return None, rest
     if selection == "learned":
-        if name == "default" or not named:
+        if name in ("default", "default-drawn") or not named:
             name = "paper"  # the engine's default for Algorithm 3 is the paper's single-start setting
-        elif int(PRESETS[name].get("restarts", 1)) > 1:
-            raise CmbaError(f"the {name!r} preset runs {PRESETS[name]['restarts']} starts, but learned selection "
+        elif (starts := int(PRESETS[name].get("restarts", 1)) + int(PRESETS[name].get("action_starts", 0))) > 1:
+            raise CmbaError(f"the {name!r} preset runs {starts} starts, but learned selection "
                             "(Algorithm 3) runs one start whose theta carries over: use 'paper' or 'default'")  # fmt: skip
         return name, rest
-    return for_norm(name, norm), rest
+    return resolve_preset(name, norm, task), rest
