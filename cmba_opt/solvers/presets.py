@@ -24,11 +24,11 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   (Ant-4x2), whose actors do not saturate: 32 starts aimed in the victim's action space
   (``action_starts``, ``action_steps = 4``, :func:`cmba_opt.solvers.pgd.action_vertices`) and
   ``dx = 0``, screened by their values alone (``screen = 0``: no gradient), the best one on for
-  the default's 30 cosine-decayed Adam steps. On Ant-4x2 at eps 0.1 (200 states) it reaches
-  0.965 of the reference against the default's 0.943, at about 2x the paper preset's time
-  against 3x (``docs/solvers.md``). On the cheetahs, whose actors saturate, a start aimed by a
-  zero Jacobian is ``dx = 0``, and it reaches 0.21-0.64 of the reference at eps 0.05-0.2 on
-  HalfCheetah-2x3: there the drawn, one-step-screened starts of ``default`` stay.
+  the default's 30 cosine-decayed Adam steps. On Ant-4x2 at eps 0.1 (``cmba gap``, 200 states) it
+  reaches 0.966 of the reference against the drawn-start default's 0.944, at 1.8x the paper
+  preset's ms per row against 3.1x (``docs/solvers.md``). On the cheetahs, whose actors saturate,
+  a start aimed by a zero Jacobian is ``dx = 0``, and it reaches 0.10-0.64 of the reference at
+  eps 0.05-0.2 on HalfCheetah-2x3: there the drawn, one-step-screened starts of ``default`` stay.
 - ``default-drawn``: the ``default`` options by a name that never resolves to another preset
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
 - ``reference``: the yardstick of ``cmba gap``, whose only job is to be hard to beat: 128 starts
@@ -98,7 +98,7 @@ DEFAULT_ACTION: dict[str, Any] = {**DEFAULT, "init": "zero", "restarts": 1, "act
                                   "action_steps": 4, "screen": 0, "keep": 1}  # fmt: skip
 
 # ``default-drawn`` names the ``default`` options where ``default`` itself resolves to another preset
-# (it is the same dict: a cell records it as ``default``)
+# (the same dict, so a cell records the same ``solver_defaults`` under either name)
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
                                       "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
                                       "reference": REFERENCE}  # fmt: skip
