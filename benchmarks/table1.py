@@ -1,7 +1,7 @@
 """Wall time of ``cmba reproduce table1``, with cross-cell batching against one cell at a time.
 
     python benchmarks/table1.py [--steps 40] [--episodes 16]      # ratio on a short horizon
-    python benchmarks/table1.py --full [--workers 2] [--solver-options default]   # the whole table, 1000-step episodes
+    python benchmarks/table1.py --full [--workers 2] [--solver-options default|both]   # the whole table, 1000-step episodes
     python benchmarks/table1.py --presets [--steps 10]            # the default presets against the paper's
 
 Default: the 69 cells of Table 1 (Ant-4x2, linf, shipped team and dynamics model), ``--episodes``
@@ -10,7 +10,8 @@ runs them, in jobs of up to 1024 episode rows solved in one batch per timestep (
 and (b) one cell at a time (``run_cell``, a 16-row batch). Prints both wall times and their ratio,
 and (a) scaled to 1000 steps per episode (an upper bound: attacked Ant episodes often end early).
 ``--full`` runs ``reproduce("table1")`` into a fresh store and prints its wall time, with cMBA's
-pgd preset ``--solver-options`` (``paper``, the paper's settings, or the engine's ``default``).
+pgd preset ``--solver-options`` (``paper``, the paper's settings, or the engine's ``default``;
+``both``: paper, then default, in this process, and their ratio).
 ``--presets`` runs the table's cells batched, cut at ``--steps``, once with each preset in this
 process (``paper``; ``default-drawn``, the drawn-start ``default`` options; ``default``, which on
 Ant-4x2 is ``default-action``), and prints the wall times, their ratios to ``paper`` and each
@@ -33,7 +34,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--solver-options", default="paper", choices=("paper", "default"))
+    ap.add_argument("--solver-options", default="paper", choices=("paper", "default", "both"))
     ap.add_argument("--presets", action="store_true", help="the default preset's time against the paper's")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -42,13 +43,18 @@ def main() -> None:
     from cmba_opt.report.specs import spec
 
     if args.full:
-        with tempfile.TemporaryDirectory() as d:
-            t0 = time.perf_counter()
-            s = reproduce("table1", episodes=args.episodes, out_dir=Path(d), workers=args.workers, progress=False,
-                          preset=args.solver_options)  # fmt: skip
-            wall = time.perf_counter() - t0
-        print(f"full table1 (cMBA preset {args.solver_options}): {s['cells']['run']} cells x {args.episodes} episodes, "
-              f"{args.workers} workers: {wall / 60:.1f} min wall")  # fmt: skip
+        presets = ("paper", "default") if args.solver_options == "both" else (args.solver_options,)
+        walls = {}
+        for preset in presets:
+            with tempfile.TemporaryDirectory() as d:
+                t0 = time.perf_counter()
+                s = reproduce("table1", episodes=args.episodes, out_dir=Path(d), workers=args.workers, progress=False,
+                              preset=preset)  # fmt: skip
+                walls[preset] = time.perf_counter() - t0
+            print(f"full table1 (cMBA preset {preset}): {s['cells']['run']} cells x {args.episodes} episodes, "
+                  f"{args.workers} workers: {walls[preset] / 60:.1f} min wall", flush=True)  # fmt: skip
+        if len(walls) == 2:
+            print(f"default / paper: {walls['default'] / walls['paper']:.2f} x")
         return
     if args.presets:
         walls = {}

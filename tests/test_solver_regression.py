@@ -110,14 +110,19 @@ def test_l1_budgets_get_the_l1_default_and_it_beats_adam_there():
     assert gain["default-l1"] > 1.15 * gain["default"] > 0, gain
 
 
-def test_action_starts_are_feasible_and_push_the_victims_action_along_their_direction(fixture):
+@pytest.mark.parametrize("victims", [None, (0, 2)])
+def test_action_starts_are_feasible_and_push_the_victims_action_along_their_direction(fixture, victims):
     """The starts of ``action_starts`` (Ant-4x2's default) lie in the set, and each moves the joint
     action along its direction ``u_j`` (``u_j . (pi(o + y_j) - pi(o)) > 0``), on average more than
     twice as far as a random vertex of the same ball does: that is what makes them better starts
-    than drawn ones where the actors do not saturate."""
+    than drawn ones where the actors do not saturate. With two victims both actors move (the starts
+    are computed actor by actor)."""
     import torch
 
     prob = _problem(fixture, "Ant-4x2")
+    if victims is not None:
+        prob = FixedVictimProblem.build(prob.task, prob.team, prob.dynamics, prob.obs, prob.state,
+                                        eps=fixture[0]["eps"], norm=fixture[0]["norm"], victims=victims)  # fmt: skip
     obs = torch.as_tensor(prob.obs, dtype=torch.float32)
     dirs = action_directions(8, prob.task.act_dim, seed=0)
     ys = action_vertices(prob.team, obs, prob.cset, dirs, steps=4)

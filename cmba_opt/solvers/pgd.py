@@ -104,22 +104,34 @@ def action_vertices(team, obs: torch.Tensor, cset: ConstraintSet, directions: to
     move (saturated actors, ``J = 0``) gets ``y = 0``."""
     R, S = obs.shape[0], directions.shape[0]
     o = obs.to(torch.float32)
-    y0 = torch.zeros_like(o, requires_grad=True)
-    a = team(o + y0)
-    A = a.shape[1]
-    jac = torch.stack([torch.autograd.grad(a[:, i].sum(), y0, retain_graph=i < A - 1)[0] for i in range(A)], 1)
+    task = team.task
+    # only the actors of agents whose observation the set can move: the others' actions are constant
+    free_rows = cset.hi > cset.lo
+    moving = [i for i, sl in enumerate(task.obs_slices) if bool(free_rows[:, sl].any())]
+    if not moving:
+        return torch.zeros(S, R, o.shape[1], dtype=torch.float64, device=o.device)
+    oslices, aslices = task.obs_slices, task.act_slices
     u = directions.to(device=o.device)
     # every direction's rows in one batch, laid out as direction j * R + row r
     rows = torch.arange(R, device=o.device).repeat(S)
     big = cset.subset(rows)
     free, eps = big.hi > big.lo, big.eps.unsqueeze(-1)
     uu = u.repeat_interleave(R, dim=0)  # (S R, A)
-    g = torch.where(free, torch.einsum("ra,rad->rd", uu, jac.double()[rows]), 0.0)
+    g = torch.zeros(S * R, o.shape[1], dtype=torch.float64, device=o.device)
+    for i in moving:  # g_j = J^T u_j, agent by agent (a_i depends on o_i alone)
+        y0 = torch.zeros_like(o[:, oslices[i]], requires_grad=True)
+        a = team.actors[i](o[:, oslices[i]] + y0)
+        m = a.shape[1]
+        jac = torch.stack([torch.autograd.grad(a[:, k].sum(), y0, retain_graph=k < m - 1)[0] for k in range(m)], 1)
+        g[:, oslices[i]] = torch.einsum("ra,rad->rd", uu[:, aslices[i]], jac.double()[rows])
+    g = torch.where(free, g, 0.0)
     y = big.project(eps * steepest(g, cset.norm))
     oo = o[rows]
     for _ in range(int(steps)):
         yt = y.to(torch.float32).requires_grad_(True)
-        (gy,) = torch.autograd.grad((team(oo + yt).double() * uu).sum(), yt)
+        val = sum((team.actors[i](oo[:, oslices[i]] + yt[:, oslices[i]]).double() * uu[:, aslices[i]]).sum()
+                  for i in moving)  # fmt: skip
+        (gy,) = torch.autograd.grad(val, yt)
         y = big.project(y + 0.5 * eps * steepest(torch.where(free, gy.double(), 0.0), cset.norm))
     return y.detach().reshape(S, R, -1)
 

@@ -21,13 +21,14 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   reaches 0.84-0.89 of the reference against the Adam default's 0.51-0.76, at 2.1-2.4x the paper
   preset's time (``docs/solvers.md``): Adam's per-coordinate steps fight the l1 projection.
 - ``default-action``: the default for linf budgets on the tasks of :data:`TASK_DEFAULTS`
-  (Ant-4x2), whose actors do not saturate: 32 starts aimed in the victim's action space
+  (Ant-4x2), whose actors do not saturate: 16 starts aimed in the victim's action space
   (``action_starts``, ``action_steps = 4``, :func:`cmba_opt.solvers.pgd.action_vertices`) and
   ``dx = 0``, screened by their values alone (``screen = 0``: no gradient), the best one on for
-  the default's 30 cosine-decayed Adam steps. On Ant-4x2 at eps 0.1 (``cmba gap``, 200 states) it
-  reaches 0.966 of the reference against the drawn-start default's 0.944, at 1.8x the paper
-  preset's ms per row against 3.1x (``docs/solvers.md``). On the cheetahs, whose actors saturate,
-  a start aimed by a zero Jacobian is ``dx = 0``, and it reaches 0.10-0.64 of the reference at
+  20 cosine-decayed Adam steps. On Ant-4x2 (``cmba gap``, 200 states) it reaches 0.995 / 0.978 / 0.956
+  of the reference at eps 0.025 / 0.05 / 0.1 (the drawn-start default: 0.993 / 0.977 / 0.944) at
+  about the paper preset's ms per row (1.0-1.2x in one run; the drawn default 3.1x), so Table 1 with it costs
+  about what it costs with the paper's settings (``docs/solvers.md``). On the cheetahs, whose actors saturate,
+  a start aimed by a zero Jacobian is ``dx = 0``, and action starts reach 0.10-0.64 of the reference at
   eps 0.05-0.2 on HalfCheetah-2x3: there the drawn, one-step-screened starts of ``default`` stay.
 - ``default-drawn``: the ``default`` options by a name that never resolves to another preset
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
@@ -93,9 +94,9 @@ REFERENCE: dict[str, Any] = {
 # the same 32 screened starts and 2 survivors, with the l1-steepest rule over 20 steps
 DEFAULT_L1: dict[str, Any] = {**DEFAULT, "update": "steepest", "step": 0.5, "steps": 20}
 
-# dx = 0 and 32 starts aimed in action space, screened by value, the best one on with the default's Adam
-DEFAULT_ACTION: dict[str, Any] = {**DEFAULT, "init": "zero", "restarts": 1, "action_starts": 32,
-                                  "action_steps": 4, "screen": 0, "keep": 1}  # fmt: skip
+# dx = 0 and 16 starts aimed in action space, screened by value, the best one on for 20 of the default's Adam steps
+DEFAULT_ACTION: dict[str, Any] = {**DEFAULT, "init": "zero", "restarts": 1, "action_starts": 16,
+                                  "action_steps": 4, "screen": 0, "keep": 1, "steps": 20}  # fmt: skip
 
 # ``default-drawn`` names the ``default`` options where ``default`` itself resolves to another preset
 # (the same dict, so a cell records the same ``solver_defaults`` under either name)
