@@ -15,6 +15,7 @@ from cmba_opt.dynamics import DynamicsModel
 from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
 from cmba_opt.experiments.gap import run_gap
+from cmba_opt.solvers.presets import pgd_options
 from cmba_opt.tasks import get_task
 
 
@@ -103,6 +104,10 @@ def test_gap_reports_every_backend_and_the_exact_set():
     assert set(out["backends"]) == {"pgd", "pgd:paper", "casadi", "miqp"}
     # the JSON names the preset each pgd entry ran: on Ant-4x2 (linf) the default is default-action
     assert out["backends"]["pgd"]["preset"] == "default-action" and out["backends"]["pgd:paper"]["preset"] == "paper"
+    # and the options it meant then (with the caller's overrides), so a kept JSON stays readable
+    want = {k: v for k, v in pgd_options({"preset": "default-action", "steps": 10}).items() if k != "theta"}
+    assert out["backends"]["pgd"]["options"] == want
+    json.dumps(out)
     ref = out["reference"]
     # the reference starts from every backend's answer (and Algorithm 3's), so no backend beats it
     assert ref["starts_from_backends"] == 5 and ref["starts"] == 8 and ref["steps"] == 20

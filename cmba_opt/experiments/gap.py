@@ -132,7 +132,7 @@ def run_gap(
     unknown = sorted(set(options) - set(names) - {"reference", "pgd"})
     if unknown:
         raise CmbaError(f"--options names backend {unknown[0]!r}, which this run does not solve with ({', '.join(names)})")
-    sols, times, presets = {}, {}, {}
+    sols, times, presets, resolved = {}, {}, {}, {}
     installed = {cls.name for cls in SOLVERS if cls.is_installed()}
     for entry in names:
         name, preset = _backend(entry)
@@ -145,6 +145,7 @@ def run_gap(
         if preset is not None:
             presets[entry] = resolve_preset(preset, problem.norm, problem.task.name)
             opts = pgd_options({"preset": presets[entry], **opts})
+            resolved[entry] = {k: v for k, v in opts.items() if k != "theta"}
         t0 = time.perf_counter()
         sols[entry] = solver.solve(problem, **opts)
         times[entry] = time.perf_counter() - t0
@@ -209,6 +210,7 @@ def run_gap(
         }
         if name in presets:  # the preset a pgd entry ran (``pgd``: the task's default, e.g. default-action)
             out["backends"][name]["preset"] = presets[name]
+            out["backends"][name]["options"] = resolved[name]  # what the preset meant when this ran
         if "gradient_steps" in sol.extra:
             out["backends"][name]["gradient_steps_per_row"] = float(np.mean(sol.extra["gradient_steps"]))
     if kind == "selection":
