@@ -137,6 +137,15 @@ def test_action_starts_are_feasible_and_push_the_victims_action_along_their_dire
     assert bool((moved > 0).all()), f"{int((moved <= 0).sum())} of {moved.numel()} starts do not move along u"
     # 1.08 against 0.30 here; without the 4 ascent steps some starts move backwards (min -0.61)
     assert float(moved.mean()) > 2 * float(rand.abs().mean()), (float(moved.mean()), float(rand.abs().mean()))
+    # every victim's actor moves, and no other agent's action changes
+    with torch.no_grad():
+        acts = torch.stack([prob.team(obs + y.float()).double() - a0 for y in ys])  # (S, R, A)
+    for i, sl in enumerate(prob.task.act_slices):
+        change = acts[..., sl].abs().amax(-1)  # (S, R)
+        if i in (victims or tuple(fixture[0]["victims"])):
+            assert bool((change > 0).all()), f"agent {i} is a victim but its action does not move"
+        else:
+            assert float(change.max()) == 0.0, f"agent {i} is not a victim but its action moves"
 
 
 def test_learned_selection_refuses_action_starts():

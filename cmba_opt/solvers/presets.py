@@ -24,14 +24,13 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   (Ant-4x2), whose actors do not saturate: 16 starts aimed in the victim's action space
   (``action_starts``, ``action_steps = 4``, :func:`cmba_opt.solvers.pgd.action_vertices`) and
   ``dx = 0``, screened by their values alone (``screen = 0``: no gradient), the best one on for
-  20 cosine-decayed Adam steps. On the 200 Ant-4x2 states of ``cmba gap`` (a one-off run against
-  its reference) it reaches 0.995 / 0.978 / 0.956
-  of the reference at eps 0.025 / 0.05 / 0.1 (``cmba gap`` itself at eps 0.1: 0.957; the drawn-start default: 0.993 /
-  0.977 / 0.944) at
-  about the paper preset's ms per row (1.0-1.2x in one run; the drawn default 3.1x), and the full Table 1 with it
-  took 49.5 min against the paper preset's 53.8 in one run (``docs/solvers.md``). On the cheetahs, whose actors saturate,
-  a start aimed by a zero Jacobian is ``dx = 0``, and action starts reach 0.10-0.64 of the reference at
-  eps 0.05-0.2 on HalfCheetah-2x3: there the drawn, one-step-screened starts of ``default`` stay.
+  20 cosine-decayed Adam steps. On the 200 Ant-4x2 states of ``cmba gap`` it reaches 0.995 /
+  0.978 / 0.956 of the reference at eps 0.025 / 0.05 / 0.1 (a one-off run against the same kind of
+  reference; ``cmba gap`` itself at eps 0.1: 0.957, the drawn-start default 0.944) at 1.0-1.2x the
+  paper preset's ms per row (the drawn-start default: 3.1x), and the full Table 1 with it took
+  49.5 min against the paper preset's 53.8 in one run (``docs/solvers.md``). On the cheetahs, whose
+  actors saturate, a start aimed by a zero Jacobian is ``dx = 0``, and action starts reach 0.10-0.64
+  of the reference at eps 0.05-0.2 on HalfCheetah-2x3: there the drawn, one-step-screened starts of ``default`` stay.
 - ``default-drawn``: the ``default`` options by a name that never resolves to another preset
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
 - ``reference``: the yardstick of ``cmba gap``, whose only job is to be hard to beat: 128 starts
