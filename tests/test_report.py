@@ -83,6 +83,23 @@ def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(n
     assert len(got) == len(cells(spec(name)))
 
 
+@pytest.mark.parametrize("preset", ["paper", "default"])
+def test_the_shipped_store_holds_both_64_episode_linf_grids_under_todays_hashes(preset):
+    """``docs/experiments.md`` compares the 64-episode linf grid of the engine's ``default`` pgd preset
+    with the paper settings', cell by cell: every cell of both must be in the committed store."""
+    from pathlib import Path
+
+    from cmba_opt.experiments.sweep import cells
+
+    store = ResultStore(Path(__file__).parents[1] / "docs" / "results" / "store.sqlite")
+    try:
+        got = summarise(store, spec("linf-grid", episodes=64, preset=preset))
+    finally:
+        store.close()
+    want = spec("linf-grid", episodes=64, preset=preset)
+    assert len(got) == len(cells(want)) and all(len(r["returns"]) == 64 for r in got)
+
+
 def test_the_64_episode_replicate_reads_each_cells_first_16_episodes():
     """``linf_grid_E64.md``'s second 16-episode run is the store's episodes 0-15 of the 64-episode
     cells, and the 16-episode grid replicates itself exactly."""

@@ -1,0 +1,63 @@
+"""Cost per attacked timestep of a whole evaluation (MuJoCo, the team and cMBA's solve), ``default``
+preset against ``paper``, on every paper task, measured in one run.
+
+    python benchmarks/step_cost.py [--tasks ...] [--eps 0.1] [--episodes 64] [--short 10] [--long 60]
+
+For each task: the linf-grid's cMBA cell of victim 0 at ``--eps`` (``--episodes`` reset seeds, the
+grid's batch of 64 rows), evaluated by :func:`run_cells` as the sweep runs it, cut at ``--short``
+and at ``--long`` steps, once with each preset, in this process with one torch thread. Fixed costs
+(environments, models) cancel in the difference: the cost per episode-step is
+``(t_long - t_short) / (steps_long - steps_short)`` with the steps the episodes actually ran
+(attacked Walker2d and Ant episodes end early). Prints both presets' ms per episode-step and
+``default / paper``, the ratio the solver issue bounds by 3x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+
+def _timed(cell: dict) -> tuple[float, int]:
+    from cmba_opt.experiments.sweep import run_cells
+
+    t0 = time.perf_counter()
+    (rows,) = run_cells([cell])
+    return time.perf_counter() - t0, sum(int(r["length"]) for r in rows)
+
+
+def main() -> None:
+    from cmba_opt.experiments.sweep import cells, with_model_ids
+    from cmba_opt.report.specs import spec
+    from cmba_opt.tasks import PAPER_TASKS
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--tasks", default=",".join(PAPER_TASKS))
+    ap.add_argument("--eps", type=float, default=0.1)
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--short", type=int, default=10)
+    ap.add_argument("--long", type=int, default=60)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    print(f"cMBA, victim 0, linf eps {args.eps}, {args.episodes} episodes, "
+          f"steps {args.short} and {args.long}, 1 thread")  # fmt: skip
+    print(f"{'task':<16} {'paper ms/step':>14} {'default ms/step':>16} {'default / paper':>16}")
+    for task in args.tasks.split(","):
+        per_step = {}
+        for preset in ("paper", "default"):
+            t = {}
+            for steps in (args.short, args.long):
+                (cell,) = [with_model_ids(c) for c in cells(spec("linf-grid", episodes=args.episodes, max_steps=steps,
+                                                                 tasks=[task], preset=preset))
+                           if c["attack"] == "cmba" and c["eps"] == args.eps and c["victims"] == [0]]  # fmt: skip
+                t[steps] = _timed(cell)
+            (t_s, n_s), (t_l, n_l) = t[args.short], t[args.long]
+            per_step[preset] = 1e3 * (t_l - t_s) / max(n_l - n_s, 1)
+        print(f"{task:<16} {per_step['paper']:>14.2f} {per_step['default']:>16.2f} "
+              f"{per_step['default'] / per_step['paper']:>15.2f}x", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
