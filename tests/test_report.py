@@ -67,37 +67,25 @@ def test_quick_grid_report_reads_the_store_and_resumes(tmp_path):
         reproduce("table1", quick=True, out_dir=out, horizon=2)
 
 
-@pytest.mark.parametrize("name", ["linf-grid", "table1", "table2", "figure11"])
-def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(name):
+@pytest.mark.parametrize(("name", "kw"), [("linf-grid", {}), ("table1", {}), ("table2", {}), ("figure11", {}),
+                                        ("linf-grid", {"episodes": 64, "preset": "paper"}),
+                                        ("linf-grid", {"episodes": 64, "preset": "default"})])  # fmt: skip
+def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(name, kw):
     """The committed results were computed under the cell hashing of today's code: a change of the
-    config keys (e.g. a new option that is not left out at its default) would orphan them."""
+    config keys (e.g. a new option that is not left out at its default) would orphan them. The two
+    64-episode linf grids (paper and ``default`` preset) are compared cell by cell in the docs."""
     from pathlib import Path
 
     from cmba_opt.experiments.sweep import cells
 
     store = ResultStore(Path(__file__).parents[1] / "docs" / "results" / "store.sqlite")
     try:
-        got = summarise(store, spec(name))
+        got = summarise(store, spec(name, **kw))
     finally:
         store.close()
-    assert len(got) == len(cells(spec(name)))
-
-
-@pytest.mark.parametrize("preset", ["paper", "default"])
-def test_the_shipped_store_holds_both_64_episode_linf_grids_under_todays_hashes(preset):
-    """``docs/experiments.md`` compares the 64-episode linf grid of the engine's ``default`` pgd preset
-    with the paper settings', cell by cell: every cell of both must be in the committed store."""
-    from pathlib import Path
-
-    from cmba_opt.experiments.sweep import cells
-
-    store = ResultStore(Path(__file__).parents[1] / "docs" / "results" / "store.sqlite")
-    try:
-        got = summarise(store, spec("linf-grid", episodes=64, preset=preset))
-    finally:
-        store.close()
-    want = spec("linf-grid", episodes=64, preset=preset)
-    assert len(got) == len(cells(want)) and all(len(r["returns"]) == 64 for r in got)
+    want = spec(name, **kw)
+    assert len(got) == len(cells(want))
+    assert all(len(r["returns"]) == want["sweep"]["episodes"] for r in got)
 
 
 def test_the_64_episode_replicate_reads_each_cells_first_16_episodes():
