@@ -1,5 +1,6 @@
 """MAD (Zhang et al. 2020) on the shipped team: feasible, at least as strong as its random starts,
-never weaker than no perturbation, deterministic, and a real decrease of the team's return."""
+never weaker than no perturbation, deterministic, and a real decrease of the team's return; its
+objective, computed on the victims' actors alone, is the team's action change in their columns."""
 
 from __future__ import annotations
 
@@ -33,6 +34,26 @@ def test_mad_is_feasible_and_beats_its_starts(norm, eps):
     assert step.objective.mean() > 1.5 * start.mean()
     again = attack.perturb(obs, st, np.random.default_rng(0))
     np.testing.assert_array_equal(again.dx, step.dx)  # one path twice: exact
+
+
+def test_mad_objective_is_the_change_of_the_teams_victim_columns():
+    """MAD (and the critic attack) run only the victims' actors (Team.actions_of); D must be the change
+    of those agents' columns of the whole team's joint action. Two paths: float32 tolerance."""
+    task = get_task("Ant-4x2")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 16, seed=1, episodes=1)
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    cols = [c for i in (2, 0) for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
+    with torch.no_grad():
+        torch.testing.assert_close(team.actions_of(x, (2, 0)), team(x)[:, cols], rtol=1e-6, atol=1e-6)
+    attack = make_attack("mad", task, eps=0.1, victims=(0, 2), team=team)
+    dx = attack.perturb(obs, st, np.random.default_rng(3)).dx
+    cols = [c for i in (0, 2) for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
+    with torch.no_grad():
+        moved = team(torch.as_tensor(obs + dx, dtype=torch.float32))[:, cols] - team(x)[:, cols]
+    want = moved.double().pow(2).sum(-1).numpy()
+    assert want.min() > 0.1  # the search moved every row's victims
+    np.testing.assert_allclose(attack.deviation(obs, torch.as_tensor(dx)).double().numpy(), want, rtol=1e-5)
 
 
 def test_mad_lowers_the_return_more_than_uniform_noise():

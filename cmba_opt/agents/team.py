@@ -73,6 +73,12 @@ class Team(nn.Module):
         """Joint action ``a = (pi_1(o_1), ..., pi_n(o_n))`` for a batch ``obs`` of shape ``(B, D)``."""
         return torch.cat([actor(obs[..., sl]) for actor, sl in zip(self.actors, self.task.obs_slices)], dim=-1)
 
+    def actions_of(self, obs: torch.Tensor, agents: Sequence[int]) -> torch.Tensor:
+        """``(pi_i(o_i))_{i in agents}`` concatenated in the order of ``agents``: the columns of those
+        agents in ``self(obs)``, the same numbers, without running (or differentiating) the other actors."""
+        sl = self.task.obs_slices
+        return torch.cat([self.actors[i](obs[..., sl[i]]) for i in agents], dim=-1)
+
     @torch.no_grad()
     def act_numpy(self, obs: np.ndarray) -> np.ndarray:
         return self(torch.as_tensor(obs, dtype=torch.float32, device=self.device)).cpu().numpy()

@@ -12,7 +12,9 @@ vertices and uniform points alternating) x ``steps`` projected steepest steps (`
 as their gradient attack), ``alpha = step * eps`` decayed by a cosine, the best iterate kept and
 never worse than ``dx = 0``. Unlike cMBA it needs no dynamics model and no target state, but its
 strength is the critic's: a critic that ranks the perturbed actions wrongly makes a weak attack.
-The step's ``objective`` is ``Q`` at the answer.
+The step's ``objective`` is ``Q`` at the answer. The other agents act on their clean observations,
+so the search computes their actions once per step and runs (and differentiates) only the victims'
+actors (:meth:`~cmba_opt.agents.team.Team.actions_of`).
 """
 
 from __future__ import annotations
@@ -64,8 +66,17 @@ class CriticAttack(Attack):
         dev = module_device(self.team)
         o, s = torch.as_tensor(obs, dtype=torch.float64, device=dev), torch.as_tensor(state, dtype=torch.float32, device=dev)
 
+        n, victims = self.task.n_agents, self.victims
+        others = [i for i in range(n) if i not in victims]
+        fixed: dict[str, Any] = {}  # the others' actions on the rows last asked for (the search asks for one set)
+
         def q(y: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-            return self.critic(s[rows], self.team((o[rows] + y).to(torch.float32)))
+            x = (o[rows] + y).to(torch.float32)  # y is 0 outside the victims' columns: the others act on o
+            if fixed.get("rows") is not rows:
+                with torch.no_grad():
+                    fixed.update(rows=rows, act={i: self.team.actions_of(x, [i]) for i in others})
+            act = [self.team.actions_of(x, [i]) if i in victims else fixed["act"][i] for i in range(n)]
+            return self.critic(s[rows], torch.cat(act, dim=-1))
 
         f_zero = torch.as_tensor(self.value(obs, state, np.zeros_like(obs)))
         mask = victim_mask(self.task, self.victims, obs.shape[0])

@@ -16,6 +16,8 @@ norm (``sign`` for linf, as FGSM/PGD), ``alpha = step * eps`` decayed by a cosin
 projection of :class:`~cmba_opt.formulations.sets.ConstraintSet` after every step and the best
 iterate of all starts kept (:func:`cmba_opt.attacks.search.ball_descend` on ``-D``). The step's
 ``objective`` is ``D`` at the answer, measured on the float32 input the evaluator feeds the agents.
+Only the victims' actors run (:meth:`~cmba_opt.agents.team.Team.actions_of`): the other agents'
+actions do not enter ``D``.
 """
 
 from __future__ import annotations
@@ -49,7 +51,6 @@ class MADAttack(Attack):
         self.options = check_search_options("mad", OPTIONS, options)
         self.team = team
         self.victims = task.check_victims(victims)
-        self._cols = [c for i in self.victims for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
 
     def deviation(self, obs: np.ndarray, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``D(dx)`` per row: the squared change of the victims' actions (float32 inputs, as the evaluator's)."""
@@ -57,12 +58,11 @@ class MADAttack(Attack):
 
     def _deviation(self, o: torch.Tensor, dx: torch.Tensor, rows: torch.Tensor | None,
                    clean: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
-        cols = self._cols
         if clean is None:
             with torch.no_grad():
-                clean = self.team(o.to(torch.float32))[:, cols]
+                clean = self.team.actions_of(o.to(torch.float32), self.victims)
         o, clean = (o, clean) if rows is None else (o[rows], clean[rows])
-        return (self.team((o + dx).to(torch.float32))[:, cols] - clean).pow(2).sum(-1)
+        return (self.team.actions_of((o + dx).to(torch.float32), self.victims) - clean).pow(2).sum(-1)
 
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
         t0 = time.perf_counter()
@@ -71,7 +71,7 @@ class MADAttack(Attack):
         dev = module_device(self.team)
         o = torch.as_tensor(obs, dtype=torch.float64, device=dev)
         with torch.no_grad():  # the clean actions, once for every step and start
-            clean = self.team(o.to(torch.float32))[:, self._cols]
+            clean = self.team.actions_of(o.to(torch.float32), self.victims)
 
         def neg(y: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
             return -self._deviation(o, y, rows, clean)
