@@ -208,6 +208,32 @@ def test_csv_export_names_each_cells_target_and_horizon(tmp_path):
                    ("cmba", "paper", "3", "2"), ("uniform", "", "", "2")]  # fmt: skip
 
 
+def test_a_version_1_store_gains_the_attacked_fraction_and_keeps_its_rows(tmp_path):
+    """Schema 2 added attacked_fraction: a store written before it opens, its rows read back as they
+    were (attacked_fraction NULL), and new rows store the column."""
+    path = tmp_path / "v1.sqlite"
+    con = sqlite3.connect(path)
+    con.execute("""CREATE TABLE episodes (config_hash TEXT NOT NULL, episode INTEGER NOT NULL, config TEXT NOT NULL,
+        task TEXT, attack TEXT, solver TEXT, selection TEXT, eps REAL, norm TEXT, victims TEXT, n_victims INTEGER,
+        seed INTEGER, agents TEXT, dynamics TEXT, return REAL NOT NULL, length INTEGER NOT NULL, max_l1 REAL,
+        max_l2 REAL, max_linf REAL, max_budget_violation REAL, steps_over_budget INTEGER, mean_objective REAL,
+        mean_solver_ms REAL, mean_iterations REAL, created REAL, PRIMARY KEY (config_hash, episode))""")
+    con.execute("INSERT INTO episodes (config_hash, episode, config, attack, return, length) "
+                "VALUES ('old', 0, '{}', 'cmba', 12.5, 3)")  # fmt: skip
+    con.execute("PRAGMA user_version = 1")
+    con.commit()
+    con.close()
+    store = ResultStore(path)
+    (old,) = store.rows("WHERE config_hash = 'old'")
+    assert old["return"] == 12.5 and old["length"] == 3 and old["attacked_fraction"] is None
+    cell = {"task": "Walker2d-2x3", "attack": "cmba", "fraction": 0.25}
+    store.add_cell(cell, [{"episode": 0, "attack": "cmba", "return": 1.0, "length": 1, "attacked_fraction": 0.2}])
+    (new,) = store.rows("WHERE config_hash = ?", (config_hash(cell),))
+    assert new["attacked_fraction"] == 0.2
+    store.close()
+    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == 2
+
+
 def test_presets_in_a_spec_keep_the_paper_cells_and_learned_selection_single_start():
     from cmba_opt.report.specs import spec
     from cmba_opt.solvers.presets import DEFAULT_ACTION, PAPER

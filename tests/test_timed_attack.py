@@ -11,6 +11,7 @@ from cmba_opt.attacks import make_attack
 from cmba_opt.dynamics import load_dynamics
 from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
+from cmba_opt.experiments.store import config_hash
 from cmba_opt.tasks import get_task
 
 STEPS = 60
@@ -82,3 +83,45 @@ def test_bad_fraction_and_base(walker):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=0.5, timing="often")
     with pytest.raises(CmbaError, match="option of the cmba attack"):
         make_attack("uniform", task, eps=0.1, fraction=0.5)
+
+
+def test_timed_cells_in_the_sweep_and_the_store(walker, tmp_path):
+    """The timed attack as sweep cells (grid keys fractions, timings): k = 1 is the linf grid's plain
+    cMBA cell (the same hash, so its stored episodes serve the curve), k < 1 cells carry k and their
+    timing, and a stored cell's episodes are those of evaluate (one path) with the realised share
+    of attacked steps per episode."""
+    from cmba_opt.experiments.store import ResultStore
+    from cmba_opt.experiments.sweep import cells, run_sweep, with_model_ids
+    from cmba_opt.report.specs import spec
+    from cmba_opt.report.tables import summarise
+
+    timed = {config_hash(with_model_ids(c)): c for c in cells(spec("timed", episodes=64, preset="default"))}
+    grid = {config_hash(with_model_ids(c)) for c in cells(spec("linf-grid", episodes=64, preset="default"))}
+    plain = [h for h, c in timed.items() if c["attack"] == "cmba" and "fraction" not in c]
+    assert len(plain) == 2 and set(plain) <= grid  # Walker2d agent 0 at 0.1 and Ant agent 0 at 0.05
+    ks = sorted((c["task"], c["fraction"], c["timing"]) for c in timed.values() if "fraction" in c)
+    assert ks == sorted((t, k, tm) for t in ("Ant-4x2", "Walker2d-2x3") for k in (0.1, 0.25, 0.5)
+                        for tm in ("decrease", "random"))  # fmt: skip
+
+    task, team, dyn = walker
+    one = {"sweep": {"episodes": 2, "max_steps": STEPS, "solver_options": "paper"},
+           "grid": [{"tasks": [task.name], "attacks": ["cmba"], "eps": [0.1], "victims": [[0]], "fractions": [0.25],
+                     "seeds": [3]}]}
+    store = ResultStore(tmp_path / "store.sqlite")
+    assert run_sweep(one, store, workers=1, progress=False)["run"] == 1
+    (rec,) = summarise(store, one)
+    rows = sorted(store.rows(), key=lambda r: r["episode"])
+    store.close()
+    res = _run(walker, 0.25)
+    np.testing.assert_array_equal(rec["returns"], res.returns)
+    share = [float(np.nanmean(a)) for a in res.solver_stats["attacked"]]
+    np.testing.assert_array_equal([r["attacked_fraction"] for r in rows], share)
+    assert rec["label"] == "cMBA [k=0.25] (agent 0)" and 0 < rec["attacked_fraction"] <= 0.25 + 1 / STEPS
+
+
+def test_timed_grid_keys_are_checked(tmp_path):
+    from cmba_opt.experiments.sweep import cells
+
+    for bad, match in (({"fractions": [1.5]}, r"fractions are attacked shares"), ({"timings": ["often"]}, "timings")):
+        with pytest.raises(CmbaError, match=match):
+            cells({"grid": [{"attacks": ["cmba"], **bad}]})

@@ -22,7 +22,9 @@ from typing import Any
 
 from cmba_opt.errors import CmbaError
 
-SCHEMA_VERSION = 1  # PRAGMA user_version of the file; a store of a newer version is refused
+SCHEMA_VERSION = 2  # PRAGMA user_version of the file; a store of a newer version is refused
+# version 2 added attacked_fraction (the timed attack's realised share of attacked steps per episode);
+# a version-1 file gets the column (NULL in its rows) when opened
 BUSY_TIMEOUT_S = 300.0
 
 SCHEMA = """
@@ -35,7 +37,7 @@ CREATE TABLE IF NOT EXISTS episodes (
     return REAL NOT NULL, length INTEGER NOT NULL,
     max_l1 REAL, max_l2 REAL, max_linf REAL, max_budget_violation REAL, steps_over_budget INTEGER,
     mean_objective REAL, mean_solver_ms REAL, mean_iterations REAL,
-    created REAL,
+    created REAL, attacked_fraction REAL,
     PRIMARY KEY (config_hash, episode)
 )
 """
@@ -44,6 +46,7 @@ COLUMNS = (
     "config_hash", "episode", "config", "task", "attack", "solver", "selection", "eps", "norm", "victims",
     "n_victims", "seed", "agents", "dynamics", "return", "length", "max_l1", "max_l2", "max_linf",
     "max_budget_violation", "steps_over_budget", "mean_objective", "mean_solver_ms", "mean_iterations", "created",
+    "attacked_fraction",
 )  # fmt: skip
 
 
@@ -68,6 +71,9 @@ class ResultStore:
             raise CmbaError(f"results store {self.path} was written by a newer cmba-opt (schema {version}, this one "
                             f"reads {SCHEMA_VERSION}): upgrade cmba-opt, or give another --db")  # fmt: skip
         self.conn.execute(SCHEMA)
+        have = {row[1] for row in self.conn.execute("PRAGMA table_info(episodes)")}
+        if "attacked_fraction" not in have:  # a version-1 file
+            self.conn.execute("ALTER TABLE episodes ADD COLUMN attacked_fraction REAL")
         if version < SCHEMA_VERSION:
             self.conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         self.conn.commit()
@@ -113,14 +119,17 @@ class ResultStore:
         return out
 
 
-CONFIG_COLUMNS = ("cell_episodes", "max_steps", "budget", "target", "horizon")
+CONFIG_COLUMNS = ("cell_episodes", "max_steps", "budget", "target", "horizon", "fraction", "timing")
 
 
 def config_columns(config: dict[str, Any]) -> dict[str, Any]:
     """The export columns a cell's config holds beyond the table's own: its episode count, step
     limit, budget sharing, and for cMBA its target (``paper`` = Appendix A, else
-    :meth:`~cmba_opt.formulations.problems.Target.describe`) and horizon (1 unless given)."""
+    :meth:`~cmba_opt.formulations.problems.Target.describe`), horizon (1 unless given) and the timed
+    attack's fraction of attacked steps (1: every step) and timing."""
     cmba = config.get("attack") == "cmba"
     return {"cell_episodes": config.get("episodes"), "max_steps": config.get("max_steps"), "budget": config.get("budget"),
             "target": config.get("target", "paper") if cmba else None,
-            "horizon": config.get("horizon", 1) if cmba else None}  # fmt: skip
+            "horizon": config.get("horizon", 1) if cmba else None,
+            "fraction": config.get("fraction", 1.0) if cmba else None,
+            "timing": config.get("timing") if cmba else None}  # fmt: skip

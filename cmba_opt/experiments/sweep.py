@@ -22,6 +22,8 @@ is the union of its blocks, duplicates removed)::
     solver = ["pgd"]               # cmba only
     targets = ["paper"]            # cmba only: paper (Appendix A) or KEY=VALUE pairs, e.g. "1=3.14"
     horizons = [1]                 # cmba only: predicted steps the target distance is summed over
+    fractions = [1.0]              # cmba only: attack only this share of each episode's steps (timed attack)
+    timings = ["decrease"]         # with fractions < 1: choose the steps by the predicted decrease, or "random"
     seeds = [0]
 
 A cell's config includes the SHA-256 of the agent and dynamics files it used, so results of other
@@ -59,7 +61,7 @@ from cmba_opt.solvers.presets import PRESETS, attack_preset, preset_named
 from cmba_opt.tasks import get_task
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "horizons",
-             "seeds"}  # fmt: skip
+             "fractions", "timings", "seeds"}  # fmt: skip
 SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget", "batch_rows", "device"}
 
 
@@ -130,6 +132,8 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             "solver": g.get("solver", ["pgd"]),
             "target": g.get("targets", ["paper"]),
             "horizon": g.get("horizons", [1]),
+            "fraction": g.get("fractions", [1.0]),
+            "timing": g.get("timings", ["decrease"]),
             "seed": g.get("seeds", [0]),
         }
         _check_grid(lists)
@@ -149,6 +153,9 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             # the paper's target and horizon 1 are left out of the config, so cells stored before they
             # were grid keys keep their hash
             tgt, horizon = c.pop("target"), c.pop("horizon")
+            fraction, timing = float(c.pop("fraction")), c.pop("timing")
+            if c["attack"] == "cmba" and fraction < 1.0:  # every step (1) is the plain cell: it keeps its hash
+                c["fraction"], c["timing"] = fraction, timing
             if c["attack"] == "cmba" and str(tgt).strip() == "data":  # weighted, from a file: pin the file
                 from cmba_opt.formulations.failure import failure_id
 
@@ -200,6 +207,12 @@ def _check_grid(lists: dict[str, list]) -> None:
     for tgt in lists["target"]:
         if not isinstance(tgt, str):
             raise CmbaError(f"[[grid]] targets are strings such as \"paper\" or \"1=3.14,8=0\"; got {tgt!r}")
+    for f in lists["fraction"]:
+        if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 <= f <= 1.0:
+            raise CmbaError(f"[[grid]] fractions are attacked shares of the steps in [0, 1], got {f!r}")
+    for tm in lists["timing"]:
+        if tm not in ("decrease", "random"):
+            raise CmbaError(f"[[grid]] timings are \"decrease\" (the predicted decrease) or \"random\", got {tm!r}")
     for h in lists["horizon"]:
         if isinstance(h, bool) or not isinstance(h, int) or h < 1:
             raise CmbaError(f"cMBA horizons are integers >= 1 (grid key horizons, --horizon), got {h!r}")
@@ -272,11 +285,13 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
                              victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
                              dynamics=dyn, solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed",
                              n_victims=cell["n_victims"], solver_options=_solver_options(cell),
-                             target=cell.get("target"), horizon=cell.get("horizon", 1))  # fmt: skip
-        ran = PRESETS[attack.preset] if getattr(attack, "preset", None) else {}
+                             target=cell.get("target"), horizon=cell.get("horizon", 1),
+                             fraction=cell.get("fraction"), timing=cell.get("timing", "decrease"))  # fmt: skip
+        solving = getattr(attack, "base", attack)  # a timed attack's solves are its base attack's
+        ran = PRESETS[solving.preset] if getattr(solving, "preset", None) else {}
         if cell["attack"] == "cmba" and ran != (cell.get("solver_defaults") or {}):
             raise CmbaError(f"a {cell['task']} cell planned with solver defaults {cell.get('solver_defaults')} would run "
-                            f"preset {attack.preset!r}: plan the sweep again")  # fmt: skip
+                            f"preset {solving.preset!r}: plan the sweep again")  # fmt: skip
         attacks.append(attack)
     results = evaluate_many(task, team, attacks, episodes=[c["episodes"] for c in group],
                             seeds=[c["seed"] for c in group], max_steps=head["max_steps"])  # fmt: skip
@@ -311,6 +326,7 @@ def _rows(cell: dict[str, Any], res) -> list[dict[str, Any]]:
             "mean_objective": obj[k],
             "mean_solver_ms": stats.get("solver_ms", [None] * cell["episodes"])[k],
             "mean_iterations": stats.get("iterations", [None] * cell["episodes"])[k],
+            "attacked_fraction": stats["attacked"][k] if "attacked" in stats else None,
         })  # fmt: skip
     return rows
 

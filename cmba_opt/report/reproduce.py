@@ -3,7 +3,8 @@
 Names: ``linf-grid`` (issue 6's claim, every task and single victim), ``attack-suite`` (every
 attack family on the linf grid's cells, judged by paired intervals: :func:`tables.attack_suite_table`), ``table1`` / ``table2``
 (the paper's Ant-4x2 tables, beside the paper's numbers), ``figure1``, ``figure4``, ``figure11``
-(the Lin et al. baseline), ``traces`` (Figures 3, 6, 7) and ``frames`` (Figure 2). Sweep-based
+(the Lin et al. baseline), ``timed`` (the timed attack's return against the share of attacked steps,
+:func:`tables.timed_curve`), ``traces`` (Figures 3, 6, 7) and ``frames`` (Figure 2). Sweep-based
 reports compute only the cells their store lacks (kill and rerun to resume) and read every number
 back from the store; ``--quick`` runs 2 episodes of 30 steps into a store of its own, to check the
 pipeline, never to report.
@@ -20,7 +21,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.report import specs
 from cmba_opt.report.paper_tables import TABLE1, TABLE1_EPS, TABLE2, TABLE2_EPS
 
-NAMES = ("linf-grid", "attack-suite", "cmba-d", "table1", "table2", "figure1", "figure4", "figure11", "traces", "frames")
+NAMES = ("linf-grid", "attack-suite", "cmba-d", "timed", "table1", "table2", "figure1", "figure4", "figure11", "traces", "frames")
 DEFAULT_OUT = Path("docs/results")
 QUICK = {"episodes": 2, "max_steps": 30}
 
@@ -124,6 +125,20 @@ def reproduce(
                 f"`{preset}`, seed 0)\n\nThe failure states and their rule: cmba_opt/formulations/failure.py, "
                 "cmba_opt/data/failure/. Paired over the same reset seeds.\n\n")  # fmt: skip
         stem = f"cmba_d_E{E}{tag}"
+        (out_dir / f"{stem}.md").write_text(head + md)
+        tables.write_csv(out_dir / f"{stem}.csv", rows)
+        summary["rows"] = rows
+    elif name == "timed":
+        if tasks is not None and (bad := [t for t in tasks if t not in specs.TIMED_EPS]):
+            raise CmbaError(f"--tasks {bad[0]!r} has no timed-attack cells: choose from {', '.join(specs.TIMED_EPS)}")
+        counts, records = _sweep(name, db, E, T, workers, progress, tasks, batch_rows, run, 1, preset, device=device)
+        summary["cells"] = counts
+        md, rows = tables.timed_curve(records)
+        head = (f"# The timed attack: cMBA (preset `{preset}`) on a share k of the steps ({E} episodes, seed 0)\n\n"
+                "Steps chosen online by the predicted decrease of problem (1) (cmba_opt/attacks/timed.py), or at "
+                "random with the same cap (the blind baseline); k = 1 is the linf grid's cell of the same preset. "
+                "Paired over the same reset seeds.\n\n")  # fmt: skip
+        stem = f"timed_E{E}{tag}"
         (out_dir / f"{stem}.md").write_text(head + md)
         tables.write_csv(out_dir / f"{stem}.csv", rows)
         summary["rows"] = rows

@@ -114,7 +114,21 @@ def cmba_d(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
              "targets": ["data"]} for t in tasks]  # fmt: skip
 
 
-SPECS = {"linf-grid": linf_grid, "attack-suite": attack_suite, "cmba-d": cmba_d, "figure11": figure11, "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}
+TIMED_EPS = {"Walker2d-2x3": 0.1, "Ant-4x2": 0.05}  # the timed attack's cells: agent 0 at one linf eps of the grid
+TIMED_FRACTIONS = [0.1, 0.25, 0.5]
+
+
+def timed(tasks=tuple(TIMED_EPS)) -> list[dict[str, Any]]:
+    """The timed attack's curve: cMBA on agent 0 of each task at :data:`TIMED_EPS`, attacking a share
+    ``k`` of :data:`TIMED_FRACTIONS` of the steps, chosen by the predicted decrease and at random;
+    ``k = 1`` (every step) is the linf grid's cell of the same preset, and the clean runs."""
+    return [{"tasks": [t], "attacks": ["cmba"], "eps": [TIMED_EPS[t]], "norms": ["inf"], "victims": [[0]],
+             "fractions": [*TIMED_FRACTIONS, 1.0], "timings": ["decrease", "random"]} for t in tasks] + [
+        {"tasks": list(tasks), "attacks": ["none"]}]  # fmt: skip
+
+
+SPECS = {"linf-grid": linf_grid, "attack-suite": attack_suite, "cmba-d": cmba_d, "timed": timed, "figure11": figure11,
+         "figure1": figure1, "table1": table1, "table2": table2, "figure4": figure4}  # fmt: skip
 
 
 def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, horizon: int = 1,
@@ -131,5 +145,5 @@ def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, ho
     if name == "linf-grid":
         grid = linf_grid(tasks if tasks is not None else PAPER_TASKS, horizon)
     else:
-        grid = build(tasks) if tasks is not None and name in ("figure1", "figure4", "attack-suite", "cmba-d") else build()
+        grid = build(tasks) if tasks is not None and name in ("figure1", "figure4", "attack-suite", "cmba-d", "timed") else build()
     return {"sweep": {"episodes": episodes, "max_steps": max_steps, "solver_options": preset}, "grid": grid}

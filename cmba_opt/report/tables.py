@@ -18,12 +18,15 @@ from cmba_opt.experiments.sweep import cells, with_model_ids
 
 def label(cell: dict[str, Any], n_agents: int) -> str:
     """The paper's row label of a cell: ``cMBA (agent 0)``, ``Uniform noise (4 agents)``, ...; a cMBA
-    cell with a target other than the paper's or a horizon carries them: ``cMBA [1=3.14, T=5] (agent 0)``."""
+    cell with a target other than the paper's, a horizon or a timed share of attacked steps carries
+    them: ``cMBA [1=3.14, T=5] (agent 0)``, ``cMBA [k=0.1] (agent 0)``, ``cMBA [k=0.1 random] (agent 0)``."""
     attack, victims = cell["attack"], cell.get("victims") or []
-    if cell.get("target") or cell.get("horizon", 1) != 1:
-        head, _, tail = label({**cell, "target": None, "horizon": 1}, n_agents).partition(" (")
+    if cell.get("target") or cell.get("horizon", 1) != 1 or cell.get("fraction") is not None:
+        head, _, tail = label({**cell, "target": None, "horizon": 1, "fraction": None}, n_agents).partition(" (")
         tags = [cell["target"]] if cell.get("target") else []
         tags += [f"T={cell['horizon']}"] if cell.get("horizon", 1) != 1 else []
+        if cell.get("fraction") is not None:
+            tags += [f"k={cell['fraction']:g}" + (" random" if cell.get("timing") == "random" else "")]
         return f"{head} [{', '.join(tags)}] ({tail}"
     if attack == "none":
         return "No attack"
@@ -69,6 +72,8 @@ def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
             "steps_over_budget": int(sum(col("steps_over_budget"))),
             "solver_ms": float(np.mean(col("mean_solver_ms"))) if col("mean_solver_ms") else None,
             "iterations": float(np.mean(col("mean_iterations"))) if col("mean_iterations") else None,
+            "attacked_fraction": float(np.mean(col("attacked_fraction"))) if col("attacked_fraction") else None,
+            "fraction": cell.get("fraction"), "timing": cell.get("timing"),
         })  # fmt: skip
     return out
 
@@ -381,4 +386,50 @@ def target_comparison(data: list[dict[str, Any]], grid: list[dict[str, Any]]) ->
         means = " | ".join(fmt(c["mean"], c["std"]) if c else "n/a" for c in cells_)
         lines.append(f"| {d['task']} | {','.join(map(str, d['victims']))} | {d['eps']:g} | {means} | {cmp} | {verdict} |")
         rows.append(row)
+    return "\n".join(lines) + "\n", rows
+
+
+def timed_curve(records: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
+    """The timed attack's curve (``cmba reproduce timed``), per task and cMBA cell (victims, eps): the
+    clean team, cMBA on a share ``k`` of the steps chosen by the predicted decrease, the same share
+    chosen at random (the blind baseline), and cMBA on every step, all over the same reset seeds.
+    Each row: the realised share of attacked steps, the mean (std) return, and the paired
+    differences (95% intervals, :func:`paired_difference_ci`) against the clean team, against
+    every-step cMBA, and of the random timing against the criterion's at the same ``k``."""
+    def ci(a, b):
+        if a is None or b is None or a["episodes"] != b["episodes"]:
+            return "-", None
+        d, lo, hi = paired_difference_ci(a["returns"], b["returns"])
+        return f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]", (d, lo, hi)
+
+    lines = ["| task | agent | eps | attacked fraction (asked) | realised | mean return (std) | minus clean, paired "
+             "[95% CI] | minus every-step cMBA, paired [95% CI] | random minus criterion timing, paired [95% CI] |",
+             "|" + " --- |" * 9]  # fmt: skip
+    rows = []
+    cmba = [r for r in records if r["attack"] == "cmba"]
+    for task, victims, eps in sorted({(r["task"], tuple(r["victims"]), r["eps"]) for r in cmba}):
+        clean = next((r for r in records if r["task"] == task and r["attack"] == "none"), None)
+        mine = [r for r in cmba if r["task"] == task and tuple(r["victims"]) == victims and r["eps"] == eps]
+        full = next((r for r in mine if r["fraction"] is None), None)
+        timed = sorted((r for r in mine if r["fraction"] is not None), key=lambda r: (r["timing"] == "random", r["fraction"]))
+        for r in [clean, *timed, full]:
+            if r is None:
+                continue
+            k = 0.0 if r is clean else (1.0 if r is full else r["fraction"])
+            asked = "0 (clean)" if r is clean else ("1 (every step)" if r is full else
+                                                    f"{k:g}" + (" (random)" if r["timing"] == "random" else ""))  # fmt: skip
+            real = 0.0 if r is clean else (1.0 if r is full else r["attacked_fraction"])
+            twin = (next((t for t in timed if t["fraction"] == k and t["timing"] != "random"), None)
+                    if r is not clean and r is not full and r["timing"] == "random" else None)  # fmt: skip
+            c_txt, c = ci(r, clean) if r is not clean else ("-", None)
+            f_txt, f = ci(r, full) if r is not full and r is not clean else ("-", None)
+            v_txt, v = ci(r, twin) if twin is not None else ("-", None)
+            lines.append(f"| {task} | {','.join(map(str, victims))} | {eps:g} | {asked} | "
+                         f"{'-' if real is None else f'{real:.3f}'} | {fmt(r['mean'], r['std'])} | {c_txt} | {f_txt} | "
+                         f"{v_txt} |")  # fmt: skip
+            rows.append({"task": task, "victims": list(victims), "eps": eps, "fraction": k,
+                         "timing": None if r is clean or r is full else r["timing"], "realised": real,
+                         "episodes": r["episodes"], "mean": r["mean"], "std": r["std"],
+                         **{f"{name}_{part}": (x[j] if x else None) for name, x in (("vs_clean", c), ("vs_full", f),
+                            ("random_vs_criterion", v)) for j, part in enumerate(("diff", "lo", "hi"))}})  # fmt: skip
     return "\n".join(lines) + "\n", rows
