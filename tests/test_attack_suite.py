@@ -53,7 +53,10 @@ def test_verdict_rule():
         paper.append(_rec(t, f"{lab} (agent 0)", 0.1, clean - 100 + rng.normal(0, 5, 64)))
     extra.append(_rec(t, "MAD (agent 0)", 0.1, clean - 100 + rng.normal(0, 5, 64)))
     default.append(_rec(t, "cMBA (agent 0)", 0.1, clean - 300 + rng.normal(0, 5, 64)))
+    extra[-1]["solve_s"], default[-1]["solve_s"] = 120.0, 300.0  # the cells' solve seconds, as summarise reads them
     md, rows, stats = attack_suite_table(paper, default, extra)
+    assert stats["solve_s"] == {t: {"MAD": [120.0], "cMBA default": [300.0]}}
+    assert "| Walker2d-2x3 | 120 [120, 120], sum 2 min (1 cells) | 300 [300, 300], sum 5 min (1 cells) |" in md
     quiet = next(r for r in rows if r["eps"] == 0.05)
     loud = next(r for r in rows if r["eps"] == 0.1)
     assert quiet["moves"] is False and loud["moves"] is True

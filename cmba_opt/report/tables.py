@@ -46,7 +46,7 @@ def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
     """One record per cell of ``spec`` found complete in ``store``: label, eps, mean, std, episodes,
     the returns in episode order (for paired comparisons), and the budget use and solver statistics
     the evaluator measured (largest linf and budget excess, steps over budget, mean solver ms and
-    iterations; ``None`` where the attack has no solver)."""
+    iterations, the cell's total solve seconds ``solve_s``; ``None`` where the attack has no solver)."""
     from cmba_opt.report.specs import N_AGENTS
 
     out = []
@@ -74,6 +74,10 @@ def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
             "iterations": float(np.mean(col("mean_iterations"))) if col("mean_iterations") else None,
             "attacked_fraction": float(np.mean(col("attacked_fraction"))) if col("attacked_fraction") else None,
             "fraction": cell.get("fraction"), "timing": cell.get("timing"),
+            # the attack's solve time of the whole cell: each episode's steps x its mean ms per row (a
+            # batch's time is split over its rows, so the sum is the batches' time)
+            "solve_s": (sum(r["length"] * r["mean_solver_ms"] for r in rows if r["mean_solver_ms"] is not None) / 1000.0
+                        if col("mean_solver_ms") else None),
         })  # fmt: skip
     return out
 
@@ -304,6 +308,7 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
                 "|---|---|---|" + "---|" * len(others)]  # fmt: skip
     rows: list[dict[str, Any]] = []
     counts = {a: {"lower": 0, "higher": 0, "no": 0} for a in others}
+    cost: dict[str, dict[str, list[float]]] = {}  # task -> attack -> each cell's solve seconds
     quiet = compared = 0
     for task, eps_list in LINF_EPS.items():
         clean = lookup(paper, task, "No attack", 0.0) or lookup(extra, task, "No attack", 0.0)
@@ -323,6 +328,8 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
                 moved = []
                 for a, rec in cell.items():
                     row[f"{a} mean"] = rec["mean"] if rec else None
+                    if rec and rec.get("solve_s") is not None:
+                        cost.setdefault(task, {}).setdefault(a, []).append(rec["solve_s"])
                     if rec and clean and rec["episodes"] == clean["episodes"]:
                         d, lo, hi = paired_difference_ci(rec["returns"], clean["returns"])
                         row[f"{a} - clean"], row[f"{a} - clean low"], row[f"{a} - clean high"] = d, lo, hi
@@ -351,15 +358,41 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
                                   f"{means} | {status} |")  # fmt: skip
                 head_cmp.append(f"| {task} | {i} | {e:g} | " + " | ".join(cmp) + " |")
                 rows.append(row)
-    stats = {"suite_cells": len(rows), "cells_no_attack_moves": quiet, "cells_compared": compared, "counts": counts}
+    stats = {"suite_cells": len(rows), "cells_no_attack_moves": quiet, "cells_compared": compared, "counts": counts,
+             "solve_s": cost}
     lines = [f"{STRONGEST} is significantly lower than " + ", ".join(
         f"{a} in **{c['lower']}** (higher in {c['higher']}) of {c['lower'] + c['higher'] + c['no']}"
         for a, c in counts.items()) + f" cells where some attack moves the team; in {quiet} cells no attack's "
         "paired interval against the clean return excludes 0 (\"no attack moves the team\")."]  # fmt: skip
     md = ("\n".join(lines) + "\n\n## Mean (std) return per attack\n\n" + "\n".join(head_means)
           + f"\n\n## {STRONGEST} against every other attack: paired difference of returns [95% CI]\n\n"
-          + "\n".join(head_cmp) + "\n")  # fmt: skip
+          + "\n".join(head_cmp) + "\n" + _suite_cost(cost))  # fmt: skip
     return md, rows, stats
+
+
+def _suite_cost(cost: dict[str, dict[str, list[float]]]) -> str:
+    """The suite's solve time per task and attack, from the store (see :func:`summarise`'s ``solve_s``)."""
+    if not cost:
+        return ""
+    cols = [a for a in SUITE_COLUMNS if any(a in per for per in cost.values())]
+    lines = ["\n## What the cells cost: the attack's solve time per cell, from the store\n",
+             "Seconds of one cell's solves (64 episodes), median [min, max] over the task's cells, then the sum over "
+             "them; MuJoCo, the team and the noise draws add seconds per cell and are not in the store. Cells were "
+             "computed in several sessions, on machines of different speed and often beside a second job.\n",
+             "| task | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]  # fmt: skip
+    total = {a: 0.0 for a in cols}
+    for task, per in cost.items():
+        parts = []
+        for a in cols:
+            v = per.get(a)
+            if v:
+                total[a] += sum(v)
+                parts.append(f"{np.median(v):.0f} [{min(v):.0f}, {max(v):.0f}], sum {sum(v) / 60:.0f} min ({len(v)} cells)")
+            else:
+                parts.append("-")
+        lines.append(f"| {task} | " + " | ".join(parts) + " |")
+    lines.append("| all | " + " | ".join(f"{total[a] / 3600:.1f} h" for a in cols) + " |")
+    return "\n".join(lines) + f"\n\nThe suite's solves: {sum(total.values()) / 3600:.1f} h of one core in all.\n"
 
 
 def target_comparison(data: list[dict[str, Any]], grid: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
