@@ -69,11 +69,15 @@ def test_quick_grid_report_reads_the_store_and_resumes(tmp_path):
 
 @pytest.mark.parametrize(("name", "kw"), [("linf-grid", {}), ("table1", {}), ("table2", {}), ("figure11", {}),
                                         ("linf-grid", {"episodes": 64, "preset": "paper"}),
-                                        ("linf-grid", {"episodes": 64, "preset": "default"})])  # fmt: skip
+                                        ("linf-grid", {"episodes": 64, "preset": "default"}),
+                                        ("attack-suite", {"episodes": 64}),
+                                        ("cmba-d", {"episodes": 64, "preset": "default"}),
+                                        ("timed", {"episodes": 64, "preset": "default", "tasks": ("Ant-4x2",)})])  # fmt: skip
 def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(name, kw):
     """The committed results were computed under the cell hashing of today's code: a change of the
     config keys (e.g. a new option that is not left out at its default) would orphan them. The two
-    64-episode linf grids (paper and ``default`` preset) are compared cell by cell in the docs."""
+    64-episode linf grids (paper and ``default`` preset), the attack suite's own cells, cMBA-D under
+    the default preset and Ant-4x2's timed-attack curve are reported cell by cell in the docs."""
     from pathlib import Path
 
     from cmba_opt.experiments.sweep import cells
