@@ -56,6 +56,27 @@ def test_mad_objective_is_the_change_of_the_teams_victim_columns():
     np.testing.assert_allclose(attack.deviation(obs, torch.as_tensor(dx)).double().numpy(), want, rtol=1e-5)
 
 
+def test_mad_takes_a_team_like_object():
+    """A team that is not a Team (here Lin et al.'s adversary in agent 0's seat) runs whole and is
+    sliced (cmba_opt.agents.team.actions_of): the victims' columns are its own. (The critic attack
+    refuses such a team: its critic was fitted for the zoo team.)"""
+    from cmba_opt.agents.adversary import AdversaryInSeat, load_adversary
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    seat = AdversaryInSeat(team, load_adversary("zoo", task))
+    obs, st = sample_states(task, team, 8, seed=0, episodes=1)
+    mad = make_attack("mad", task, eps=0.1, victims=(0,), team=seat)
+    step = mad.perturb(obs, st, np.random.default_rng(0))
+    dx = step.dx
+    assert bool(mad.constraint_set(obs, step.victims).is_feasible(torch.as_tensor(dx)).all())
+    with torch.no_grad():
+        x, y = (torch.as_tensor(v, dtype=torch.float32) for v in (obs, obs + dx))
+        cols = list(range(task.act_slices[0].start, task.act_slices[0].stop))
+        want = (seat(y)[:, cols] - seat(x)[:, cols]).double().pow(2).sum(-1).numpy()
+    np.testing.assert_allclose(mad.deviation(obs, torch.as_tensor(dx)).double().numpy(), want, rtol=1e-5)
+
+
 def test_mad_lowers_the_return_more_than_uniform_noise():
     task = get_task("HalfCheetah-2x3")
     team = load_agents("zoo", task)

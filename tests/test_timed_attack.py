@@ -122,6 +122,7 @@ def test_timed_cells_in_the_sweep_and_the_store(walker, tmp_path):
 def test_timed_grid_keys_are_checked(tmp_path):
     from cmba_opt.experiments.sweep import cells
 
-    for bad, match in (({"fractions": [1.5]}, r"fractions are attacked shares"), ({"timings": ["often"]}, "timings")):
+    for bad, match in (({"fractions": [1.5]}, r"fractions are attacked shares"), ({"fractions": [0]}, r"in \(0, 1\]"),
+                       ({"timings": ["often"]}, "timings")):  # fmt: skip
         with pytest.raises(CmbaError, match=match):
             cells({"grid": [{"attacks": ["cmba"], **bad}]})

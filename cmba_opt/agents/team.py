@@ -111,6 +111,16 @@ class Team(nn.Module):
         return cls(task, actors, meta=meta)
 
 
+def actions_of(team, obs: torch.Tensor, agents: Sequence[int]) -> torch.Tensor:
+    """The columns of ``agents`` (in that order) of the joint action ``team(obs)``: a :class:`Team`
+    runs only those actors (:meth:`Team.actions_of`); any other team-like object (a ``task`` and a
+    differentiable call, e.g. :class:`~cmba_opt.agents.adversary.AdversaryInSeat`) runs whole and is sliced."""
+    if isinstance(team, Team):
+        return team.actions_of(obs, agents)
+    sl = team.task.act_slices
+    return team(obs)[..., [c for i in agents for c in range(sl[i].start, sl[i].stop)]]
+
+
 def _probe_out_dim(actor: nn.Module, i: int, d: int) -> int:
     """The action width of ``actor`` on a batch of two zero observations of width ``d``."""
     try:

@@ -13,8 +13,8 @@ as their gradient attack), ``alpha = step * eps`` decayed by a cosine, the best 
 never worse than ``dx = 0``. Unlike cMBA it needs no dynamics model and no target state, but its
 strength is the critic's: a critic that ranks the perturbed actions wrongly makes a weak attack.
 The step's ``objective`` is ``Q`` at the answer. The other agents act on their clean observations,
-so the search computes their actions once per step and runs (and differentiates) only the victims'
-actors (:meth:`~cmba_opt.agents.team.Team.actions_of`).
+so the search computes their actions once per set of active rows and runs (and differentiates)
+only the victims' actors (:func:`~cmba_opt.agents.team.actions_of`).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from cmba_opt.agents.critic import check_critic_team
+from cmba_opt.agents.team import actions_of
 from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
 from cmba_opt.attacks.search import ball_descend, check_search_options
 from cmba_opt.device import module_device
@@ -68,14 +69,14 @@ class CriticAttack(Attack):
 
         n, victims = self.task.n_agents, self.victims
         others = [i for i in range(n) if i not in victims]
-        fixed: dict[str, Any] = {}  # the others' actions on the rows last asked for (the search asks for one set)
+        fixed: dict[str, Any] = {}  # the others' actions on the row set last asked for (a new set once starts stall)
 
         def q(y: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
             x = (o[rows] + y).to(torch.float32)  # y is 0 outside the victims' columns: the others act on o
             if fixed.get("rows") is not rows:
                 with torch.no_grad():
-                    fixed.update(rows=rows, act={i: self.team.actions_of(x, [i]) for i in others})
-            act = [self.team.actions_of(x, [i]) if i in victims else fixed["act"][i] for i in range(n)]
+                    fixed.update(rows=rows, act={i: actions_of(self.team, x, [i]) for i in others})
+            act = [actions_of(self.team, x, [i]) if i in victims else fixed["act"][i] for i in range(n)]
             return self.critic(s[rows], torch.cat(act, dim=-1))
 
         f_zero = torch.as_tensor(self.value(obs, state, np.zeros_like(obs)))

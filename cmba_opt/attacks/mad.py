@@ -16,7 +16,7 @@ norm (``sign`` for linf, as FGSM/PGD), ``alpha = step * eps`` decayed by a cosin
 projection of :class:`~cmba_opt.formulations.sets.ConstraintSet` after every step and the best
 iterate of all starts kept (:func:`cmba_opt.attacks.search.ball_descend` on ``-D``). The step's
 ``objective`` is ``D`` at the answer, measured on the float32 input the evaluator feeds the agents.
-Only the victims' actors run (:meth:`~cmba_opt.agents.team.Team.actions_of`): the other agents'
+Only the victims' actors run (:func:`~cmba_opt.agents.team.actions_of`): the other agents'
 actions do not enter ``D``.
 """
 
@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cmba_opt.agents.team import actions_of
 from cmba_opt.attacks.base import Attack, AttackStep, victim_mask
 from cmba_opt.attacks.search import ball_descend, check_search_options
 from cmba_opt.device import module_device
@@ -60,9 +61,9 @@ class MADAttack(Attack):
                    clean: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
         if clean is None:
             with torch.no_grad():
-                clean = self.team.actions_of(o.to(torch.float32), self.victims)
+                clean = actions_of(self.team, o.to(torch.float32), self.victims)
         o, clean = (o, clean) if rows is None else (o[rows], clean[rows])
-        return (self.team.actions_of((o + dx).to(torch.float32), self.victims) - clean).pow(2).sum(-1)
+        return (actions_of(self.team, (o + dx).to(torch.float32), self.victims) - clean).pow(2).sum(-1)
 
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
         t0 = time.perf_counter()
@@ -71,7 +72,7 @@ class MADAttack(Attack):
         dev = module_device(self.team)
         o = torch.as_tensor(obs, dtype=torch.float64, device=dev)
         with torch.no_grad():  # the clean actions, once for every step and start
-            clean = self.team.actions_of(o.to(torch.float32), self.victims)
+            clean = actions_of(self.team, o.to(torch.float32), self.victims)
 
         def neg(y: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
             return -self._deviation(o, y, rows, clean)

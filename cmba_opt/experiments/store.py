@@ -70,13 +70,37 @@ class ResultStore:
             self.conn.close()
             raise CmbaError(f"results store {self.path} was written by a newer cmba-opt (schema {version}, this one "
                             f"reads {SCHEMA_VERSION}): upgrade cmba-opt, or give another --db")  # fmt: skip
-        self.conn.execute(SCHEMA)
-        have = {row[1] for row in self.conn.execute("PRAGMA table_info(episodes)")}
-        if "attacked_fraction" not in have:  # a version-1 file
-            self.conn.execute("ALTER TABLE episodes ADD COLUMN attacked_fraction REAL")
-        if version < SCHEMA_VERSION:
-            self.conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
-        self.conn.commit()
+        try:
+            self.conn.execute(SCHEMA)
+            self._migrate()
+        except sqlite3.OperationalError as exc:
+            self.conn.close()
+            if "readonly" in str(exc):
+                raise CmbaError(f"results store {self.path} is read-only and of an older schema ({version}): open it "
+                                "writable once (or work on a copy) so it gains the new columns") from None  # fmt: skip
+            raise
+
+    def _migrate(self) -> None:
+        """Bring a version-1 file to version 2 (the column ``attacked_fraction``, NULL in its rows), in
+        one write transaction that re-reads the columns, so two processes opening it at once both succeed;
+        a current file is only read."""
+        def state() -> tuple[bool, int]:
+            have = {row[1] for row in self.conn.execute("PRAGMA table_info(episodes)")}
+            return "attacked_fraction" in have, int(self.conn.execute("PRAGMA user_version").fetchone()[0])
+
+        if state() == (True, SCHEMA_VERSION):
+            return
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            column, version = state()
+            if not column:
+                self.conn.execute("ALTER TABLE episodes ADD COLUMN attacked_fraction REAL")
+            if version < SCHEMA_VERSION:
+                self.conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            self.conn.execute("COMMIT")
+        except BaseException:
+            self.conn.execute("ROLLBACK")
+            raise
 
     def close(self) -> None:
         self.conn.close()

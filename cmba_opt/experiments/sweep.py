@@ -208,8 +208,9 @@ def _check_grid(lists: dict[str, list]) -> None:
         if not isinstance(tgt, str):
             raise CmbaError(f"[[grid]] targets are strings such as \"paper\" or \"1=3.14,8=0\"; got {tgt!r}")
     for f in lists["fraction"]:
-        if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 <= f <= 1.0:
-            raise CmbaError(f"[[grid]] fractions are attacked shares of the steps in [0, 1], got {f!r}")
+        if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 < f <= 1.0:
+            raise CmbaError(f"[[grid]] fractions are attacked shares of the steps in (0, 1], got {f!r} (for no attack "
+                            "use attacks = [\"none\"])")  # fmt: skip
     for tm in lists["timing"]:
         if tm not in ("decrease", "random"):
             raise CmbaError(f"[[grid]] timings are \"decrease\" (the predicted decrease) or \"random\", got {tm!r}")

@@ -366,17 +366,18 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
         "paired interval against the clean return excludes 0 (\"no attack moves the team\")."]  # fmt: skip
     md = ("\n".join(lines) + "\n\n## Mean (std) return per attack\n\n" + "\n".join(head_means)
           + f"\n\n## {STRONGEST} against every other attack: paired difference of returns [95% CI]\n\n"
-          + "\n".join(head_cmp) + "\n" + _suite_cost(cost))  # fmt: skip
+          + "\n".join(head_cmp) + "\n" + _suite_cost(cost, sorted({r["episodes"] for r in (*paper, *default, *extra)})))  # fmt: skip
     return md, rows, stats
 
 
-def _suite_cost(cost: dict[str, dict[str, list[float]]]) -> str:
+def _suite_cost(cost: dict[str, dict[str, list[float]]], episodes: list[int]) -> str:
     """The suite's solve time per task and attack, from the store (see :func:`summarise`'s ``solve_s``)."""
     if not cost:
         return ""
     cols = [a for a in SUITE_COLUMNS if any(a in per for per in cost.values())]
     lines = ["\n## What the cells cost: the attack's solve time per cell, from the store\n",
-             "Seconds of one cell's solves (64 episodes), median [min, max] over the task's cells, then the sum over "
+             f"Seconds of one cell's solves ({'/'.join(map(str, episodes))} episodes), median [min, max] over the task's "
+             "cells, then the sum over "
              "them; MuJoCo, the team and the noise draws add seconds per cell and are not in the store. Cells were "
              "computed in several sessions, on machines of different speed and often beside a second job.\n",
              "| task | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]  # fmt: skip
@@ -392,7 +393,8 @@ def _suite_cost(cost: dict[str, dict[str, list[float]]]) -> str:
                 parts.append("-")
         lines.append(f"| {task} | " + " | ".join(parts) + " |")
     lines.append("| all | " + " | ".join(f"{total[a] / 3600:.1f} h" for a in cols) + " |")
-    return "\n".join(lines) + f"\n\nThe suite's solves: {sum(total.values()) / 3600:.1f} h of one core in all.\n"
+    return "\n".join(lines) + (f"\n\nThe suite's solves: {sum(total.values()) / 3600:.1f} h in all (one torch thread per sweep "
+                                "worker on the CPU).\n")  # fmt: skip
 
 
 def target_comparison(data: list[dict[str, Any]], grid: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
