@@ -77,6 +77,11 @@ class TimedAttack(Attack):
         return AttackStep(dx, step.victims, objective, {**step.stats, "attacked": go.astype(np.float64),
                                                          "predicted_decrease": crit})  # fmt: skip
 
+    @property
+    def preset(self) -> str | None:
+        """The solver preset of the base attack (its solves are this attack's)."""
+        return getattr(self.base, "preset", None)
+
     def config(self) -> dict[str, Any]:
         timing = {} if self.timing == "decrease" else {"timing": self.timing}
         return {**self.base.config(), "attacked_fraction": self.fraction, **timing}

@@ -288,11 +288,10 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
                              n_victims=cell["n_victims"], solver_options=_solver_options(cell),
                              target=cell.get("target"), horizon=cell.get("horizon", 1),
                              fraction=cell.get("fraction"), timing=cell.get("timing", "decrease"))  # fmt: skip
-        solving = getattr(attack, "base", attack)  # a timed attack's solves are its base attack's
-        ran = PRESETS[solving.preset] if getattr(solving, "preset", None) else {}
+        ran = PRESETS[attack.preset] if getattr(attack, "preset", None) else {}
         if cell["attack"] == "cmba" and ran != (cell.get("solver_defaults") or {}):
             raise CmbaError(f"a {cell['task']} cell planned with solver defaults {cell.get('solver_defaults')} would run "
-                            f"preset {solving.preset!r}: plan the sweep again")  # fmt: skip
+                            f"preset {attack.preset!r}: plan the sweep again")  # fmt: skip
         attacks.append(attack)
     results = evaluate_many(task, team, attacks, episodes=[c["episodes"] for c in group],
                             seeds=[c["seed"] for c in group], max_steps=head["max_steps"])  # fmt: skip
