@@ -259,7 +259,7 @@ def test_bounds_hold_on_the_shipped_networks(cheetah6):
     cert = certify_fixed(p, (2,), sol.dx, time_limit=10.0)
     assert set(cert.bounds) == {"interval", "linear", "split", "milp"} or set(cert.bounds) == {"interval", "linear", "split"}
     chain, iset = composite_chain(p, (2,))
-    t, w = torch.as_tensor(p.target_value), torch.as_tensor(p.target_weight)
+    t, w = torch.as_tensor(p.objective.target_value), torch.as_tensor(p.objective.target_weight)
     g = torch.Generator().manual_seed(0)
     u = torch.rand(p.batch, 500, iset.lo.shape[1], dtype=torch.float64, generator=g)
     u[:, :100] = u[:, :100].round()  # vertices too

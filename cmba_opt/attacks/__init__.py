@@ -21,6 +21,8 @@ __all__ = [
 ]
 
 ATTACKS = ("none", "uniform", "gaussian", "uniform-raw", "gaussian-raw", "cmba", "adversarial-policy", "mad", "critic")
+# the families that solve a problem each step and so report the predicted decrease the timed attack needs
+TIMED_ATTACKS = ("cmba", "mad", "critic", "adversarial-policy")
 
 
 def make_attack(
@@ -49,24 +51,27 @@ def make_attack(
 
     ``adversarial-policy`` needs ``team`` and loads ``adversary`` (``zoo``: ``cmba_opt/zoo/<task>/adversary``,
     or a checkpoint path) for the seat of its one victim; ``critic`` needs ``team`` and loads ``critic``
-    (``zoo`` or a checkpoint of ``cmba fit-critic``); the inner-loop options of these and of ``mad``
-    come from ``attack_options``, never from the cmba ``solver_options``.
+    (``zoo`` or a checkpoint of ``cmba fit-critic``); the search options of these and of ``mad``
+    (a pgd preset name, or overrides of the family's preset, :mod:`cmba_opt.solvers.presets`) come
+    from ``attack_options``, never from the cmba ``solver_options``.
     ``target`` (cmba only): ``paper`` (Appendix A, the default) or ``KEY=VALUE`` pairs
     (:meth:`~cmba_opt.formulations.problems.Target.parse`); ``horizon``: the number of predicted
-    steps the distance to it is summed over (1 = the paper's problem (1)). ``fraction`` (cmba only):
-    attack only that fraction of each episode's steps, chosen online by the predicted decrease
+    steps the distance to it is summed over (1 = the paper's problem (1)). ``fraction`` (the families
+    of :data:`TIMED_ATTACKS`): attack only that fraction of each episode's steps, chosen online by
+    the predicted decrease of the attack's objective
     (:class:`~cmba_opt.attacks.timed.TimedAttack`; ``timing="random"`` chooses them blindly, the
     baseline); ``None`` attacks every step.
     """
     if fraction is not None:
-        if name != "cmba":
-            raise CmbaError(f"an attacked fraction is an option of the cmba attack, not of {name!r}")
+        if name not in TIMED_ATTACKS:
+            raise CmbaError(f"an attacked fraction chooses steps by the attack's predicted decrease of its objective: "
+                            f"an option of {', '.join(TIMED_ATTACKS)}, not of {name!r}")  # fmt: skip
         from cmba_opt.attacks.timed import TimedAttack
 
         base = make_attack(name, task, eps=eps, norm=norm, victims=victims, budget=budget, team=team,
                            dynamics=dynamics, solver=solver, selection=selection, n_victims=n_victims,
-                           solver_options=solver_options, adversary=adversary, attack_options=attack_options,
-                           target=target, horizon=horizon)  # fmt: skip
+                           solver_options=solver_options, adversary=adversary, critic=critic,
+                           attack_options=attack_options, target=target, horizon=horizon)  # fmt: skip
         return TimedAttack(base, fraction, timing)
     if (target not in (None, "paper") or horizon != 1) and name != "cmba":
         raise CmbaError(f"a target state and its horizon are options of the cmba attack, not of {name!r}")
@@ -98,13 +103,13 @@ def make_attack(
             raise CmbaError(f"the adversarial-policy attack perturbs exactly one victim, got victims {list(victims)}")
         adv = load_adversary(adversary, task, agent=victims[0])
         return AdversarialPolicyAttack(task, team, adv, eps, norm, victims=victims, budget=budget,
-                                       **(attack_options or {}))  # fmt: skip
+                                       options=attack_options)  # fmt: skip
     if name == "mad":
         from cmba_opt.attacks.mad import MADAttack
 
         if team is None:
             raise CmbaError("the mad attack needs the team (the victims' policies)")
-        return MADAttack(task, team, eps, norm, victims=victims, budget=budget, **(attack_options or {}))
+        return MADAttack(task, team, eps, norm, victims=victims, budget=budget, options=attack_options)
     if name == "critic":
         from cmba_opt.agents.critic import load_critic
         from cmba_opt.attacks.critic import CriticAttack
@@ -112,5 +117,5 @@ def make_attack(
         if team is None:
             raise CmbaError("the critic attack needs the team (the victims' policies)")
         return CriticAttack(task, team, load_critic(critic, task), eps, norm, victims=victims, budget=budget,
-                            **(attack_options or {}))  # fmt: skip
+                            options=attack_options)  # fmt: skip
     raise CmbaError(f"unknown attack {name!r}: choose one of {', '.join(ATTACKS)}")

@@ -78,6 +78,20 @@ class Attack(ABC):
         return {"attack": self.name, "eps": self.eps, "norm": self.norm, "budget": self.budget}
 
 
+def solution_step(sol, objective, rows: slice, seconds_per_row: float) -> AttackStep:
+    """The evaluator's view of rows ``rows`` of a solver's :class:`~cmba_opt.solvers.Solution` of a
+    problem with objective ``objective``: ``dx``, the victims, the family's own quantity at the
+    answer (:meth:`~cmba_opt.formulations.objectives.Objective.quantity`: MAD's deviation, not its
+    negation) and per-row stats: ``solver_ms``, ``iterations``, ``objective_clean`` (the quantity
+    at ``dx = 0``) and ``decrease`` (how far the answer lowers the minimised objective below
+    ``dx = 0``, ``f(0) - f(dx) >= 0``: the timed attack's criterion)."""
+    B = rows.stop - rows.start
+    stats = {"solver_ms": np.full(B, 1000.0 * seconds_per_row), "iterations": sol.iterations[rows].astype(np.float64),
+             "objective_clean": objective.quantity(sol.objective_clean[rows]),
+             "decrease": sol.objective_clean[rows] - sol.objective[rows]}  # fmt: skip
+    return AttackStep(sol.dx[rows], sol.victims[rows], objective.quantity(sol.objective[rows]), stats)
+
+
 def victim_mask(task: TaskSpec, victims: tuple[int, ...], batch: int) -> np.ndarray:
     """``(batch, n)`` boolean mask with the given agent indices set."""
     m = np.zeros((batch, task.n_agents), dtype=bool)

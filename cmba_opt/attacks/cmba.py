@@ -38,11 +38,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from cmba_opt.attacks.base import Attack, AttackStep
+from cmba_opt.attacks.base import Attack, AttackStep, solution_step
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import FixedVictimProblem, LearnedSelectionProblem, Target, VictimSelectionProblem
 from cmba_opt.solvers import get_solver
-from cmba_opt.solvers.pgd import init_theta, restart_kind
+from cmba_opt.solvers.pgd import draw_starts, init_theta
 from cmba_opt.solvers.presets import BASE, PRESETS, attack_preset
 from cmba_opt.tasks import TaskSpec
 
@@ -65,14 +65,6 @@ def default_warm_start(horizon: int, selection: str) -> bool:
     target horizon ``T > 1`` (receding horizon), except learned selection, whose ``theta`` already
     carries over the steps."""
     return horizon > 1 and selection != "learned"
-
-
-def _step(sol, rows: slice, seconds_per_row: float) -> AttackStep:
-    """The evaluator's view of rows ``rows`` of a solution, with per-row solver statistics."""
-    B = rows.stop - rows.start
-    stats = {"solver_ms": np.full(B, 1000.0 * seconds_per_row), "iterations": sol.iterations[rows].astype(np.float64),
-             "objective_clean": sol.objective_clean[rows]}  # fmt: skip
-    return AttackStep(sol.dx[rows], sol.victims[rows], sol.objective[rows], stats)
 
 
 class CMBAAttack(Attack):
@@ -223,14 +215,11 @@ class CMBAAttack(Attack):
             return None, opts
         full = {**BASE, **opts}
         S = 1 if self.selection == "learned" else int(full["restarts"])
-        kinds = [full["init"]] + [restart_kind(full["restart_init"], j) for j in range(1, S)]
-        if all(k == "zero" for k in kinds) and warm is None:
-            return None, opts
-        starts = np.zeros((S, B, self.task.obs_dim))
-        for j, kind in enumerate(kinds):
-            if kind != "zero":
-                u = rng.uniform(-1.0, 1.0, size=(B, self.task.obs_dim))
-                starts[j] = (np.sign(u) if kind == "sign" else u) * self.eps
+        starts = draw_starts(full, B, self.task.obs_dim, self.eps, rng, starts=S)
+        if starts is None:
+            if warm is None:
+                return None, opts
+            starts = np.zeros((S, B, self.task.obs_dim))
         if warm is not None:
             return np.concatenate([starts, np.asarray(warm, dtype=np.float64)[None]]), opts
         return (starts[0] if S == 1 else starts), opts
@@ -289,7 +278,7 @@ class CMBAAttack(Attack):
             rows = slice(start, start + it[1].shape[0])
             start = rows.stop
             it[0]._keep(sol.dx[rows], it[4])
-            out.append(_step(sol, rows, wall / obs.shape[0]))
+            out.append(solution_step(sol, problem.objective, rows, wall / obs.shape[0]))
         return out
 
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
@@ -325,7 +314,7 @@ class CMBAAttack(Attack):
             sol = self.solver.solve(problem, initial=initial, theta=theta, **opts)
             self._keep_theta(sol.extra["theta"], episodes)
         self._keep(sol.dx, episodes)
-        return _step(sol, slice(0, B), (time.perf_counter() - t0) / B)
+        return solution_step(sol, problem.objective, slice(0, B), (time.perf_counter() - t0) / B)
 
     def config(self) -> dict[str, Any]:
         """The attack's settings; ``warm_start`` only when it is on (so, by default, only for ``T > 1``:

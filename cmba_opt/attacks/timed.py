@@ -1,8 +1,11 @@
 """The timed attack (the paper's future work): perturb on a fraction ``k`` of the timesteps only.
 
-The base attack (cMBA) proposes ``dx_t`` at every step, and with it its predicted decrease of the
-objective ``c_t = f_t(0) - f_t(dx_t)`` (how much closer to the failure state the model predicts the
-perturbed step brings the team). The step is attacked, online and per episode, iff
+The base attack (cMBA, MAD, the critic attack, Lin et al.'s: any family that solves a problem each
+step) proposes ``dx_t`` at every step, and with it the decrease of its minimised objective
+``c_t = f_t(0) - f_t(dx_t)`` (for cMBA: how much closer to the failure state the model predicts the
+perturbed step brings the team; for MAD: the squared change of the victims' actions; for the critic
+attack: the drop of the team's value), ``stats["decrease"]`` of
+:func:`~cmba_opt.attacks.base.solution_step`. The step is attacked, online and per episode, iff
 
     n_t < k (t + 1)     and     c_t >= Q_{1-k}(c_0, ..., c_t),
 
@@ -55,11 +58,12 @@ class TimedAttack(Attack):
         if not self._history:
             self.reset(int(episodes.max()) + 1, rng)
         step = self.base.perturb(obs, state, rng, episodes=episodes)
-        clean = step.stats.get("objective_clean")
-        if step.objective is None or clean is None:
+        clean, decrease = step.stats.get("objective_clean"), step.stats.get("decrease")
+        if step.objective is None or clean is None or decrease is None:
             raise CmbaError("the timed attack chooses steps by the predicted decrease of the objective: its base "
-                            "attack must report one (cmba does; the noise attacks do not)")  # fmt: skip
-        crit = np.asarray(clean, dtype=np.float64) - np.asarray(step.objective, dtype=np.float64)
+                            "attack must report one (cmba, mad, critic and adversarial-policy do; the noise attacks "
+                            "do not)")  # fmt: skip
+        crit = np.asarray(decrease, dtype=np.float64)
         go = np.zeros(B, dtype=bool)
         draws = rng.random(B) if self.timing == "random" else None
         for r, e in enumerate(episodes):

@@ -7,4 +7,7 @@ action ranges; :mod:`.certify` combines them per row, for problems (1)/(2) and (
 
 from cmba_opt.certify.certify import METHODS, Certificate, certify_fixed, certify_selection, objective64
 
-__all__ = ["METHODS", "Certificate", "certify_fixed", "certify_selection", "objective64"]
+# the objective families the bounds certify (capabilities as data, as the solver backends declare theirs)
+OBJECTIVES: frozenset[str] = frozenset({"target"})
+
+__all__ = ["METHODS", "OBJECTIVES", "Certificate", "certify_fixed", "certify_selection", "objective64"]

@@ -74,9 +74,9 @@ def objective64(problem: AttackProblem, victims: tuple[int, ...], dx: np.ndarray
 
 
 def _targets(problem: AttackProblem) -> tuple[torch.Tensor, torch.Tensor]:
-    keep = problem.target_weight > 0
-    return (torch.as_tensor(problem.target_value[:, keep], dtype=torch.float64),
-            torch.as_tensor(problem.target_weight[keep], dtype=torch.float64))  # fmt: skip
+    keep = problem.objective.target_weight > 0
+    return (torch.as_tensor(problem.objective.target_value[:, keep], dtype=torch.float64),
+            torch.as_tensor(problem.objective.target_weight[keep], dtype=torch.float64))  # fmt: skip
 
 
 def certify_fixed(problem: AttackProblem, victims: tuple[int, ...], best_dx: np.ndarray, *,

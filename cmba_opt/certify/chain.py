@@ -157,14 +157,17 @@ def composite_chain(problem: AttackProblem, victims: tuple[int, ...]) -> tuple[C
     """The chain ``x -> g(x)`` of every row of ``problem`` with victim set ``victims``, and the rows'
     input sets (see the module docstring)."""
     task = problem.task
-    if problem.target.horizon != 1:
+    if problem.objective.name != "target":
+        raise CmbaError(f"bounds certify the target distance of problem (1)/(2), not the {problem.objective.name!r} "
+                        "objective (OBJECTIVES in cmba_opt.certify lists what it certifies)")  # fmt: skip
+    if problem.objective.horizon != 1:
         raise CmbaError("bounds cover the one-step target (horizon 1); a horizon feeds the model's own predictions "
                         "back through the team, which this propagation does not unroll")  # fmt: skip
     team = problem.team
     if not getattr(team, "exportable", False):
         raise CmbaError("bounds need a team of the engine's MLP actors (load it from the zoo or a cmba checkpoint)")
     actors = [_mlp_parts(a, f"actor of agent {i}") for i, a in enumerate(team.actors)]
-    dyn = getattr(problem.dynamics, "net", None)
+    dyn = getattr(problem.objective.dynamics, "net", None)
     if dyn is None:
         raise CmbaError("bounds need the engine's DynamicsModel (an MLP f_d)")
     _mlp_parts(dyn, "dynamics model")
@@ -206,7 +209,7 @@ def composite_chain(problem: AttackProblem, victims: tuple[int, ...]) -> tuple[C
     out_std = torch.cat([_f64(actors[i].out_std) for i in V])
     z_fixed = torch.cat([s, clean], 1)
     z_fixed[:, vcols] = out_mean  # the victims' actions are out_mean + out_std * t
-    J = torch.as_tensor(problem.target_index[problem.target_weight > 0])
+    J = torch.as_tensor(problem.objective.target_index[problem.objective.target_weight > 0])
     last = len(dyn.layers) - 1
     for k, layer in enumerate(dyn.layers):
         W, b = _f64(layer.weight), _f64(layer.bias).expand(B, -1)
@@ -215,7 +218,7 @@ def composite_chain(problem: AttackProblem, victims: tuple[int, ...]) -> tuple[C
             W, b = W[:, vcols] * out_std, (z_fixed - mean) @ W.T + b
         if k == last:  # output normalisation, the residual s + g and the selection of J
             om, osd = _f64(dyn.out_mean)[J], _f64(dyn.out_std)[J]
-            resid = s[:, J] if problem.dynamics.predict_delta else torch.zeros(B, len(J), dtype=torch.float64)
+            resid = s[:, J] if problem.objective.dynamics.predict_delta else torch.zeros(B, len(J), dtype=torch.float64)
             W, b = W[J] * osd[:, None], b[:, J] * osd + om + resid
         else:
             ops.append(Affine(W, b))

@@ -1,12 +1,16 @@
 """The solver contract: one :class:`Solver` class per backend, one :class:`Solution` type.
 
-A backend declares what it solves as class attributes (``problems``, ``norms``), its options with
-defaults (``options``), and implements ``_solve``. :meth:`Solver.solve` rejects unknown options
+A backend declares what it solves as class attributes (``problems``, ``norms``, ``objectives``: the
+objective families of :mod:`cmba_opt.formulations.objectives` it takes, :data:`ALL_OBJECTIVES` for
+a backend that only evaluates the objective in torch), its options with defaults (``options``),
+and implements ``_solve``. A backend asked for an objective it does not take is refused with one
+line naming both (:meth:`Solver.check_objective`, also for attacks to call when they are built). :meth:`Solver.solve` rejects unknown options
 (naming the solver and the option), times the call, and then re-checks every answer outside the
 backend: a row whose answer is not finite, or (problems (5)/(7)) does not perturb exactly ``n_a``
 agents, is ``failed`` and gets ``dx = 0``; the violation of the constraint set is measured and an
 infeasible answer is projected back onto the set (status ``repaired``, and ``extra["repaired"]``);
-the objective is recomputed with :meth:`AttackProblem.value`. A backend that solves one-step
+the objective is recomputed with :meth:`AttackProblem.value`, and so is its value at
+``dx = 0`` (``objective_clean``). A backend that solves one-step
 targets only (``multi_step = False``) is refused a target horizon ``T > 1`` here, with its own
 reason when it gives one (``multi_step_refusal``).
 """
@@ -22,6 +26,7 @@ import numpy as np
 import torch
 
 from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.objectives import OBJECTIVES
 from cmba_opt.formulations.problems import AttackProblem
 from cmba_opt.formulations.sets import FEAS_TOL
 
@@ -33,6 +38,9 @@ INACCURATE = "inaccurate"  # solved to a relaxed tolerance
 REPAIRED = "repaired"  # the backend's point was infeasible and was projected onto the set
 FAILED = "failed"  # the backend failed; dx = 0 is returned
 STATUSES = (OPTIMAL, SOLVED, MAX_ITER, INACCURATE, REPAIRED, FAILED)
+
+# every objective family: what a backend declares when it only evaluates the objective (and its gradient) in torch
+ALL_OBJECTIVES: frozenset[str] = frozenset(OBJECTIVES)
 
 
 @dataclass
@@ -61,6 +69,7 @@ class Solver(ABC):
     name: ClassVar[str] = "solver"
     problems: ClassVar[frozenset[str]] = frozenset()
     norms: ClassVar[frozenset] = frozenset({1, 2, "inf"})
+    objectives: ClassVar[frozenset[str]] = frozenset({"target"})  # the objective families it takes
     options: ClassVar[dict[str, Any]] = {}
     multi_step: ClassVar[bool] = False  # solves targets with a horizon T > 1 (the objective through T model steps)
     # why a one-step backend refuses T > 1 and what to use instead (None: the generic advice to use pgd)
@@ -72,7 +81,17 @@ class Solver(ABC):
         return True
 
     def can_solve(self, problem: AttackProblem) -> bool:
-        return problem.kind in self.problems and problem.norm in self.norms
+        return (problem.kind in self.problems and problem.norm in self.norms
+                and problem.objective.kinds <= self.objectives)  # fmt: skip
+
+    @classmethod
+    def check_objective(cls, kinds: frozenset[str] | set[str], why: str = "") -> None:
+        """Refuse objective families ``kinds`` this backend does not take, in one line."""
+        missing = sorted(set(kinds) - cls.objectives)
+        if missing:
+            takes = ", ".join(sorted(cls.objectives))
+            raise CmbaError(f"solver {cls.name!r} does not take the {missing[0]!r} objective (it takes: {takes}){why}; "
+                            "use solver 'pgd', which takes every objective")  # fmt: skip
 
     def solve(self, problem: AttackProblem, *, initial: np.ndarray | None = None, **options: Any) -> Solution:
         unknown = sorted(set(options) - set(self.options))
@@ -82,12 +101,13 @@ class Solver(ABC):
             )
         if not self.is_installed():
             raise CmbaError(f"solver {self.name!r} is not installed (its Python package is missing)")
+        self.check_objective(problem.objective.kinds)
         if not self.can_solve(problem):
             raise CmbaError(f"solver {self.name!r} cannot solve a {problem.kind} problem with norm {problem.norm}")
-        if problem.target.horizon > 1 and not self.multi_step:
+        if problem.objective.horizon > 1 and not self.multi_step:
             why = self.multi_step_refusal or "use solver 'pgd' for a horizon > 1"
             raise CmbaError(f"solver {self.name!r} solves one-step targets only (this target's horizon is "
-                            f"{problem.target.horizon}); {why}")  # fmt: skip
+                            f"{problem.objective.horizon}); {why}")  # fmt: skip
         if initial is not None:
             initial = np.asarray(initial, dtype=np.float64)
             multi = self.multi_start and initial.ndim == 3 and initial.shape[0] >= 1

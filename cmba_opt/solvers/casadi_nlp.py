@@ -86,12 +86,12 @@ class CasadiSolver(Solver):
     # ------------------------------------------------------------------ building
     def _build(self, problem: AttackProblem, victims: tuple[int, ...], opts: dict[str, Any]):
         key = (
-            id(problem.team), id(problem.dynamics), problem.task.name, problem.task.agent_obsk, victims, problem.norm, problem.cset.budget,
-            tuple(problem.target_index.tolist()), problem.target_weight.tobytes(), int(problem.target.horizon),
+            id(problem.team), id(problem.objective.dynamics), problem.task.name, problem.task.agent_obsk, victims, problem.norm, problem.cset.budget,
+            tuple(problem.objective.target_index.tolist()), problem.objective.target_weight.tobytes(), int(problem.objective.horizon),
             opts["method"], opts["max_iter"], opts["tol"], opts["hessian"],
         )  # fmt: skip
         hit = self._cache.get(key)
-        if hit is not None and hit[-1][0] is problem.team and hit[-1][1] is problem.dynamics:
+        if hit is not None and hit[-1][0] is problem.team and hit[-1][1] is problem.objective.dynamics:
             return hit[:-1]  # the entry keeps the models alive, so their ids cannot be reused by other objects
         import casadi as ca
 
@@ -99,7 +99,7 @@ class CasadiSolver(Solver):
         sl = task.obs_slices
         dims = [task.obs_dims[i] for i in victims]
         nv = int(sum(dims))
-        k = len(problem.target_index)
+        k = len(problem.objective.target_index)
         x = ca.MX.sym("x", nv)
         o_v = ca.MX.sym("o_v", nv)
         s = ca.MX.sym("s", task.state_dim)
@@ -118,9 +118,9 @@ class CasadiSolver(Solver):
             else:
                 parts.append(a_clean[asl.start : asl.stop])
         a = ca.vertcat(*parts)
-        s_hat = problem.dynamics.to_casadi(s, a)
-        idx = [int(j) for j in problem.target_index]
-        w = problem.target_weight
+        s_hat = problem.objective.dynamics.to_casadi(s, a)
+        idx = [int(j) for j in problem.objective.target_index]
+        w = problem.objective.target_weight
 
         def distance(sh):
             d = 0
@@ -129,15 +129,15 @@ class CasadiSolver(Solver):
             return d
 
         obj = distance(s_hat)
-        if problem.target.horizon > 1:  # the later steps: the clean team on o(s_hat), then f_d
+        if problem.objective.horizon > 1:  # the later steps: the clean team on o(s_hat), then f_d
             sv, av = ca.MX.sym("s_k", task.state_dim), ca.MX.sym("a_k", task.act_dim)
-            step = ca.Function("f_d", [sv, av], [problem.dynamics.to_casadi(sv, av)])
+            step = ca.Function("f_d", [sv, av], [problem.objective.dynamics.to_casadi(sv, av)])
             actors = []
             for i in range(task.n_agents):
                 ov = ca.MX.sym(f"o_{i}", task.obs_dims[i])
                 actors.append((ca.Function(f"pi_{i}", [ov], [problem.team.actors[i].to_casadi(ov)]),
                                [int(c) for c in task.obs_index[i]]))  # fmt: skip
-            for _ in range(problem.target.horizon - 1):
+            for _ in range(problem.objective.horizon - 1):
                 a_k = ca.vertcat(*[pi(ca.vertcat(*[s_hat[c] for c in cols_i])) for pi, cols_i in actors])
                 s_hat = step(s_hat, a_k)
                 obj = obj + distance(s_hat)
@@ -185,7 +185,7 @@ class CasadiSolver(Solver):
         cols = np.concatenate([np.arange(sl[i].start, sl[i].stop) for i in victims])
         objective = ca.Function("objective", [x, p], [obj])  # the NLP's own objective, for checks
         built = (solver, cols, nv, blocks, objective)
-        self._cache[key] = (*built, (problem.team, problem.dynamics))
+        self._cache[key] = (*built, (problem.team, problem.objective.dynamics))
         return built
 
     def nlp_objective(self, problem: AttackProblem, dx: np.ndarray, **options: Any) -> np.ndarray:
@@ -206,7 +206,7 @@ class CasadiSolver(Solver):
         for pattern in {tuple(np.flatnonzero(m)) for m in masks}:
             _, cols, _, _, objective = self._build(problem, pattern, opts)
             for b in np.flatnonzero((masks == np.isin(np.arange(n), pattern)).all(1)):
-                p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[b], problem.target_value[b]])
+                p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[b], problem.objective.target_value[b]])
                 out[b] = float(objective(dx[b, cols], p))
         return out
 
@@ -228,7 +228,7 @@ class CasadiSolver(Solver):
             if problem.norm == "inf":
                 lo, hi = np.maximum(lo, -e), np.minimum(hi, e)
             x0 = np.zeros(nv) if initial is None else np.clip(initial[b, cols], lo, hi)
-            p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[r], problem.target_value[b]])
+            p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[r], problem.objective.target_value[b]])
             args: dict[str, Any] = {"p": p}
             if problem.norm == 1:
                 args.update(

@@ -44,15 +44,15 @@ def linearize(problem: AttackProblem, at: np.ndarray) -> tuple[np.ndarray, np.nd
     x = torch.as_tensor(at, dtype=torch.float32).requires_grad_(True)
     o = torch.as_tensor(problem.obs, dtype=torch.float32)
     s = torch.as_tensor(problem.state, dtype=torch.float32)
-    idx = torch.as_tensor(problem.target_index)
-    g = problem.dynamics(s, problem.team(o + x))[:, idx]  # (B, k)
+    idx = torch.as_tensor(problem.objective.target_index)
+    g = problem.objective.dynamics(s, problem.team(o + x))[:, idx]  # (B, k)
     k = g.shape[1]
     jac = torch.stack([torch.autograd.grad(g[:, j].sum(), x, retain_graph=j < k - 1)[0] for j in range(k)], 1)
     G = jac.double().numpy()  # (B, k, D)
     g0 = g.detach().double().numpy()
-    sw = np.sqrt(problem.target_weight)
+    sw = np.sqrt(problem.objective.target_weight)
     A = sw[None, :, None] * G
-    b = sw[None] * (g0 - np.einsum("bkd,bd->bk", G, np.asarray(at, dtype=np.float64)) - problem.target_value)
+    b = sw[None] * (g0 - np.einsum("bkd,bd->bk", G, np.asarray(at, dtype=np.float64)) - problem.objective.target_value)
     return A, b
 
 

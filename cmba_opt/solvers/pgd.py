@@ -29,7 +29,11 @@ past), which changes no answer, and after ``patience`` steps without improvement
 :mod:`cmba_opt.solvers.presets`.
 Every iterate is feasible (the exact projection of :class:`ConstraintSet` after every step),
 every iterate's objective is measured, and the best iterate is returned, not the last; ``dx = 0``
-is always a candidate, so the answer is never worse than no attack.
+is always a candidate, so the answer is never worse than no attack (``prefer_zero``: ``dx = 0`` is
+the incumbent every start must beat strictly, so a tie keeps no perturbation; otherwise it replaces
+the best iterate only when strictly lower). Starts may be drawn by the caller from its own
+generator (:func:`draw_starts`) and passed as ``initial``. PGD only evaluates the objective and
+its gradient in torch, so it takes every objective of :mod:`cmba_opt.formulations.objectives`.
 
 Problem (5) is solved the way the paper's *greedy* variant does: Algorithm 1 on every victim subset
 of size ``n_a``, all subsets in one batch, keeping the subset with the lowest objective.
@@ -52,12 +56,12 @@ import torch
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import AttackProblem, LearnedSelectionProblem, VictimSelectionProblem
 from cmba_opt.formulations.sets import ConstraintSet
-from cmba_opt.solvers.base import MAX_ITER, Solver
+from cmba_opt.solvers.base import ALL_OBJECTIVES, MAX_ITER, Solver
 from cmba_opt.solvers.presets import BASE
 
 UPDATES = ("adam", "steepest", "gd")
 INITS = ("zero", "random", "sign")
-RESTART_INITS = ("random", "sign", "mixed")
+RESTART_INITS = ("random", "sign", "mixed", "alternate")
 SCHEDULES = ("constant", "cosine")
 
 
@@ -138,10 +142,61 @@ def action_vertices(team, obs: torch.Tensor, cset: ConstraintSet, directions: to
 
 def restart_kind(restart_init: str, j: int) -> str:
     """The start kind of the ``j``-th extra start (``j >= 1``): ``mixed`` alternates vertices and
-    uniform points."""
+    uniform points from a vertex at ``j = 1``, ``alternate`` from a uniform point at ``j = 1`` (so
+    the starts ``j = 0, 2, 4, ...`` are vertices when ``init = "sign"``)."""
     if restart_init == "mixed":
         return "sign" if j % 2 else "random"
+    if restart_init == "alternate":
+        return "random" if j % 2 else "sign"
     return restart_init
+
+
+def start_kinds(options: dict[str, Any], starts: int | None = None) -> list[str]:
+    """The kinds of the drawn starts of the ``pgd`` options ``options``: ``init``, then
+    ``restart_kind(restart_init, j)`` for ``j = 1 .. restarts - 1`` (``starts`` overrides ``restarts``)."""
+    S = int(options["restarts"]) if starts is None else int(starts)
+    return [options["init"]] + [restart_kind(options["restart_init"], j) for j in range(1, S)]
+
+
+def draw_starts(options: dict[str, Any], batch: int, dim: int, eps: float, rng: np.random.Generator,
+                starts: int | None = None) -> np.ndarray | None:  # fmt: skip
+    """The drawn starts ``(S, B, D)`` of the ``pgd`` options ``options`` (:func:`start_kinds`), from an
+    attack's generator ``rng`` instead of the solver's seed, so that a row's starts do not depend on
+    which other rows share its batch: start ``j`` is ``eps * sign(u_j)`` (``sign``), ``eps * u_j``
+    (``random``) or ``0`` (``zero``), ``u_j`` uniform on ``[-1, 1]^(B x D)``, drawn in order, one
+    ``B x D`` draw per start (a ``zero`` start's draw is discarded). None when every start is
+    ``zero`` (then nothing is drawn)."""
+    kinds = start_kinds(options, starts)
+    if all(k == "zero" for k in kinds):
+        return None
+    out = np.zeros((len(kinds), batch, dim))
+    for j, kind in enumerate(kinds):
+        u = rng.uniform(-1.0, 1.0, size=(batch, dim))
+        if kind != "zero":
+            out[j] = (np.sign(u) if kind == "sign" else u) * eps
+    return out
+
+
+def check_options(opts: dict[str, Any], who: str = "pgd") -> None:
+    """Refuse ``pgd`` option values that cannot run, in one line naming ``who`` (the solver or the
+    attack whose options they are): checked when an attack is built, and again by every solve."""
+    for key, allowed in (("update", UPDATES), ("init", INITS), ("restart_init", RESTART_INITS),
+                         ("schedule", SCHEDULES)):  # fmt: skip
+        if opts[key] not in allowed:
+            raise CmbaError(f"{who} option {key}={opts[key]!r} is not one of {allowed}")
+    K, restarts, patience = int(opts["steps"]), int(opts["restarts"]), int(opts["patience"])
+    n_action, action_steps = int(opts["action_starts"]), int(opts["action_steps"])
+    if K < 0 or restarts < 1 or patience < 0 or n_action < 0 or action_steps < 0 or not float(opts["step"]) > 0:
+        raise CmbaError(f"{who} needs steps >= 0, restarts >= 1, step > 0, patience >= 0, action_starts >= 0 and "
+                        f"action_steps >= 0, got steps={K}, restarts={restarts}, step={opts['step']}, "
+                        f"patience={patience}, action_starts={n_action}, action_steps={action_steps}")  # fmt: skip
+    screen = opts["screen"]
+    if screen is not None and not 0 <= int(screen):
+        raise CmbaError(f"{who} option screen must be None (no screening) or >= 0, got {screen!r}")
+    if int(opts["keep"]) < 1:
+        raise CmbaError(f"{who} option keep must be >= 1, got {opts['keep']}")
+    if opts["step_abs"] is not None and not float(opts["step_abs"]) > 0:
+        raise CmbaError(f"{who} option step_abs must be > 0, got {opts['step_abs']!r}")
 
 
 def step_scale(schedule: str, k: int, K: int) -> float:
@@ -324,25 +379,15 @@ class PGDSolver(Solver):
 
     name: ClassVar[str] = "pgd"
     problems: ClassVar[frozenset[str]] = frozenset({"fixed", "selection", "learned"})
+    objectives: ClassVar[frozenset[str]] = ALL_OBJECTIVES  # it only evaluates the objective and its gradient
     multi_step: ClassVar[bool] = True  # the objective is a torch function; its horizon is autograd's business
     options: ClassVar[dict[str, Any]] = BASE  # the neutral options; presets (paper, default, reference) in presets.py
     multi_start: ClassVar[bool] = True  # ``initial`` may hold several starts, (S, B, D)
 
     def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
-        if opts["update"] not in UPDATES:
-            raise CmbaError(f"pgd option update={opts['update']!r} is not one of {UPDATES}")
-        if opts["init"] not in INITS:
-            raise CmbaError(f"pgd option init={opts['init']!r} is not one of {INITS}")
-        if opts["restart_init"] not in RESTART_INITS:
-            raise CmbaError(f"pgd option restart_init={opts['restart_init']!r} is not one of {RESTART_INITS}")
-        if opts["schedule"] not in SCHEDULES:
-            raise CmbaError(f"pgd option schedule={opts['schedule']!r} is not one of {SCHEDULES}")
+        check_options(opts)
         K, restarts, patience = int(opts["steps"]), int(opts["restarts"]), int(opts["patience"])
         n_action, action_steps = int(opts["action_starts"]), int(opts["action_steps"])
-        if K < 0 or restarts < 1 or patience < 0 or n_action < 0 or action_steps < 0:
-            raise CmbaError(f"pgd needs steps >= 0, restarts >= 1, patience >= 0, action_starts >= 0 and "
-                            f"action_steps >= 0, got steps={K}, restarts={restarts}, patience={patience}, "
-                            f"action_starts={n_action}, action_steps={action_steps}")  # fmt: skip
         gen = torch.Generator().manual_seed(int(opts["seed"]))
         if isinstance(problem, LearnedSelectionProblem):
             if restarts != 1 or (initial is not None and initial.ndim == 3 and initial.shape[0] != 1):
@@ -391,19 +436,15 @@ class PGDSolver(Solver):
                     y0[block + i * B] = ya[i]
         direction = Direction(opts["update"], cset.norm, y0.shape, device=dev)
         steps_done = torch.zeros(C * restarts * B, dtype=torch.int64, device=dev)
-        screen = opts["screen"]
-        if screen is not None and not 0 <= int(screen):
-            raise CmbaError(f"pgd option screen must be None (no screening) or >= 0, got {screen!r}")
-        keep = int(opts["keep"])
-        if keep < 1:
-            raise CmbaError(f"pgd option keep must be >= 1, got {keep}")
+        screen, keep = opts["screen"], int(opts["keep"])
         halving = (int(screen), keep, B) if screen is not None and int(screen) < K and keep < C * restarts else None
-        best, best_f = descend(lambda y, idx: problem.objective(y.to(torch.float32), rows if idx is None else rows[idx]),
-                               cset, y0, K, self._alpha(opts, cset), direction, schedule=opts["schedule"],
-                               patience=patience, iterations=steps_done, halving=halving)  # fmt: skip
         # dx = 0 is always feasible: never return a point worse than no attack (random or sign starts can be)
         with torch.no_grad():
-            f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim, device=dev)).double()[rows]
+            f_zero = problem.loss(torch.zeros(B, problem.task.obs_dim, dtype=torch.float64, device=dev)).double()[rows]
+        seed = {"best": torch.zeros_like(y0), "best_f": f_zero.clone()} if opts["prefer_zero"] else {}
+        best, best_f = descend(lambda y, idx: problem.loss(y, rows if idx is None else rows[idx]),
+                               cset, y0, K, self._alpha(opts, cset), direction, schedule=opts["schedule"],
+                               patience=patience, iterations=steps_done, halving=halving, **seed)  # fmt: skip
         worse = f_zero < best_f
         best[worse], best_f[worse] = 0.0, f_zero[worse]
         # choose, per batch row, the best over subsets and restarts
@@ -428,8 +469,6 @@ class PGDSolver(Solver):
         if opts["update"] == "gd":
             return float(opts["lr"])
         if opts["step_abs"] is not None:
-            if not float(opts["step_abs"]) > 0:
-                raise CmbaError(f"pgd option step_abs must be > 0, got {opts['step_abs']!r}")
             return float(opts["step_abs"])
         return (opts["step"] * cset.eps).reshape(-1, 1)
 
@@ -459,21 +498,21 @@ class PGDSolver(Solver):
                 top = torch.zeros(B, n, dtype=torch.bool, device=dev)
                 top.scatter_(1, w.topk(problem.n_victims, dim=1).indices, True)
                 cand = torch.where(torch.repeat_interleave(top, dims, dim=1), y, torch.zeros_like(y))
-                fc = problem.objective(cand.to(torch.float32)).double()
+                fc = problem.loss(cand.to(torch.float32)).double()
                 better = fc < best_f
                 best_f = torch.where(better, fc, best_f)
                 best[better] = cand[better]
                 best_mask[better.cpu().numpy()] = top[better].cpu().numpy()
             if k == K:
                 break
-            f = problem.weighted_objective(yt, w)
+            f = problem.weighted_loss(yt, w)
             theta_opt.zero_grad(set_to_none=True)
             f.sum().backward()
             g = torch.where(free, yt.grad.double(), 0.0)
             theta_opt.step()
             y = cset.project(y - alpha * direction(g))
         with torch.no_grad():  # dx = 0 on the top-n_a agents of the initial W is a candidate too
-            f_zero = problem.objective(torch.zeros(B, problem.task.obs_dim, device=dev)).double()
+            f_zero = problem.loss(torch.zeros(B, problem.task.obs_dim, device=dev)).double()
         best[f_zero < best_f] = 0.0
         return {
             "dx": best.cpu().numpy(),

@@ -33,6 +33,8 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   of the reference at eps 0.05-0.2 on HalfCheetah-2x3: there the drawn, one-step-screened starts of ``default`` stay.
 - ``default-drawn``: the ``default`` options by a name that never resolves to another preset
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
+- ``mad``, ``critic``, ``action-match``: the search settings of MAD, the critic attack and Lin et
+  al.'s inner problem (below), each the default of its family (:mod:`cmba_opt.attacks`).
 - ``reference``: the yardstick of ``cmba gap``, whose only job is to be hard to beat: 128 starts
   (vertices and uniform points, and the other backends' answers where the caller passes them)
   x 200 cosine-decayed steepest steps, the best iterate kept, rows stop when they cannot move
@@ -63,6 +65,7 @@ BASE: dict[str, Any] = {
     "theta_lr": 1e-3,
     "action_starts": 0,
     "action_steps": 0,
+    "prefer_zero": False,
 }
 
 # The exact key set of the paper's settings as cells recorded them before presets existed: the
@@ -99,11 +102,22 @@ DEFAULT_L1: dict[str, Any] = {**DEFAULT, "update": "steepest", "step": 0.5, "ste
 DEFAULT_ACTION: dict[str, Any] = {**DEFAULT, "init": "zero", "restarts": 1, "action_starts": 16,
                                   "action_steps": 4, "screen": 0, "keep": 1, "steps": 20}  # fmt: skip
 
+# The search settings of the model-free families, each a pgd preset of its objective (the attack
+# draws the starts from the cell's generator, :func:`cmba_opt.solvers.pgd.draw_starts`):
+# MAD: 8 starts, vertices and uniform points alternating from a vertex, 30 cosine-decayed steepest
+# steps of 0.2 eps; the critic attack: the same from dx = 0 and then alternating; Lin et al.'s
+# action match: 30 steepest steps of 0.2 eps from dx = 0. Ties keep dx = 0 (``prefer_zero``).
+MAD: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.2, "schedule": "cosine", "restarts": 8,
+                       "init": "sign", "restart_init": "alternate", "prefer_zero": True}  # fmt: skip
+CRITIC: dict[str, Any] = {**MAD, "init": "zero"}
+ACTION_MATCH: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.2, "init": "zero", "prefer_zero": True}
+
 # ``default-drawn`` names the ``default`` options where ``default`` itself resolves to another preset
 # (the same dict, so a cell records the same ``solver_defaults`` under either name)
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
                                       "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
-                                      "reference": REFERENCE}  # fmt: skip
+                                      "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
+                                      "action-match": ACTION_MATCH}  # fmt: skip
 
 # The linf default per task where the frontier measured another preset better than ``default``
 # (every other task, and every outside config, keeps ``default``).
@@ -179,3 +193,19 @@ def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | N
                             "(Algorithm 3) runs one start whose theta carries over: use 'paper' or 'default'")  # fmt: skip
         return name, rest
     return resolve_preset(name, norm, task), rest
+
+
+def family_options(options: str | dict[str, Any] | None, default: str, who: str) -> tuple[str, dict[str, Any]]:
+    """``(preset, complete pgd options)`` of a model-free family's search (``who``: its name in the
+    messages): ``options`` written as a preset name, a dict of overrides of the family's ``default``
+    preset, or a dict with a ``"preset"`` key and overrides; an unknown option is refused here, when
+    the attack is built (the values are checked by :func:`cmba_opt.solvers.pgd.check_options`)."""
+    if options is None or isinstance(options, dict) and "preset" not in options:
+        name, rest = default, dict(options or {})
+    else:
+        name, rest = split_preset(options)
+    allowed = [k for k in BASE if k != "theta"]  # theta belongs to learned selection (problem (7))
+    unknown = sorted(set(rest) - set(allowed))
+    if unknown:
+        raise CmbaError(f"{who} has no option {unknown[0]!r}; its options are the pgd options {', '.join(allowed)}")
+    return name, {**BASE, **PRESETS[name], **rest}

@@ -1,0 +1,83 @@
+"""An attack family that is one objective on problem (1)/(2): the base of MAD, the critic attack and
+Lin et al.'s attack.
+
+At every step the family builds the :class:`~cmba_opt.formulations.problems.FixedVictimProblem`
+of the batch with its own objective (:meth:`ObjectiveAttack.objective`, from
+:mod:`cmba_opt.formulations.objectives`) on the victims' budget set ``C_t^p`` and hands it to a
+solver backend by name, so its answer is re-checked by the solver base like cMBA's and reports its
+clean objective; the family has no loop of its own. Its search settings are a named ``pgd``
+preset (:mod:`cmba_opt.solvers.presets`: ``mad``, ``critic``, ``action-match``) with the user's
+overrides on top; the drawn starts come from the cell's generator
+(:func:`cmba_opt.solvers.pgd.draw_starts`), so a row's answer does not depend on the rows beside it.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import abstractmethod
+from typing import Any, ClassVar
+
+import numpy as np
+
+from cmba_opt.attacks.base import Attack, AttackStep, solution_step, victim_mask
+from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.objectives import Objective
+from cmba_opt.formulations.problems import FixedVictimProblem
+from cmba_opt.solvers import get_solver
+from cmba_opt.solvers.pgd import check_options, draw_starts
+from cmba_opt.solvers.presets import family_options
+from cmba_opt.tasks import TaskSpec
+
+
+class ObjectiveAttack(Attack):
+    """See module docstring. Subclasses set ``name``, ``objectives`` (the families of their
+    objective), ``default_preset`` and implement :meth:`objective`."""
+
+    objectives: ClassVar[frozenset[str]] = frozenset()
+    default_preset: ClassVar[str] = "mad"
+    gradient_refusal: ClassVar[str] = "descends through the victims' policies"
+
+    def __init__(self, task: TaskSpec, team, eps: float, norm: object = "inf", *, victims: tuple[int, ...] = (0,),
+                 budget: str = "shared", solver: str = "pgd",
+                 options: str | dict[str, Any] | None = None) -> None:  # fmt: skip
+        super().__init__(task, eps=eps, norm=norm, budget=budget)
+        if not getattr(team, "differentiable", True):
+            raise CmbaError(f"the {self.name} attack {self.gradient_refusal}, and this team's actions carry no gradient "
+                            "(a detached or non-torch policy): use the uniform or gaussian attacks")  # fmt: skip
+        self.team = team
+        self.victims = task.check_victims(victims)
+        self.solver = get_solver(solver)
+        self.solver.check_objective(self.objectives, f" (the {self.name} attack's objective)")
+        self.solver_name = solver
+        if solver == "pgd":
+            self.preset, self.options = family_options(options, self.default_preset, self.name)
+            check_options(self.options, self.name)
+        else:
+            if options:
+                raise CmbaError(f"the {self.name} attack's search options are pgd options; solver {solver!r} takes none")
+            self.preset, self.options = None, {}
+
+    @abstractmethod
+    def objective(self, obs: np.ndarray, state: np.ndarray) -> Objective:
+        """The family's objective for this batch of clean observations and states."""
+
+    def problem(self, obs: np.ndarray, state: np.ndarray) -> FixedVictimProblem:
+        """This step's problem (1)/(2) for clean ``obs`` ``(B, D)`` and ``state`` ``(B, S)``: the
+        family's objective on the victims' budget set (``problem.value(dx)`` scores any ``dx``;
+        ``problem.objective.quantity`` turns it into the family's own quantity)."""
+        return FixedVictimProblem.build(self.task, self.team, None, obs, state, eps=self.eps, norm=self.norm,
+                                        victims=victim_mask(self.task, self.victims, obs.shape[0]), budget=self.budget,
+                                        objective=self.objective(obs, state))  # fmt: skip
+
+    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+        t0 = time.perf_counter()
+        B = obs.shape[0]
+        problem = self.problem(obs, state)
+        initial = draw_starts(self.options, B, self.task.obs_dim, self.eps, rng) if self.solver_name == "pgd" else None
+        sol = self.solver.solve(problem, initial=initial, **self.options)
+        return solution_step(sol, problem.objective, slice(0, B), (time.perf_counter() - t0) / B)
+
+    def config(self) -> dict[str, Any]:
+        return {**super().config(), "victims": list(self.victims), "solver": self.solver_name,
+                "solver_preset": self.preset,
+                "options": {k: v for k, v in self.options.items() if k != "theta"}}  # fmt: skip
