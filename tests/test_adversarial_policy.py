@@ -111,7 +111,7 @@ def test_attack_is_feasible_and_leaves_non_victims_alone(ant, norm, eps):
     dx = res.traces["dx"]
     assert np.all(dx[..., task.obs_slices[0].stop :][~np.isnan(dx[..., task.obs_slices[0].stop :])] == 0.0)
     # never farther from the adversary's action than no perturbation, and strictly closer somewhere
-    d, d0 = res.objective, res.solver_stats["distance_clean"]
+    d, d0 = res.objective, res.solver_stats["objective_clean"]
     ok = ~np.isnan(d)
     assert np.all(d[ok] <= d0[ok]) and np.any(d[ok] < 0.9 * d0[ok])
     assert res.attack["adversary_sha256"] == file_sha256(ZOO_DIR / "Ant-4x2" / "adversary.safetensors")
@@ -125,36 +125,38 @@ def test_every_iterate_is_projected(ant, monkeypatch, norm, eps):
     K = 7
     attack = make_attack("adversarial-policy", task, eps=eps, norm=norm, victims=(0,), team=team,
                          attack_options={"steps": K})  # fmt: skip
-    calls = []
+    iterates = []
     real = ConstraintSet.project
 
-    def counting(self, y):
-        calls.append(y.shape)
-        return real(self, y)
+    def recording(self, y):
+        out = real(self, y)
+        iterates.append(out.clone())
+        return out
 
-    monkeypatch.setattr(ConstraintSet, "project", counting)
-    step = attack.perturb(obs.copy(), None, np.random.default_rng(0))
-    assert len(calls) == K + 1  # the start point, then once after every one of the K steps
-
+    monkeypatch.setattr(ConstraintSet, "project", recording)
+    state = np.zeros((len(obs), task.state_dim))
+    step = attack.perturb(obs.copy(), state, np.random.default_rng(0))
     monkeypatch.setattr(ConstraintSet, "project", real)
+    assert len(iterates) == K + 1  # the start point, then once after every one of the K steps
+    assert any(float(y.abs().max()) > 0 for y in iterates[1:])
     cset = attack.constraint_set(obs, victim_mask(task, (0,), len(obs)))
-    target = attack.adversary.act(torch.as_tensor(obs[:, task.obs_slices[0]], dtype=torch.float32))
-    trace: list[torch.Tensor] = []
-    best, best_d, d0 = attack.descend(obs, cset, target, trace=trace)
-    assert len(trace) == K + 1
-    assert any(float(y.abs().max()) > 0 for y in trace[1:])
-    for y in trace:  # every iterate is in C, not only the answer
+    for y in iterates:  # every iterate is in C, not only the answer
         assert float(cset.violation(y).max()) <= 1e-12
     # the answer is the best iterate by the true distance (on float32(o + dx), as the evaluator feeds it)
+    target = attack.adversary.act(torch.as_tensor(obs[:, task.obs_slices[0]], dtype=torch.float32))
     o = torch.as_tensor(obs, dtype=torch.float64)
     sl = task.obs_slices[0]
     with torch.no_grad():
-        dists = torch.stack([(team.actors[0]((o + y).float()[:, sl]) - target).pow(2).sum(-1).double() for y in trace])
-    want = torch.minimum(dists.min(0).values, d0)
-    # the same actor on the same (B, d) float32 inputs as the attack's own distance: one path, exact
-    torch.testing.assert_close(best_d, want, rtol=0, atol=0)
-    np.testing.assert_array_equal(step.objective, best_d.numpy())
-    np.testing.assert_array_equal(step.dx, best.numpy())
+        dists = torch.stack([(team.actors[0]((o + y).float()[:, sl]) - target).pow(2).sum(-1).double()
+                             for y in iterates])  # fmt: skip
+    d0 = dists[0]  # the start is dx = 0
+    want = torch.minimum(dists.min(0).values, d0).numpy()
+    # the solver re-scores the answer on the whole batch; the iterates were scored on active rows: float32 tolerance
+    np.testing.assert_allclose(step.objective, want, rtol=1e-6, atol=1e-7)
+    assert np.all(step.objective <= d0.numpy() * (1 + 1e-6))
+    hit = np.array([np.flatnonzero(np.all(np.stack([y[b].numpy() for y in iterates]) == step.dx[b], axis=1)).size > 0
+                    or not step.dx[b].any() for b in range(len(obs))])  # fmt: skip
+    assert hit.all()  # each row's answer is one of its iterates (or dx = 0)
 
 
 def test_same_seed_same_result():

@@ -62,10 +62,10 @@ def test_critic_attack_is_feasible_and_lowers_q_more_than_noise(norm, eps):
     cset = attack.constraint_set(obs, step.victims)
     assert bool(cset.is_feasible(torch.as_tensor(step.dx)).all())
     assert np.all(step.dx[:, task.obs_slices[1]] == 0)  # the other agent is not perturbed
-    q0 = step.stats["q_clean"]
+    q0 = step.stats["objective_clean"]
     assert np.all(step.objective <= q0 + 1e-9)  # never above no attack
     noise = make_attack("uniform", task, eps=eps, norm=norm, victims=(0,)).perturb(obs, st, np.random.default_rng(0))
-    q_noise = attack.value(obs, st, noise.dx)
+    q_noise = attack.problem(obs, st).value(noise.dx)
     assert (q0 - step.objective).mean() > 3 * (q0 - q_noise).mean()
     again = attack.perturb(obs, st, np.random.default_rng(0))
     np.testing.assert_array_equal(again.dx, step.dx)  # one path twice: exact
@@ -87,7 +87,7 @@ def test_cli_evaluate_critic_and_a_missing_critic():
             "--episodes", "1", "--max-steps", "5", "--no-progress"]  # fmt: skip
     out = subprocess.run([*base, "--json"], capture_output=True, text=True, check=True)
     summary = json.loads(out.stdout)
-    assert summary["attack"] == "critic" and summary["critic_sha256"] and summary["mean_objective"] < summary["mean_q_clean"]
+    assert summary["attack"] == "critic" and summary["critic_sha256"] and summary["mean_objective"] < summary["mean_objective_clean"]
     bad = subprocess.run([*base, "--critic", "/nonexistent/critic"], capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
 

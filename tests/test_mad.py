@@ -16,6 +16,12 @@ from cmba_opt.experiments.gap import sample_states
 from cmba_opt.tasks import get_task
 
 
+def _deviation(attack, obs, st, dx) -> np.ndarray:
+    """``D(dx)`` per row from the attack's own problem (the objective is ``-D``)."""
+    problem = attack.problem(obs, st)
+    return problem.objective.quantity(problem.value(dx))
+
+
 @pytest.mark.parametrize("norm,eps", [("inf", 0.1), (2, 0.3), (1, 0.5)])
 def test_mad_is_feasible_and_beats_its_starts(norm, eps):
     task = get_task("Ant-4x2")
@@ -25,7 +31,7 @@ def test_mad_is_feasible_and_beats_its_starts(norm, eps):
     step = attack.perturb(obs, st, np.random.default_rng(0))
     cset = attack.constraint_set(obs, step.victims)
     assert bool(cset.is_feasible(torch.as_tensor(step.dx)).all())
-    dev = attack.deviation(obs, torch.as_tensor(step.dx)).double().numpy()
+    dev = _deviation(attack, obs, st, step.dx)
     np.testing.assert_array_equal(dev, step.objective)
     # no start of the ascent, nor dx = 0, deviates more than the answer
     no_steps = make_attack("mad", task, eps=eps, norm=norm, victims=(1, 2), team=team, attack_options={"steps": 0})
@@ -53,7 +59,7 @@ def test_mad_objective_is_the_change_of_the_teams_victim_columns():
         moved = team(torch.as_tensor(obs + dx, dtype=torch.float32))[:, cols] - team(x)[:, cols]
     want = moved.double().pow(2).sum(-1).numpy()
     assert want.min() > 0.1  # the search moved every row's victims
-    np.testing.assert_allclose(attack.deviation(obs, torch.as_tensor(dx)).double().numpy(), want, rtol=1e-5)
+    np.testing.assert_allclose(_deviation(attack, obs, st, dx), want, rtol=1e-5)
 
 
 def test_mad_takes_a_team_like_object():
@@ -74,7 +80,7 @@ def test_mad_takes_a_team_like_object():
         x, y = (torch.as_tensor(v, dtype=torch.float32) for v in (obs, obs + dx))
         cols = list(range(task.act_slices[0].start, task.act_slices[0].stop))
         want = (seat(y)[:, cols] - seat(x)[:, cols]).double().pow(2).sum(-1).numpy()
-    np.testing.assert_allclose(mad.deviation(obs, torch.as_tensor(dx)).double().numpy(), want, rtol=1e-5)
+    np.testing.assert_allclose(_deviation(mad, obs, st, dx), want, rtol=1e-5)
 
 
 def test_mad_lowers_the_return_more_than_uniform_noise():

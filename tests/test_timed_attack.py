@@ -81,8 +81,32 @@ def test_bad_fraction_and_base(walker):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=1.5)
     with pytest.raises(CmbaError, match="timing"):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=0.5, timing="often")
-    with pytest.raises(CmbaError, match="option of the cmba attack"):
+    with pytest.raises(CmbaError, match="an option of cmba, mad, critic, adversarial-policy, not of 'uniform'"):
         make_attack("uniform", task, eps=0.1, fraction=0.5)
+
+
+@pytest.mark.parametrize("family", ["mad", "critic"])
+def test_timed_attack_runs_with_the_model_free_families(walker, family):
+    """MAD and the critic attack solve a problem through the solver layer each step, so they report the
+    decrease of their objective and the timed attack can choose their steps: k = 0.25 attacks at most
+    k + 1/T of each episode's steps, the unattacked ones get dx = 0, and every step's criterion is the
+    decrease the solver re-checked (>= 0, since dx = 0 is a candidate)."""
+    task, team, _ = walker
+    k = 0.25
+    attack = make_attack(family, task, eps=0.1, victims=(0,), team=team, fraction=k)
+    res = evaluate(task, team, attack, episodes=2, seed=3, max_steps=STEPS)
+    att, crit = res.solver_stats["attacked"], res.solver_stats["predicted_decrease"]
+    lengths = res.lengths
+    for e in range(2):
+        a = att[e, : lengths[e]]
+        assert 0 < a.sum() <= k * lengths[e] + 1
+        off = a == 0
+        assert np.all(res.agent_norms["linf"][e, : lengths[e]][off] == 0.0)  # unattacked: the clean observation
+        assert np.all(crit[e, : lengths[e]] >= 0)
+    assert res.attack["attacked_fraction"] == k and res.attack["attack"] == family
+    full = evaluate(task, team, make_attack(family, task, eps=0.1, victims=(0,), team=team), episodes=2, seed=3,
+                    max_steps=STEPS)  # fmt: skip
+    assert np.nanmean(full.agent_norms["linf"][..., 0] > 0) > np.nanmean(res.agent_norms["linf"][..., 0] > 0)
 
 
 def test_timed_cells_in_the_sweep_and_the_store(walker, tmp_path):
