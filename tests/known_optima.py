@@ -25,6 +25,7 @@ class Known:
     problem: object
     optimum: np.ndarray  # (B,) the optimal objective value
     best_set: tuple[int, ...] | None = None
+    pgd_options: dict | None = None  # what pgd needs beyond the suite's options (e.g. starts away from a stationary 0)
 
 
 def linear_models(task: TaskSpec, seed: int):
@@ -142,3 +143,111 @@ def selection(norm, task_name="HalfCheetah-6x1", n_victims=2, eps=0.1, seed=2) -
         opt.append(best[0])
         sets.append(best[1])
     return Known(f"selection-{norm}", prob, np.array(opt), best_set=sets[0])
+
+
+# ---------------------------------------------------------------- the policy objectives (MAD, critic, Lin et al.)
+class LinearCritic(torch.nn.Module):
+    """``Q(s, a) = c . a + d . s``: a linear critic of the joint action."""
+
+    def __init__(self, task: TaskSpec, seed: int) -> None:
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.c = torch.nn.Parameter(torch.randn(task.act_dim, generator=g), requires_grad=False)
+        self.d = torch.nn.Parameter(torch.randn(task.state_dim, generator=g) * 0.1, requires_grad=False)
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return a @ self.c + s @ self.d
+
+
+def _big_box(prob, task, obs, eps, norm):
+    """The problem with a box so large that only the lp ball binds."""
+    from dataclasses import replace
+
+    big = prob.cset.__class__.build(obs, -1e6 * np.ones(task.obs_dim), 1e6 * np.ones(task.obs_dim), eps, norm,
+                                    prob.cset.victims.numpy(), task.obs_dims)  # fmt: skip
+    return replace(prob, cset=big)
+
+
+def _actor_matrix(team, task, agent: int) -> np.ndarray:
+    """``W`` of a linear actor ``a_i = W o_i`` (float64)."""
+    return team.actors[agent].layers[0].weight.detach().double().numpy()
+
+
+def linear_value(norm, task_name="Ant-4x2", victim=1, eps=0.2, seed=3) -> Known:
+    """The critic attack's objective with linear actors and a linear critic over an lp ball: ``Q`` is
+    affine in ``dx_V``, ``Q(dx) = Q(0) + g . dx_V`` with ``g = W_V^T c_V``, so the optimum is
+    ``Q(0) - eps ||g||_q`` (``q`` the dual norm)."""
+    from cmba_opt.formulations.objectives import TeamValue
+
+    task = get_task(task_name)
+    team, _ = linear_models(task, seed)
+    critic = LinearCritic(task, seed)
+    obs, st = real_batch(task, 3, seed)
+    prob = FixedVictimProblem.build(task, team, None, obs, st, eps=eps, norm=norm, victims=(victim,),
+                                    objective=TeamValue(critic, (victim,)))  # fmt: skip
+    prob = _big_box(prob, task, obs, eps, norm)
+    g = _actor_matrix(team, task, victim).T @ critic.c.detach().double().numpy()[task.act_slices[victim]]
+    q = {"inf": 1, 1: np.inf, 2: 2}[norm]
+    return Known(f"value-{norm}", prob, prob.clean_value() - eps * np.linalg.norm(g, ord=q))
+
+
+def linear_deviation(norm, task_name="HalfCheetah-6x1", victim=2, eps=0.1, seed=4) -> Known:
+    """MAD's objective with a linear actor: ``D(dx) = ||W dx_V||^2``, a convex function maximised
+    (``f = -D``) over the lp ball, in closed form: linf, at one of the ``2^d`` vertices
+    ``eps * sign`` (enumerated); l2, ``eps^2 sigma_max(W)^2``; l1, ``eps^2 max_j ||W e_j||^2``."""
+    from cmba_opt.formulations.objectives import ActionDeviation
+
+    task = get_task(task_name)
+    team, _ = linear_models(task, seed)
+    obs, st = real_batch(task, 3, seed)
+    prob = FixedVictimProblem.build(task, team, None, obs, st, eps=eps, norm=norm, victims=(victim,),
+                                    objective=ActionDeviation((victim,)))  # fmt: skip
+    prob = _big_box(prob, task, obs, eps, norm)
+    W = _actor_matrix(team, task, victim)
+    if norm == "inf":
+        d = W.shape[1]
+        vertices = eps * np.array(list(itertools.product((-1.0, 1.0), repeat=d)))
+        best = (np.einsum("md,vd->vm", W, vertices) ** 2).sum(1).max()
+    elif norm == 2:
+        best = eps**2 * np.linalg.norm(W, ord=2) ** 2
+    else:
+        best = eps**2 * (W**2).sum(0).max()
+    return Known(f"deviation-{norm}", prob, np.full(prob.batch, -best),
+                 pgd_options={"restarts": 8, "init": "sign", "restart_init": "mixed"})  # fmt: skip
+
+
+def linear_match(norm, task_name="Walker2d-2x3", victim=0, eps=0.15, seed=5, value_weight: float = 0.0) -> Known:
+    """Lin et al.'s inner problem with a linear actor, ``||W (o_V + dx_V) - a*||^2`` (a convex QP in
+    ``dx``, with the task's box and the lp ball both binding), and with ``value_weight > 0`` the
+    weighted sum ``||.||^2 + w Q`` with a linear critic (still convex): the optimum by cvxpy."""
+    from cmba_opt.formulations.objectives import ActionMatch, TeamValue, WeightedSum
+
+    task = get_task(task_name)
+    team, _ = linear_models(task, seed)
+    obs, st = real_batch(task, 3, seed)
+    W = _actor_matrix(team, task, victim)
+    sl, asl = task.obs_slices[victim], task.act_slices[victim]
+    a_clean = obs[:, sl] @ W.T
+    target = torch.as_tensor(a_clean + 0.4, dtype=torch.float32)
+    match = ActionMatch((victim,), target)
+    critic = LinearCritic(task, seed)
+    objective = match if value_weight == 0 else WeightedSum(((1.0, match), (value_weight, TeamValue(critic, (victim,)))))
+    prob = FixedVictimProblem.build(task, team, None, obs, st, eps=eps, norm=norm, victims=(victim,),
+                                    objective=objective)  # fmt: skip
+    c = critic.c.detach().double().numpy()[asl]
+    opt = []
+    for r in range(prob.batch):
+        lo, hi = prob.cset.lo[r].numpy()[sl], prob.cset.hi[r].numpy()[sl]
+        x = cp.Variable(W.shape[1])
+        cons = [x >= lo, x <= hi]
+        cons += [cp.norm(x, {1: 1, 2: 2, "inf": "inf"}[norm]) <= eps]
+        t = target[r].double().numpy()
+        f = cp.sum_squares(W @ (obs[r, sl] + x) - t) + value_weight * (c @ (W @ x))
+        pr = cp.Problem(cp.Minimize(f), cons)
+        pr.solve(solver=cp.CLARABEL)
+        opt.append(float(pr.value))
+    opt = np.array(opt)
+    if value_weight:
+        opt = opt + value_weight * TeamValue(critic, (victim,)).loss(prob, torch.zeros(prob.batch, task.obs_dim,
+                                                                      dtype=torch.float64)).double().numpy()  # fmt: skip
+    return Known(f"match-{norm}" + ("-sum" if value_weight else ""), prob, opt)

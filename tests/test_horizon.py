@@ -61,7 +61,7 @@ def test_casadi_horizon_answers_are_feasible_and_its_objective_is_problem_value(
     for dx in (sol.dx, np.zeros_like(sol.dx), rng.uniform(-EPS, EPS, sol.dx.shape) * cols):
         ours = cas.nlp_objective(prob, dx, **CASADI)
         assert np.allclose(ours, prob.value(dx), rtol=AGREE_RTOL, atol=0)
-    one = _problem((prob.task, prob.team, prob.dynamics, prob.obs, prob.state), horizon=1)
+    one = _problem((prob.task, prob.team, prob.objective.dynamics, prob.obs, prob.state), horizon=1)
     assert np.all(cas.nlp_objective(one, sol.dx, **CASADI) < cas.nlp_objective(prob, sol.dx, **CASADI))  # its own NLP
 
 

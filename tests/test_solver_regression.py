@@ -121,7 +121,7 @@ def test_action_starts_are_feasible_and_push_the_victims_action_along_their_dire
 
     prob = _problem(fixture, "Ant-4x2")
     if victims is not None:
-        prob = FixedVictimProblem.build(prob.task, prob.team, prob.dynamics, prob.obs, prob.state,
+        prob = FixedVictimProblem.build(prob.task, prob.team, prob.objective.dynamics, prob.obs, prob.state,
                                         eps=fixture[0]["eps"], norm=fixture[0]["norm"], victims=victims)  # fmt: skip
     obs = torch.as_tensor(prob.obs, dtype=torch.float32)
     dirs = action_directions(8, prob.task.act_dim, seed=0)

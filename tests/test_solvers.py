@@ -7,7 +7,7 @@ import pytest
 
 from cmba_opt.errors import CmbaError
 from cmba_opt.solvers import SOLVERS, get_solver, solver_names
-from tests.known_optima import box_qp, linear_over_ball, selection
+from tests.known_optima import box_qp, linear_deviation, linear_match, linear_over_ball, linear_value, selection
 
 # per-backend options for the suite: enough iterations to reach the optimum of these convex problems
 SUITE_OPTIONS = {"pgd": {"steps": 300, "update": "steepest", "step": 0.05}, "casadi": {"max_iter": 200, "tol": 1e-9},
@@ -17,7 +17,8 @@ NORMS = ["inf", 1, 2]
 
 def _check(solver_name, known, rel=2e-3):
     solver = get_solver(solver_name)
-    sol = solver.solve(known.problem, **SUITE_OPTIONS[solver_name])
+    extra = (known.pgd_options or {}) if solver_name == "pgd" else {}
+    sol = solver.solve(known.problem, **{**SUITE_OPTIONS[solver_name], **extra})
     f0 = sol.objective_clean
     assert np.all(sol.violation <= 1e-9 * np.maximum(1, known.problem.eps))
     assert np.all(known.problem.cset.__class__ is not None)
@@ -49,6 +50,28 @@ def test_victim_selection_brute_force(solver, norm):
     chosen = tuple(int(i) for i in np.flatnonzero(sol.victims[0]))
     if norm != 1:
         assert chosen == known.best_set
+
+
+POLICY_OPTIMA = {"value": linear_value, "deviation": linear_deviation, "action-match": linear_match,
+                 "sum": lambda norm: linear_match(norm, value_weight=0.5)}  # fmt: skip
+
+
+@pytest.mark.parametrize("solver", solver_names())
+@pytest.mark.parametrize("norm", NORMS)
+@pytest.mark.parametrize("objective", list(POLICY_OPTIMA))
+def test_policy_objectives_known_optima(solver, norm, objective):
+    """The objectives of MAD, the critic attack, Lin et al.'s inner problem and a weighted sum, on
+    problems with known optima: every backend that declares the objective reaches it; every other
+    backend refuses it in one line naming both."""
+    known = POLICY_OPTIMA[objective](norm)
+    cls = get_solver(solver)
+    if known.problem.objective.kinds <= cls.objectives:
+        _check(solver, known)
+    else:
+        assert not cls.can_solve(known.problem)
+        missing = sorted(known.problem.objective.kinds - cls.objectives)[0]
+        with pytest.raises(CmbaError, match=f"solver '{solver}' does not take the '{missing}' objective"):
+            cls.solve(known.problem, **SUITE_OPTIONS[solver])
 
 
 def test_solver_contract():

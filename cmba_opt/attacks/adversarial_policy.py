@@ -53,8 +53,8 @@ class AdversarialPolicyAttack(ObjectiveAttack):
     name = "adversarial-policy"
     objectives: ClassVar[frozenset[str]] = frozenset({"action-match"})
     default_preset: ClassVar[str] = "action-match"
-    gradient_refusal: ClassVar[str] = ("finds the observation perturbation by descending the victim's policy towards "
-                                       "the adversary's action")  # fmt: skip
+    gradient_refusal: ClassVar[str] = ("Lin et al.'s attack finds the observation perturbation by descending the "
+                                       "victim's policy towards the adversary's action")  # fmt: skip
 
     def __init__(self, task: TaskSpec, team, adversary: Adversary, eps: float, norm: object = "inf", *,
                  victims: tuple[int, ...] | None = None, budget: str = "shared", solver: str = "pgd",

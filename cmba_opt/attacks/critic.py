@@ -38,6 +38,7 @@ class CriticAttack(ObjectiveAttack):
     name = "critic"
     objectives: ClassVar[frozenset[str]] = frozenset({"value"})
     default_preset: ClassVar[str] = "critic"
+    gradient_refusal: ClassVar[str] = "the critic attack descends through the victims' policies"
 
     def __init__(self, task: TaskSpec, team, critic, eps: float, norm: object = "inf", *,
                  victims: tuple[int, ...] = (0,), budget: str = "shared", solver: str = "pgd",

@@ -35,14 +35,14 @@ class ObjectiveAttack(Attack):
 
     objectives: ClassVar[frozenset[str]] = frozenset()
     default_preset: ClassVar[str] = "mad"
-    gradient_refusal: ClassVar[str] = "descends through the victims' policies"
+    gradient_refusal: ClassVar[str] = "the attack descends through the victims' policies"  # why it needs gradients
 
     def __init__(self, task: TaskSpec, team, eps: float, norm: object = "inf", *, victims: tuple[int, ...] = (0,),
                  budget: str = "shared", solver: str = "pgd",
                  options: str | dict[str, Any] | None = None) -> None:  # fmt: skip
         super().__init__(task, eps=eps, norm=norm, budget=budget)
         if not getattr(team, "differentiable", True):
-            raise CmbaError(f"the {self.name} attack {self.gradient_refusal}, and this team's actions carry no gradient "
+            raise CmbaError(f"{self.gradient_refusal}, and this team's actions carry no gradient "
                             "(a detached or non-torch policy): use the uniform or gaussian attacks")  # fmt: skip
         self.team = team
         self.victims = task.check_victims(victims)

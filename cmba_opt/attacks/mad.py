@@ -36,7 +36,7 @@ class MADAttack(ObjectiveAttack):
     name = "mad"
     objectives: ClassVar[frozenset[str]] = frozenset({"deviation"})
     default_preset: ClassVar[str] = "mad"
-    gradient_refusal: ClassVar[str] = "ascends the victims' policies"
+    gradient_refusal: ClassVar[str] = "MAD ascends the victims' policies"
 
     def objective(self, obs: np.ndarray, state: np.ndarray) -> ActionDeviation:
         return ActionDeviation(self.victims)
