@@ -158,6 +158,12 @@ class LinearCritic(torch.nn.Module):
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return a @ self.c + s @ self.d
 
+    def to_casadi(self, s, a):
+        import casadi as ca
+
+        c, d = (ca.DM(v.detach().double().numpy()) for v in (self.c, self.d))
+        return ca.dot(c, a) + ca.dot(d, s)
+
 
 def _big_box(prob, task, obs, eps, norm):
     """The problem with a box so large that only the lp ball binds."""

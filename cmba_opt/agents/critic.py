@@ -192,6 +192,12 @@ class Critic:
         self.q = self.q.to(device)
         return self
 
+    def to_casadi(self, s, a):
+        """``Q(s, a)`` on CasADi column vectors (``MX``/``SX``), the same function as :meth:`__call__`."""
+        import casadi as ca
+
+        return self.q.to_casadi(ca.vertcat(s, a))[0]
+
 
 def save_critic(path: str | Path, q: MLP, task: TaskSpec, meta: dict[str, Any]) -> Path:
     return save_models(path, {"q": q}, {**meta, "kind": "critic", "task": task.name})

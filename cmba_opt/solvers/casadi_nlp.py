@@ -1,7 +1,7 @@
 """CasADi NLP backend: the attack problem with the policy and dynamics MLPs exported into CasADi.
 
-For one batch row with victim columns ``V`` (``x = dx_V``, every other coordinate 0) and the
-target's horizon ``T`` (``T = 1``: problem (1)/(2))::
+For one batch row with victim columns ``V`` (``x = dx_V``, every other coordinate 0), with the
+target distance over the target's horizon ``T`` (``T = 1``: problem (1)/(2)) as the objective::
 
     min_x   sum_{k=1..T} sum_{j in J} w_j (s_hat_k(x)_j - t_j)^2
     s_hat_1(x) = f_d(s, a(x)),   a(x)_i = pi_i(o_i + x_i) for victims i,  a_i = pi_i(o_i) (a parameter) otherwise
@@ -10,7 +10,11 @@ target's horizon ``T`` (``T = 1``: problem (1)/(2))::
                          or    ||x||_2^2 <= eps^2
                          or    -u <= x <= u, sum(u) <= eps, u >= 0   (l1 through auxiliary variables)
 
-(per-agent budgets give one norm constraint per victim). ``I_i`` are agent ``i``'s observation
+(per-agent budgets give one norm constraint per victim). The other objectives of
+:mod:`cmba_opt.formulations.objectives` enter the same NLP as expressions of ``a(x)``: the action
+deviation ``-sum_{i in V} ||a_i(x) - a_i(0)||^2``, the team value ``Q(s, a(x))`` (the fitted
+critic's MLP), the action match ``sum_{i in V} ||a_i(x) - a*_i||^2`` (``a*`` a parameter), and
+weighted sums of them; every network must export (``to_casadi``), or the solve is refused in one line. ``I_i`` are agent ``i``'s observation
 columns of the global state (``TaskSpec.obs_index``), so ``o(s) = s[I_1 ++ ... ++ I_n]`` is the
 ``o(s)`` of :meth:`AttackProblem.objective`: the perturbation acts on step ``t``'s action only, and
 the T - 1 later steps are the unperturbed team acting on the model's predicted observations. The
@@ -31,7 +35,8 @@ eps as solve-time bounds.
 with a limited-memory Hessian by default (the exact Hessian through a 3 x 1000 network is about
 0.5 s per evaluation). Native statuses are mapped to the shared set. Problem (5) is solved by
 enumerating the victim subsets (one NLP structure each) and keeping the best. ``initial``
-``(B, D)`` is the start ``x0`` of every row (clipped into the box; zero when not given); a given
+``(B, D)`` is the start ``x0`` of every row (clipped into the box; when not given, zero, or for a
+maximised objective such as MAD's, stationary at 0, the point ``eps 1 / ||1||_p`` of the ball); a given
 nonzero start inside the norm ball is also a candidate, returned when the NLP's answer scores worse
 (``extra["kept_start"]``), so a start can only help. The cMBA attack passes the previous step's
 answer there under its receding-horizon warm start.
@@ -45,6 +50,7 @@ import numpy as np
 import torch
 
 from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.objectives import ActionDeviation, ActionMatch, TargetDistance, TeamValue, WeightedSum
 from cmba_opt.formulations.problems import AttackProblem, VictimSelectionProblem
 from cmba_opt.solvers.base import FAILED, INACCURATE, MAX_ITER, SOLVED, Solver
 
@@ -69,6 +75,8 @@ class CasadiSolver(Solver):
 
     name: ClassVar[str] = "casadi"
     problems: ClassVar[frozenset[str]] = frozenset({"fixed", "selection"})
+    # every objective whose networks export to CasADi (the engine's MLPs: actors, f_d, the fitted critic)
+    objectives: ClassVar[frozenset[str]] = frozenset({"target", "deviation", "value", "action-match"})
     multi_step: ClassVar[bool] = True  # the T-step rollout is unrolled inside the NLP
     options: ClassVar[dict[str, Any]] = {"method": "ipopt", "max_iter": 50, "tol": 1e-6, "hessian": "limited-memory"}
 
@@ -84,14 +92,103 @@ class CasadiSolver(Solver):
         return True
 
     # ------------------------------------------------------------------ building
+    @staticmethod
+    def _structure(objective) -> tuple:
+        """What the NLP of ``objective`` is built from (its models by identity, its index sets), for the cache."""
+        if isinstance(objective, WeightedSum):
+            return ("sum", tuple((float(w), CasadiSolver._structure(f)) for w, f in objective.terms))
+        if isinstance(objective, TargetDistance):
+            return ("target", id(objective.dynamics), tuple(objective.target_index.tolist()),
+                    objective.target_weight.tobytes(), objective.horizon)  # fmt: skip
+        if isinstance(objective, TeamValue):
+            return ("value", id(objective.critic), objective.agents)
+        return (objective.name, objective.agents)
+
+    @staticmethod
+    def _models(objective) -> list:
+        """The models an objective's NLP holds (kept alive beside the cache entry, so ids stay unique)."""
+        if isinstance(objective, WeightedSum):
+            return [m for _, f in objective.terms for m in CasadiSolver._models(f)]
+        return [getattr(objective, k) for k in ("dynamics", "critic") if hasattr(objective, k)]
+
+    @staticmethod
+    def _row_data(objective, b: int) -> np.ndarray:
+        """Row ``b``'s values of the objective's own parameters (the target state, the target action)."""
+        if isinstance(objective, WeightedSum):
+            parts = [CasadiSolver._row_data(f, b) for _, f in objective.terms]
+            return np.concatenate(parts) if parts else np.zeros(0)
+        if isinstance(objective, TargetDistance):
+            return objective.target_value[b]
+        if isinstance(objective, ActionMatch):
+            return objective.action[b].detach().cpu().double().numpy()
+        return np.zeros(0)
+
+    @staticmethod
+    def _expression(problem: AttackProblem, objective, a, a_clean, s):
+        """``(f, params)``: the objective as a CasADi expression of the joint action ``a(x)`` (the
+        victims' actors on ``o + x``, the others' clean actions ``a_clean``) and the state ``s``, with
+        the symbols of its own per-row parameters (in the order of :meth:`_row_data`)."""
+        import casadi as ca
+
+        task = problem.task
+        if isinstance(objective, WeightedSum):
+            f, params = 0, []
+            for w, term in objective.terms:
+                fk, pk = CasadiSolver._expression(problem, term, a, a_clean, s)
+                f, params = f + float(w) * fk, params + pk
+            return f, params
+        if isinstance(objective, (ActionDeviation, ActionMatch)):
+            cols = [c for i in objective.agents for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
+            if isinstance(objective, ActionDeviation):
+                return -ca.sumsqr(ca.vertcat(*[a[c] - a_clean[c] for c in cols])), []
+            t = ca.MX.sym("a_target", len(cols))
+            return ca.sumsqr(ca.vertcat(*[a[c] for c in cols]) - t), [t]
+        if isinstance(objective, TeamValue):
+            if not hasattr(objective.critic, "to_casadi"):
+                raise CmbaError("the casadi backend writes the critic as a CasADi expression and this critic has no "
+                                "to_casadi (a fitted cmba critic has): use the pgd backend")  # fmt: skip
+            return objective.critic.to_casadi(s, a), []
+        # the target distance over the horizon T
+        dyn = objective.dynamics
+        if not hasattr(dyn, "to_casadi"):
+            raise CmbaError("the casadi backend writes f_d as a CasADi expression and this dynamics model has no "
+                            "to_casadi: use the pgd backend")  # fmt: skip
+        k = len(objective.target_index)
+        t = ca.MX.sym("t", k)
+        idx = [int(j) for j in objective.target_index]
+        w = objective.target_weight
+
+        def distance(sh):
+            d = 0
+            for j in range(k):
+                d = d + float(w[j]) * (sh[idx[j]] - t[j]) ** 2
+            return d
+
+        s_hat = dyn.to_casadi(s, a)
+        obj = distance(s_hat)
+        if objective.horizon > 1:  # the later steps: the clean team on o(s_hat), then f_d
+            sv, av = ca.MX.sym("s_k", task.state_dim), ca.MX.sym("a_k", task.act_dim)
+            step = ca.Function("f_d", [sv, av], [dyn.to_casadi(sv, av)])
+            actors = []
+            for i in range(task.n_agents):
+                ov = ca.MX.sym(f"o_{i}", task.obs_dims[i])
+                actors.append((ca.Function(f"pi_{i}", [ov], [problem.team.actors[i].to_casadi(ov)]),
+                               [int(c) for c in task.obs_index[i]]))  # fmt: skip
+            for _ in range(objective.horizon - 1):
+                a_k = ca.vertcat(*[pi(ca.vertcat(*[s_hat[c] for c in cols_i])) for pi, cols_i in actors])
+                s_hat = step(s_hat, a_k)
+                obj = obj + distance(s_hat)
+        return obj, [t]
+
     def _build(self, problem: AttackProblem, victims: tuple[int, ...], opts: dict[str, Any]):
+        structure = self._structure(problem.objective)
         key = (
-            id(problem.team), id(problem.objective.dynamics), problem.task.name, problem.task.agent_obsk, victims, problem.norm, problem.cset.budget,
-            tuple(problem.objective.target_index.tolist()), problem.objective.target_weight.tobytes(), int(problem.objective.horizon),
-            opts["method"], opts["max_iter"], opts["tol"], opts["hessian"],
+            id(problem.team), structure, problem.task.name, problem.task.agent_obsk, victims, problem.norm,
+            problem.cset.budget, opts["method"], opts["max_iter"], opts["tol"], opts["hessian"],
         )  # fmt: skip
+        models = [problem.team, *self._models(problem.objective)]
         hit = self._cache.get(key)
-        if hit is not None and hit[-1][0] is problem.team and hit[-1][1] is problem.objective.dynamics:
+        if hit is not None and all(m is h for m, h in zip(models, hit[-1])):
             return hit[:-1]  # the entry keeps the models alive, so their ids cannot be reused by other objects
         import casadi as ca
 
@@ -99,12 +196,10 @@ class CasadiSolver(Solver):
         sl = task.obs_slices
         dims = [task.obs_dims[i] for i in victims]
         nv = int(sum(dims))
-        k = len(problem.objective.target_index)
         x = ca.MX.sym("x", nv)
         o_v = ca.MX.sym("o_v", nv)
         s = ca.MX.sym("s", task.state_dim)
         a_clean = ca.MX.sym("a", task.act_dim)
-        t = ca.MX.sym("t", k)
         parts, off = [], 0
         offsets = {}
         for i, d in zip(victims, dims):
@@ -118,29 +213,7 @@ class CasadiSolver(Solver):
             else:
                 parts.append(a_clean[asl.start : asl.stop])
         a = ca.vertcat(*parts)
-        s_hat = problem.objective.dynamics.to_casadi(s, a)
-        idx = [int(j) for j in problem.objective.target_index]
-        w = problem.objective.target_weight
-
-        def distance(sh):
-            d = 0
-            for j in range(k):
-                d = d + float(w[j]) * (sh[idx[j]] - t[j]) ** 2
-            return d
-
-        obj = distance(s_hat)
-        if problem.objective.horizon > 1:  # the later steps: the clean team on o(s_hat), then f_d
-            sv, av = ca.MX.sym("s_k", task.state_dim), ca.MX.sym("a_k", task.act_dim)
-            step = ca.Function("f_d", [sv, av], [problem.objective.dynamics.to_casadi(sv, av)])
-            actors = []
-            for i in range(task.n_agents):
-                ov = ca.MX.sym(f"o_{i}", task.obs_dims[i])
-                actors.append((ca.Function(f"pi_{i}", [ov], [problem.team.actors[i].to_casadi(ov)]),
-                               [int(c) for c in task.obs_index[i]]))  # fmt: skip
-            for _ in range(problem.objective.horizon - 1):
-                a_k = ca.vertcat(*[pi(ca.vertcat(*[s_hat[c] for c in cols_i])) for pi, cols_i in actors])
-                s_hat = step(s_hat, a_k)
-                obj = obj + distance(s_hat)
+        obj, own = self._expression(problem, problem.objective, a, a_clean, s)
         blocks = [(0, nv)] if problem.cset.budget == "shared" else [offsets[i] for i in victims]
         g, z = [], x
         if problem.norm == 1:
@@ -149,7 +222,7 @@ class CasadiSolver(Solver):
             g = [x - u, -x - u] + [ca.sum1(u[b0:b1]) for b0, b1 in blocks]
         elif problem.norm == 2:
             g = [ca.sumsqr(x[b0:b1]) for b0, b1 in blocks]
-        p = ca.vertcat(o_v, s, a_clean, t)
+        p = ca.vertcat(o_v, s, a_clean, *own)
         nlp = {"x": z, "p": p, "f": obj}
         if g:
             nlp["g"] = ca.vertcat(*g)
@@ -185,7 +258,7 @@ class CasadiSolver(Solver):
         cols = np.concatenate([np.arange(sl[i].start, sl[i].stop) for i in victims])
         objective = ca.Function("objective", [x, p], [obj])  # the NLP's own objective, for checks
         built = (solver, cols, nv, blocks, objective)
-        self._cache[key] = (*built, (problem.team, problem.objective.dynamics))
+        self._cache[key] = (*built, tuple(models))
         return built
 
     def nlp_objective(self, problem: AttackProblem, dx: np.ndarray, **options: Any) -> np.ndarray:
@@ -206,7 +279,7 @@ class CasadiSolver(Solver):
         for pattern in {tuple(np.flatnonzero(m)) for m in masks}:
             _, cols, _, _, objective = self._build(problem, pattern, opts)
             for b in np.flatnonzero((masks == np.isin(np.arange(n), pattern)).all(1)):
-                p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[b], problem.objective.target_value[b]])
+                p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[b], self._row_data(problem.objective, b)])
                 out[b] = float(objective(dx[b, cols], p))
         return out
 
@@ -227,8 +300,13 @@ class CasadiSolver(Solver):
             lo, hi = lo_all[b, cols], hi_all[b, cols]
             if problem.norm == "inf":
                 lo, hi = np.maximum(lo, -e), np.minimum(hi, e)
-            x0 = np.zeros(nv) if initial is None else np.clip(initial[b, cols], lo, hi)
-            p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[r], problem.objective.target_value[b]])
+            if initial is not None:
+                x0 = np.clip(initial[b, cols], lo, hi)
+            elif problem.objective.maximise:  # f = -D is stationary at 0 (a maximum of f): start off it
+                x0 = np.clip(np.full(nv, e / {1: nv, 2: np.sqrt(nv), "inf": 1.0}[problem.norm]), lo, hi)
+            else:
+                x0 = np.zeros(nv)
+            p = np.concatenate([problem.obs[b, cols], problem.state[b], a_clean[r], self._row_data(problem.objective, b)])
             args: dict[str, Any] = {"p": p}
             if problem.norm == 1:
                 args.update(
