@@ -46,7 +46,8 @@ def main() -> None:
         mad = make_attack("mad", task, eps=args.eps, victims=(v,), team=team)
         step = mad.perturb(obs, st, np.random.default_rng(0))
         f0, f_mad = p.clean_value(), p.value(step.dx)
-        dev_c = mad.deviation(obs, torch.as_tensor(sol.dx)).double().numpy()
+        pm = mad.problem(obs, st)
+        dev_c = pm.objective.quantity(pm.value(sol.dx))
         print(f"| {task.name} | {args.eps:g} | {v} | {np.sum(f0 - sol.objective):.4g} | {np.sum(f0 - f_mad):.4g} | "
               f"{np.mean(f_mad > f0):.2f} | {dev_c.mean():.3f} | {step.objective.mean():.3f} |")  # fmt: skip
 

@@ -10,6 +10,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from cmba_opt.errors import CmbaError
 
@@ -63,8 +64,9 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
-def _solver_options(text: str | None) -> str | dict | None:
-    """``--solver-options``: a preset name (:data:`cmba_opt.solvers.presets.PRESETS`) or a JSON object."""
+def _preset_or_json(text: str | None, flag: str, example: str) -> str | dict | None:
+    """A ``--solver-options`` / ``--attack-options`` value: a pgd preset name
+    (:data:`cmba_opt.solvers.presets.PRESETS`) or a JSON object."""
     from cmba_opt.solvers.presets import PRESETS
 
     if not text:
@@ -74,35 +76,40 @@ def _solver_options(text: str | None) -> str | dict | None:
     try:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise CmbaError(f"--solver-options is neither a preset ({', '.join(PRESETS)}) nor JSON ({exc.msg}); "
-                        'e.g. paper or \'{"preset": "default", "restarts": 64}\'') from None  # fmt: skip
+        raise CmbaError(f"{flag} is neither a preset ({', '.join(PRESETS)}) nor JSON ({exc.msg}); e.g. {example}") from None
     if not isinstance(value, dict):
-        raise CmbaError(f"--solver-options must be a preset name or a JSON object, got {text!r}")
+        raise CmbaError(f"{flag} must be a preset name or a JSON object, got {text!r}")
     return value
+
+
+def _solver_options(text: str | None) -> str | dict | None:
+    return _preset_or_json(text, "--solver-options", 'paper or \'{"preset": "default", "restarts": 64}\'')
+
+
+def _attack_settings(args: argparse.Namespace, victims: tuple[int, ...]) -> dict[str, Any]:
+    """The :class:`~cmba_opt.attacks.AttackSettings` of ``cmba evaluate``'s flags."""
+    from cmba_opt.formulations.sets import check_eps, parse_norm
+
+    return {"eps": check_eps(args.eps), "norm": parse_norm(args.norm), "victims": victims, "budget": args.budget,
+            "solver": args.solver, "selection": args.selection, "n_victims": args.n_victims,
+            "solver_options": _solver_options(args.solver_options),
+            "attack_options": _preset_or_json(args.attack_options, "--attack-options", 'mad or \'{"restarts": 16}\''),
+            "target": args.target, "horizon": args.horizon, "fraction": args.fraction, "timing": args.timing}  # fmt: skip
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from cmba_opt.agents import load_agents
-    from cmba_opt.attacks import make_attack
+    from cmba_opt.attacks import load_models, make_attack
     from cmba_opt.evaluation import evaluate
-    from cmba_opt.formulations import check_eps, parse_norm
     from cmba_opt.tasks import get_task
 
     task = get_task(args.task, agent_obsk=args.obsk)
-    eps = check_eps(args.eps)
-    norm = parse_norm(args.norm)
     victims = task.check_victims(_victims(args.victims))
+    settings = _attack_settings(args, victims)
     team = load_agents(args.agents, task, seed=args.seed, device=args.device)
-    dynamics = None
-    if args.attack == "cmba":
-        from cmba_opt.dynamics import load_dynamics
-
-        dynamics = load_dynamics(args.dynamics, task, device=args.device)
-    solver_options = _solver_options(args.solver_options)
-    attack = make_attack(args.attack, task, eps=eps, norm=norm, victims=victims, budget=args.budget, team=team,
-                         dynamics=dynamics, solver=args.solver, selection=args.selection, n_victims=args.n_victims,
-                         solver_options=solver_options, adversary=args.adversary, critic=args.critic, target=args.target,
-                         horizon=args.horizon, fraction=args.fraction, timing=args.timing)  # fmt: skip
+    models = load_models(args.attack, task, team=team, dynamics=args.dynamics, critic=args.critic,
+                         adversary=args.adversary, victims=victims, device=args.device)  # fmt: skip
+    attack = make_attack(args.attack, task, **models, **settings)
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)
     res = evaluate(
@@ -311,7 +318,7 @@ def cmd_dynamics_report(args: argparse.Namespace) -> int:
 def cmd_gap(args: argparse.Namespace) -> int:
     from cmba_opt.agents import load_agents
     from cmba_opt.dynamics import load_dynamics
-    from cmba_opt.experiments.gap import run_gap
+    from cmba_opt.experiments.gap import GAP_OBJECTIVES, run_gap
     from cmba_opt.formulations import check_eps, parse_norm
     from cmba_opt.tasks import get_task
 
@@ -321,17 +328,32 @@ def cmd_gap(args: argparse.Namespace) -> int:
         options = json.loads(args.options) if args.options else {}
     except json.JSONDecodeError as exc:
         raise CmbaError(f"--options is not JSON ({exc.msg}); e.g. '{{\"pgd\": {{\"steps\": 30}}}}'") from None
+    if args.objective not in GAP_OBJECTIVES:
+        raise CmbaError(f"--objective {args.objective!r} is not one of {', '.join(GAP_OBJECTIVES)}")
     team = load_agents(args.agents, task, device=args.device)
-    dyn = load_dynamics(args.dynamics, task, device=args.device)
+    dyn = load_dynamics(args.dynamics, task, device=args.device) if args.objective == "target" else None
+    critic = adversary = None
+    if args.objective == "value":
+        from cmba_opt.agents.critic import check_critic_team, load_critic
+
+        critic = load_critic(args.critic, task)
+        check_critic_team(critic, team)
+    if args.objective == "action-match":
+        from cmba_opt.agents.adversary import load_adversary
+
+        adversary = load_adversary(args.adversary, task, agent=int(args.victims.split(",")[0]))
     backends = args.backends.split(",") if args.backends else None
     out = run_gap(task, team, dyn, states=args.states, eps=eps, norm=norm, victims=args.victims, seed=args.seed,
                   backends=backends, options=options, reference=not args.no_reference,
-                  certify=_certify_options(args))  # fmt: skip
+                  certify=_certify_options(args), objective=args.objective, critic=critic,
+                  adversary=adversary)  # fmt: skip
     if args.json:
         print(json.dumps(out, default=_plain))
         return 0
-    print(f"{task.name}: {out['states']} states, {out['problem']} problem, victims {out['victims']}, "
-          f"norm {out['norm']}, eps {out['eps']:g}; median best decrease {100 * out['median_relative_decrease']:.3g}% of the clean objective")
+    print(f"{task.name}: {out['states']} states, {out['problem']} problem, objective {out['objective']['objective']}, "
+          f"victims {out['victims']}, norm {out['norm']}, eps {out['eps']:g}"
+          + (f"; median best decrease {100 * out['median_relative_decrease']:.3g}% of the clean objective"
+             if out["objective"]["objective"] == "target" else ""))  # the others' clean value may be 0
     # a pgd entry names the preset it ran where the name does not say it (pgd: the task's default)
     rows = [{"backend": f"{k} ({v['preset']})" if v.get("preset") and k != f"pgd:{v['preset']}" else k, **v}
             for k, v in out["backends"].items()]  # fmt: skip
@@ -471,24 +493,22 @@ def _device_parent() -> argparse.ArgumentParser:
     return d
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="cmba", description="Model-based adversarial attacks on cooperative multi-agent MuJoCo agents.")
-    device = _device_parent()
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: small batches, two jobs side by side)")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
+def _add_tasks(sub, device: argparse.ArgumentParser) -> None:
     t = sub.add_parser("tasks", help="list tasks with agents, observation/action sizes and target")
     t.add_argument("task", nargs="*", help="task names (default: the four paper tasks)")
     t.add_argument("--obsk", type=int, default=1, help="agent_obsk: observed neighbour depth (default 1)")
     t.add_argument("--json", action="store_true")
     t.set_defaults(func=cmd_tasks)
 
+
+def _add_evaluate(sub, device: argparse.ArgumentParser) -> None:
+    from cmba_opt.attacks.registry import ATTACKS
+
     e = sub.add_parser("evaluate", parents=[device], help="run episodes under an attack and report returns and budget use")
     e.add_argument("--task", required=True)
     e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint | DIR of TorchScript "
                    "agent_{i}.pt | PATTERN with {i} | package.module:function (default zoo)")
-    e.add_argument("--attack", default="none",
-                   help="none | uniform | gaussian | uniform-raw | gaussian-raw | cmba | adversarial-policy | mad | critic")
+    e.add_argument("--attack", default="none", help=" | ".join(ATTACKS))
     e.add_argument("--solver", default="pgd", help="cmba solver backend: pgd | casadi | miqp (default pgd)")
     e.add_argument("--selection", default="fixed", help="cmba victim selection: fixed | random | greedy | learned | exact")
     e.add_argument("--n-victims", type=int, default=None, help="victims per step for random/greedy/learned/exact")
@@ -508,8 +528,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--obsk", type=int, default=1)
     e.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     e.add_argument("--no-progress", action="store_true")
-    e.add_argument("--target", default="paper",
-                   help="cmba target state: paper (Appendix A), data (cMBA-D's failure state) or KEY=VALUE pairs, KEY a state index or a name "
+    e.add_argument("--attack-options", default=None,
+                   help="mad, critic, adversarial-policy: their search, a pgd preset (mad, critic, action-match, "
+                        'reference, ...) or overrides of the family\'s preset as JSON, e.g. {"restarts": 16}')
+    e.add_argument("--target", default=None,
+                   help="cmba target state (default paper): paper (Appendix A), data (cMBA-D's failure state) or KEY=VALUE pairs, KEY a state index or a name "
                         "of `cmba tasks`, e.g. 8=0 or torso_angle=3.14")
     e.add_argument("--horizon", type=int, default=1,
                    help="cmba: predicted steps the target distance is summed over (default 1, the paper's; pgd or casadi; "
@@ -517,12 +540,15 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--adversary", default="zoo", help="adversarial-policy attack: zoo | PATH of an adversary")
     e.add_argument("--critic", default="zoo", help="critic attack: zoo | PATH of a critic made by `cmba fit-critic`")
     e.add_argument("--fraction", type=float, default=None,
-                   help="cmba: attack only this fraction of each episode's steps, chosen online by the predicted "
-                        "decrease (the timed attack; default: every step)")
+                   help="cmba, mad, critic, adversarial-policy: attack only this fraction of each episode's steps, "
+                        "chosen online by the predicted decrease of the attack's objective (the timed attack; default: "
+                        "every step)")
     e.add_argument("--timing", default="decrease", choices=("decrease", "random"),
                    help="with --fraction: choose the steps by the predicted decrease, or at random (the baseline)")
     e.set_defaults(func=cmd_evaluate)
 
+
+def _add_bounds(sub, device: argparse.ArgumentParser) -> None:
     b = sub.add_parser("bounds", help="derive a task's observation box from rollouts")
     b.add_argument("--task", required=True)
     b.add_argument("--steps", type=int, default=20000)
@@ -530,6 +556,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--write", action="store_true", help="write cmba_opt/data/bounds/<task>.json")
     b.set_defaults(func=cmd_bounds)
 
+
+def _add_train_agents(sub, device: argparse.ArgumentParser) -> None:
     tr = sub.add_parser("train-agents", parents=[device], help="train c-MARL agents with MADDPG (TD3 refinements)")
     tr.add_argument("--task", required=True)
     tr.add_argument("--steps", type=int, default=1_000_000)
@@ -543,6 +571,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-progress", action="store_true")
     tr.set_defaults(func=cmd_train_agents)
 
+
+def _add_train_adversary(sub, device: argparse.ArgumentParser) -> None:
     ta = sub.add_parser("train-adversary", parents=[device], help="train an adversarial policy for one agent's seat (Lin et al. 2020)")
     ta.add_argument("--task", required=True)
     ta.add_argument("--agent", type=int, default=0, help="the seat the adversary takes (default 0)")
@@ -558,6 +588,8 @@ def build_parser() -> argparse.ArgumentParser:
     ta.add_argument("--no-progress", action="store_true")
     ta.set_defaults(func=cmd_train_adversary)
 
+
+def _add_collect(sub, device: argparse.ArgumentParser) -> None:
     c = sub.add_parser("collect", parents=[device], help="collect transitions for the dynamics model (Algorithm 2)")
     c.add_argument("--task", required=True)
     c.add_argument("--policy", default="zoo", help="zoo | random | PATH of a team checkpoint")
@@ -568,6 +600,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=cmd_collect)
 
+
+def _add_fit_critic(sub, device: argparse.ArgumentParser) -> None:
     fc = sub.add_parser("fit-critic", help="fit the Q-function of the frozen team (the critic attack's critic)")
     fc.add_argument("--task", required=True)
     fc.add_argument("--agents", default="zoo", help="zoo | PATH of a team checkpoint (default zoo)")
@@ -580,6 +614,8 @@ def build_parser() -> argparse.ArgumentParser:
     fc.add_argument("--no-progress", action="store_true")
     fc.set_defaults(func=cmd_fit_critic)
 
+
+def _add_failure_state(sub, device: argparse.ArgumentParser) -> None:
     fs = sub.add_parser("failure-state", help="derive cMBA-D's data-driven failure state (--target data) from rollouts")
     fs.add_argument("--task", required=True)
     fs.add_argument("--episodes", type=int, default=16, help="episodes per observation-noise level (default 16)")
@@ -588,6 +624,8 @@ def build_parser() -> argparse.ArgumentParser:
     fs.add_argument("--write", action="store_true", help="write cmba_opt/data/failure/<task>.json")
     fs.set_defaults(func=cmd_failure_state)
 
+
+def _add_train_dynamics(sub, device: argparse.ArgumentParser) -> None:
     d = sub.add_parser("train-dynamics", parents=[device], help="fit the dynamics model f_d on collected transitions")
     d.add_argument("--task", required=True)
     d.add_argument("--data", nargs="+", required=True, help="one or more directories made by `cmba collect`")
@@ -606,6 +644,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-progress", action="store_true")
     d.set_defaults(func=cmd_train_dynamics)
 
+
+def _add_dynamics_report(sub, device: argparse.ArgumentParser) -> None:
     r = sub.add_parser("dynamics-report", parents=[device], help="test error of a dynamics model next to the persistence baseline")
     r.add_argument("--task", required=True)
     r.add_argument("--dynamics", default="zoo", help="zoo | PATH")
@@ -614,6 +654,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_dynamics_report)
 
+
+def _add_gap(sub, device: argparse.ArgumentParser) -> None:
     g = sub.add_parser("gap", parents=[device], help="optimality gaps of the solver backends on real states")
     g.add_argument("--task", required=True)
     g.add_argument("--states", type=int, default=200)
@@ -622,6 +664,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--victims", default="0", help="agent indices (0,2) for problem (1), or choose:K for problem (5)")
     g.add_argument("--agents", default="zoo")
     g.add_argument("--dynamics", default="zoo")
+    g.add_argument("--objective", default="target",
+                   help="the attack family's objective: target (cMBA, problem (1)), deviation (MAD), value (the "
+                        "critic attack), action-match (Lin et al.); pgd runs the family's preset")
+    g.add_argument("--critic", default="zoo", help="the critic of --objective value")
+    g.add_argument("--adversary", default="zoo", help="the adversary of --objective action-match")
     g.add_argument("--backends", default=None,
                    help="comma-separated; pgd takes a preset as pgd:NAME (default: pgd, pgd:paper, casadi, miqp)")
     g.add_argument("--no-reference", action="store_true", help="skip the reference solve (shares are then against the best backend)")
@@ -635,6 +682,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--certify-milp-time", type=float, default=5.0, help="seconds per MILP of an action's range")
     g.set_defaults(func=cmd_gap)
 
+
+def _add_sweep(sub, device: argparse.ArgumentParser) -> None:
     sw = sub.add_parser("sweep", parents=[device], help="run a TOML sweep spec into a SQLite results store (resumable)")
     sw.add_argument("spec")
     sw.add_argument("--db", default="results.sqlite")
@@ -646,6 +695,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--no-progress", action="store_true")
     sw.set_defaults(func=cmd_sweep)
 
+
+def _add_reproduce(sub, device: argparse.ArgumentParser) -> None:
     from cmba_opt.report.reproduce import NAMES
 
     rp = sub.add_parser("reproduce", parents=[device], help="run one of the paper's experiments into the store and write its report")
@@ -666,6 +717,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=cmd_reproduce)
 
+
+def _add_report(sub, device: argparse.ArgumentParser) -> None:
     rr = sub.add_parser("report", parents=[device], help="how robust is a team? attacks over an eps grid into a Markdown + PNG report")
     rr.add_argument("--task", required=True)
     rr.add_argument("--agents", default="zoo", help="zoo | PATH | DIR of TorchScript agent_{i}.pt | PATTERN with {i} | "
@@ -686,10 +739,37 @@ def build_parser() -> argparse.ArgumentParser:
     rr.add_argument("--no-progress", action="store_true")
     rr.set_defaults(func=cmd_report)
 
+
+def _add_export(sub, device: argparse.ArgumentParser) -> None:
     ex = sub.add_parser("export", help="export a results store to CSV")
     ex.add_argument("--db", required=True)
     ex.add_argument("--csv", required=True)
     ex.set_defaults(func=cmd_export)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cmba", description="Model-based adversarial attacks on cooperative multi-agent MuJoCo agents.")
+    device = _device_parent()
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: small batches, two jobs side by side)")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for add in (
+        _add_tasks,
+        _add_evaluate,
+        _add_bounds,
+        _add_train_agents,
+        _add_train_adversary,
+        _add_collect,
+        _add_fit_critic,
+        _add_failure_state,
+        _add_train_dynamics,
+        _add_dynamics_report,
+        _add_gap,
+        _add_sweep,
+        _add_reproduce,
+        _add_report,
+        _add_export,
+    ):
+        add(sub, device)
     return p
 
 

@@ -15,7 +15,7 @@ from cmba_opt.agents.maddpg import TrainConfig
 from cmba_opt.agents.replay import ReplayBuffer
 from cmba_opt.agents.team import make_actor
 from cmba_opt.agents.zoo import ZOO_DIR
-from cmba_opt.attacks import ATTACKS, make_attack, victim_mask
+from cmba_opt.attacks import ATTACKS, load_models, make_attack, victim_mask
 from cmba_opt.cli import main
 from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
@@ -35,9 +35,10 @@ SMALL = dict(
     checkpoint_every=500,
     eval_episodes=1,
 )
-# what the sweep passes to make_attack for every attack (dynamics and the cmba solver options are not ours)
-SWEEP_KW = dict(budget="shared", dynamics=None, solver="pgd", selection="fixed", n_victims=None,
-                solver_options={"init": "sign", "step": 10.0})  # fmt: skip
+def _attack(task, team, victims=(0,), **settings):
+    """Lin et al.'s attack with the zoo adversary of the victim's seat (loaded as the CLI and the sweep do)."""
+    return make_attack("adversarial-policy", task, **load_models("adversarial-policy", task, team=team, victims=victims),
+                       victims=victims, **settings)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -85,13 +86,18 @@ def test_missing_or_mismatched_adversary_is_a_clear_error(tmp_path, ant):
     with pytest.raises(CmbaError, match="agent 0's seat"):
         load_adversary("zoo", task, agent=1)
     with pytest.raises(CmbaError, match="agent 0's seat"):
-        make_attack("adversarial-policy", task, eps=0.1, victims=(1,), team=team)
+        _attack(task, team, victims=(1,), eps=0.1)  # the zoo has no adversary for agent 1's seat
+    adv = load_adversary("zoo", task, agent=0)
+    with pytest.raises(CmbaError, match="agent 0"):
+        make_attack("adversarial-policy", task, eps=0.1, victims=(1,), team=team, adversary=adv)
     with pytest.raises(CmbaError, match="exactly one victim"):
-        make_attack("adversarial-policy", task, eps=0.1, victims=(0, 1), team=team)
+        make_attack("adversarial-policy", task, eps=0.1, victims=(0, 1), team=team, adversary=adv)
+    with pytest.raises(CmbaError, match="exactly one victim"):
+        load_models("adversarial-policy", task, team=team, victims=(0, 1))
     with pytest.raises(CmbaError, match="needs the team"):
         make_attack("adversarial-policy", task, eps=0.1, victims=(0,))
     with pytest.raises(CmbaError, match="no option 'bogus'"):
-        make_attack("adversarial-policy", task, eps=0.1, victims=(0,), team=team, attack_options={"bogus": 1})
+        _attack(task, team, eps=0.1, attack_options={"bogus": 1})
     assert "adversarial-policy" in ATTACKS
 
 
@@ -99,7 +105,7 @@ def test_missing_or_mismatched_adversary_is_a_clear_error(tmp_path, ant):
 @pytest.mark.parametrize("norm, eps", [("inf", 0.1), (1, 0.5), (2, 0.2)])
 def test_attack_is_feasible_and_leaves_non_victims_alone(ant, norm, eps):
     task, team = ant
-    attack = make_attack("adversarial-policy", task, eps=eps, norm=norm, victims=(0,), team=team, **SWEEP_KW)
+    attack = _attack(task, team, eps=eps, norm=norm, budget="shared")
     res = evaluate(task, team, attack, episodes=2, max_steps=30, record=True)
     s = res.summary()
     assert s["max_budget_violation"] <= 1e-9 and s["steps_over_budget"] == 0
@@ -123,8 +129,7 @@ def test_every_iterate_is_projected(ant, monkeypatch, norm, eps):
     task, team = ant
     obs = _states(task, team, n_steps=5)
     K = 7
-    attack = make_attack("adversarial-policy", task, eps=eps, norm=norm, victims=(0,), team=team,
-                         attack_options={"steps": K})  # fmt: skip
+    attack = _attack(task, team, eps=eps, norm=norm, attack_options={"steps": K})
     iterates = []
     real = ConstraintSet.project
 
@@ -164,7 +169,7 @@ def test_same_seed_same_result():
     team = load_agents("zoo", task)
     runs = []
     for _ in range(2):
-        attack = make_attack("adversarial-policy", task, eps=0.1, victims=(0,), team=team)
+        attack = _attack(task, team, eps=0.1)
         runs.append(evaluate(task, team, attack, episodes=2, max_steps=30, seed=3))
     np.testing.assert_array_equal(runs[0].returns, runs[1].returns)
     np.testing.assert_array_equal(runs[0].objective, runs[1].objective)

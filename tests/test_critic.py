@@ -14,7 +14,7 @@ import torch
 
 from cmba_opt.agents import load_agents
 from cmba_opt.agents.critic import collect, critic_report, discounted_returns, fit, load_critic
-from cmba_opt.attacks import make_attack
+from cmba_opt.attacks import load_models, make_attack
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.gap import sample_states
 from cmba_opt.tasks import get_task
@@ -57,7 +57,7 @@ def test_critic_attack_is_feasible_and_lowers_q_more_than_noise(norm, eps):
     task = get_task(TASK)
     team = load_agents("zoo", task)
     obs, st = sample_states(task, team, 32, seed=0, episodes=1)
-    attack = make_attack("critic", task, eps=eps, norm=norm, victims=(0,), team=team)
+    attack = make_attack("critic", task, eps=eps, norm=norm, victims=(0,), team=team, critic=load_critic("zoo", task))
     step = attack.perturb(obs, st, np.random.default_rng(0))
     cset = attack.constraint_set(obs, step.victims)
     assert bool(cset.is_feasible(torch.as_tensor(step.dx)).all())
@@ -75,11 +75,15 @@ def test_critic_attack_bad_input():
     task = get_task(TASK)
     team = load_agents("zoo", task)
     with pytest.raises(CmbaError, match="critic has no option 'stepz'"):
-        make_attack("critic", task, eps=0.1, team=team, attack_options={"stepz": 1})
+        make_attack("critic", task, eps=0.1, team=team, critic=load_critic("zoo", task), attack_options={"stepz": 1})
     with pytest.raises(CmbaError, match="needs the team"):
         make_attack("critic", task, eps=0.1)
+    with pytest.raises(CmbaError, match="needs the critic"):
+        make_attack("critic", task, eps=0.1, team=team)
+    with pytest.raises(CmbaError, match="takes a loaded critic, not the spec 'zoo'"):
+        make_attack("critic", task, eps=0.1, team=team, critic="zoo")
     with pytest.raises(CmbaError, match="neither 'zoo' nor an existing checkpoint"):
-        make_attack("critic", task, eps=0.1, team=team, critic="/nonexistent/critic")
+        load_models("critic", task, team=team, critic="/nonexistent/critic")
 
 
 def test_cli_evaluate_critic_and_a_missing_critic():
@@ -95,4 +99,4 @@ def test_cli_evaluate_critic_and_a_missing_critic():
 def test_critic_of_another_team_is_refused():
     task = get_task(TASK)
     with pytest.raises(CmbaError, match="fitted for another team"):
-        make_attack("critic", task, eps=0.1, team=load_agents("random", task))
+        make_attack("critic", task, eps=0.1, team=load_agents("random", task), critic=load_critic("zoo", task))

@@ -22,7 +22,8 @@ import torch
 from pettingzoo import ParallelEnv
 
 from cmba_opt.agents import export_torchscript, load_agents
-from cmba_opt.attacks import make_attack
+from cmba_opt.agents.adversary import load_adversary
+from cmba_opt.attacks import load_models, make_attack
 from cmba_opt.cli import main
 from cmba_opt.dynamics import load_dynamics
 from cmba_opt.errors import CmbaError
@@ -138,7 +139,8 @@ ALL_ATTACKS = [("uniform", {}), ("gaussian", {}), ("cmba", {"solver_options": "p
 def test_factory_team_runs_every_attack_like_the_zoo_team(name, kw):
     task = get_task(HC)
     seq, zoo, dyn = load_agents(FACTORY, task), load_agents("zoo", task), load_dynamics("zoo", task)
-    res = [evaluate(task, team, make_attack(name, task, eps=0.1, victims=(0,), team=team, dynamics=dyn, **kw),
+    res = [evaluate(task, team, make_attack(name, task, eps=0.1, victims=(0,), **{**load_models(name, task, team=team),
+                                                                                  "dynamics": dyn}, **kw),
                     episodes=2, seed=0, max_steps=8).returns for team in (seq, zoo)]  # fmt: skip
     np.testing.assert_allclose(res[0], res[1], **EPISODE_RETURN)
 
@@ -170,7 +172,7 @@ def test_detached_policy_gets_noise_attacks_and_a_clear_error_for_gradient_ones(
     with pytest.raises(CmbaError, match="needs differentiable torch actors"):
         evaluate(task, det, make_attack("cmba", task, eps=0.1, team=det, dynamics=dyn), episodes=1, max_steps=2)
     with pytest.raises(CmbaError, match="descending the victim's policy"):
-        make_attack("adversarial-policy", task, eps=0.1, team=det)
+        make_attack("adversarial-policy", task, eps=0.1, team=det, adversary=load_adversary("zoo", task))
     with pytest.raises(CmbaError, match="MAD ascends the victims' policies"):
         make_attack("mad", task, eps=0.1, team=det)
     rc = main(["evaluate", "--task", HC, "--agents", DETACHED, "--attack", "cmba", "--episodes", "1", "--max-steps",

@@ -80,6 +80,7 @@ def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(n
     the default preset and Ant-4x2's timed-attack curve are reported cell by cell in the docs."""
     from pathlib import Path
 
+    from cmba_opt.attacks import code_marker
     from cmba_opt.experiments.sweep import cells
 
     store = ResultStore(Path(__file__).parents[1] / "docs" / "results" / "store.sqlite")
@@ -90,6 +91,10 @@ def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(n
     want = spec(name, **kw)
     assert len(got) == len(cells(want))
     assert all(len(r["returns"]) == want["sweep"]["episodes"] for r in got)
+    # every figure the docs quote comes from cells of the current code (a family's version is bumped by
+    # any change that moves its numbers: then this fails until the quoted cells are recomputed)
+    stale = [(r["task"], r["label"], r["eps"], r["code"]) for r in got if r["code"] != [code_marker(r["attack"])]]
+    assert not stale, f"{len(stale)} cells of {name} were computed by other code, e.g. {stale[0]}"
 
 
 def test_the_64_episode_replicate_reads_each_cells_first_16_episodes():

@@ -208,9 +208,9 @@ def test_csv_export_names_each_cells_target_and_horizon(tmp_path):
                    ("cmba", "paper", "3", "2"), ("uniform", "", "", "2")]  # fmt: skip
 
 
-def test_a_version_1_store_gains_the_attacked_fraction_and_keeps_its_rows(tmp_path):
-    """Schema 2 added attacked_fraction: a store written before it opens, its rows read back as they
-    were (attacked_fraction NULL), and new rows store the column."""
+def test_a_version_1_store_gains_the_new_columns_and_keeps_its_rows(tmp_path):
+    """Schema 2 added attacked_fraction, schema 3 the code marker: a store written before them opens,
+    its rows read back as they were (the new columns NULL), and new rows store them."""
     path = tmp_path / "v1.sqlite"
     con = sqlite3.connect(path)
     con.execute("""CREATE TABLE episodes (config_hash TEXT NOT NULL, episode INTEGER NOT NULL, config TEXT NOT NULL,
@@ -225,13 +225,14 @@ def test_a_version_1_store_gains_the_attacked_fraction_and_keeps_its_rows(tmp_pa
     con.close()
     store = ResultStore(path)
     (old,) = store.rows("WHERE config_hash = 'old'")
-    assert old["return"] == 12.5 and old["length"] == 3 and old["attacked_fraction"] is None
+    assert old["return"] == 12.5 and old["length"] == 3 and old["attacked_fraction"] is None and old["code"] is None
     cell = {"task": "Walker2d-2x3", "attack": "cmba", "fraction": 0.25}
-    store.add_cell(cell, [{"episode": 0, "attack": "cmba", "return": 1.0, "length": 1, "attacked_fraction": 0.2}])
+    store.add_cell(cell, [{"episode": 0, "attack": "cmba", "return": 1.0, "length": 1, "attacked_fraction": 0.2,
+                           "code": "cmba:1"}])  # fmt: skip
     (new,) = store.rows("WHERE config_hash = ?", (config_hash(cell),))
-    assert new["attacked_fraction"] == 0.2
+    assert new["attacked_fraction"] == 0.2 and new["code"] == "cmba:1"
     store.close()
-    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == 2
+    assert sqlite3.connect(path).execute("PRAGMA user_version").fetchone()[0] == 3
 
 
 def test_presets_in_a_spec_keep_the_paper_cells_and_learned_selection_single_start():

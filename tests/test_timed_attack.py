@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cmba_opt.agents import load_agents
-from cmba_opt.attacks import make_attack
+from cmba_opt.attacks import load_models, make_attack
 from cmba_opt.dynamics import load_dynamics
 from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
@@ -81,7 +81,7 @@ def test_bad_fraction_and_base(walker):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=1.5)
     with pytest.raises(CmbaError, match="timing"):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=0.5, timing="often")
-    with pytest.raises(CmbaError, match="an option of cmba, mad, critic, adversarial-policy, not of 'uniform'"):
+    with pytest.raises(CmbaError, match="an option of cmba, adversarial-policy, mad, critic, not of .uniform."):
         make_attack("uniform", task, eps=0.1, fraction=0.5)
 
 
@@ -93,7 +93,8 @@ def test_timed_attack_runs_with_the_model_free_families(walker, family):
     decrease the solver re-checked (>= 0, since dx = 0 is a candidate)."""
     task, team, _ = walker
     k = 0.25
-    attack = make_attack(family, task, eps=0.1, victims=(0,), team=team, fraction=k)
+    models = load_models(family, task, team=team)
+    attack = make_attack(family, task, eps=0.1, victims=(0,), fraction=k, **models)
     res = evaluate(task, team, attack, episodes=2, seed=3, max_steps=STEPS)
     att, crit = res.solver_stats["attacked"], res.solver_stats["predicted_decrease"]
     lengths = res.lengths
@@ -104,7 +105,7 @@ def test_timed_attack_runs_with_the_model_free_families(walker, family):
         assert np.all(res.agent_norms["linf"][e, : lengths[e]][off] == 0.0)  # unattacked: the clean observation
         assert np.all(crit[e, : lengths[e]] >= 0)
     assert res.attack["attacked_fraction"] == k and res.attack["attack"] == family
-    full = evaluate(task, team, make_attack(family, task, eps=0.1, victims=(0,), team=team), episodes=2, seed=3,
+    full = evaluate(task, team, make_attack(family, task, eps=0.1, victims=(0,), **models), episodes=2, seed=3,
                     max_steps=STEPS)  # fmt: skip
     assert np.nanmean(full.agent_norms["linf"][..., 0] > 0) > np.nanmean(res.agent_norms["linf"][..., 0] > 0)
 

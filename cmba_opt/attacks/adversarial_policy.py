@@ -53,6 +53,7 @@ class AdversarialPolicyAttack(ObjectiveAttack):
     name = "adversarial-policy"
     objectives: ClassVar[frozenset[str]] = frozenset({"action-match"})
     default_preset: ClassVar[str] = "action-match"
+    needs: ClassVar[frozenset[str]] = frozenset({"team", "adversary"})
     gradient_refusal: ClassVar[str] = ("Lin et al.'s attack finds the observation perturbation by descending the "
                                        "victim's policy towards the adversary's action")  # fmt: skip
 
@@ -72,6 +73,14 @@ class AdversarialPolicyAttack(ObjectiveAttack):
         if module_device(adversary.actor) != dev:
             adversary.actor.to(dev)  # the adversary acts where the victim's policy is descended
         self.adversary, self.agent = adversary, adversary.agent
+
+    @classmethod
+    def create(cls, task, settings, models) -> AdversarialPolicyAttack:
+        victims = task.check_victims(settings.victims)
+        if len(victims) != 1:
+            raise CmbaError(f"the adversarial-policy attack perturbs exactly one victim, got victims {list(victims)}")
+        return cls(task, models["team"], models["adversary"], settings.eps, settings.norm, victims=victims,
+                   budget=settings.budget, options=settings.attack_options)  # fmt: skip
 
     def objective(self, obs: np.ndarray, state: np.ndarray) -> ActionMatch:
         """The distance to the adversary's action on the victim's clean observation."""

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -33,9 +33,38 @@ class AttackStep:
 
 
 class Attack(ABC):
-    """Base class: ``name``, the budget (``eps``, ``norm``, ``budget``) and ``perturb``."""
+    """Base class: ``name``, the budget (``eps``, ``norm``, ``budget``) and ``perturb``; and what the
+    family declares to the registry (:mod:`cmba_opt.attacks.registry`): the models it ``needs``, the
+    settings it ``reads``, whether it is ``timed``-able, how it is created from settings and how a
+    sweep cell of it is normalised."""
 
     name: str = "attack"
+    needs: ClassVar[frozenset[str]] = frozenset()  # of team, dynamics, critic, adversary
+    reads: ClassVar[frozenset[str]] = frozenset()  # AttackSettings beyond eps, norm, victims, budget
+    timed: ClassVar[bool] = False  # reports stats["decrease"], the timed attack's criterion
+
+    @classmethod
+    def create(cls, task: TaskSpec, settings: Any, models: dict[str, Any]) -> Attack:
+        """The attack of ``settings`` (an :class:`~cmba_opt.attacks.registry.AttackSettings`) with the
+        loaded ``models`` (those of :attr:`needs`)."""
+        raise NotImplementedError(f"{cls.__name__} is not a registered family")
+
+    @classmethod
+    def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
+        """A sweep cell of this family (every grid key set), normalised: the keys it does not read are
+        ``None`` / ``{}`` or left out, so cells stored before a key existed keep their hashes (the
+        paper's target, horizon 1 and every step, fraction 1, are left out)."""
+        c = dict(cell)
+        c["solver"] = c["selection"] = c["n_victims"] = None
+        c["solver_options"] = {}
+        c.pop("target"), c.pop("horizon")
+        fraction, timing = float(c.pop("fraction")), c.pop("timing")
+        opts = c.pop("attack_options", None)
+        if opts and "attack_options" in cls.reads:
+            c["attack_options"] = opts
+        if cls.timed and fraction < 1.0:  # every step (1) is the plain cell: it keeps its hash
+            c["fraction"], c["timing"] = fraction, timing
+        return c
 
     def __init__(self, task: TaskSpec, eps: float = 0.0, norm: object = "inf", budget: str = "shared") -> None:
         self.task = task

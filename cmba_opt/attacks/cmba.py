@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import json
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -71,6 +71,54 @@ class CMBAAttack(Attack):
     """See module docstring."""
 
     name = "cmba"
+    needs: ClassVar[frozenset[str]] = frozenset({"team", "dynamics"})
+    reads: ClassVar[frozenset[str]] = frozenset({"solver", "selection", "n_victims", "solver_options", "target",
+                                                 "horizon"})  # fmt: skip
+    timed: ClassVar[bool] = True
+
+    @classmethod
+    def create(cls, task, settings, models) -> CMBAAttack:
+        check_state_map(task)
+        target = Target.parse("paper" if settings.target is None else settings.target, task, int(settings.horizon))
+        return cls(task, models["team"], models["dynamics"], settings.eps, settings.norm, solver=settings.solver,
+                   selection=settings.selection, victims=settings.victims, n_victims=settings.n_victims,
+                   budget=settings.budget, solver_options=settings.solver_options, target=target)  # fmt: skip
+
+    @classmethod
+    def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
+        """A cMBA cell: ``victims`` empty (and ``n_victims`` kept) for a chosen victim set; the
+        target (``data``: the pinned failure-state file), horizon (with the warm start it implies),
+        fraction and timing recorded only where they are not the paper's; the pgd preset's options in
+        ``solver_defaults`` (a change of them is another cell) and the user's overrides in
+        ``solver_options``."""
+        from cmba_opt.solvers.presets import PRESETS, attack_preset
+        from cmba_opt.tasks import get_task
+
+        c = dict(cell)
+        if c["selection"] == "fixed":
+            c["n_victims"] = None
+        else:
+            c["victims"] = []
+        tgt, horizon = c.pop("target"), c.pop("horizon")
+        fraction, timing = float(c.pop("fraction")), c.pop("timing")
+        c.pop("attack_options", None)
+        if fraction < 1.0:  # every step (1) is the plain cell: it keeps its hash
+            c["fraction"], c["timing"] = fraction, timing
+        if str(tgt).strip() == "data":  # weighted, from a file: pin the file
+            from cmba_opt.formulations.failure import failure_id
+
+            c["target"] = failure_id(get_task(c["task"]))
+        elif tgt != "paper":
+            c["target"] = Target.parse(tgt, get_task(c["task"])).describe()
+        if horizon != 1:
+            c["horizon"] = horizon
+            # as the attack records it: a warm-started cell is another cell than the T = 10 probe stored before
+            if default_warm_start(horizon, c["selection"] or "fixed"):
+                c["warm_start"] = "previous"
+        preset, rest = attack_preset(c["solver"] or "pgd", c["selection"] or "fixed", c["solver_options"] or None,
+                                     c["norm"], c["task"])  # fmt: skip
+        c["solver_options"], c["solver_defaults"] = rest, PRESETS[preset] if preset else {}
+        return c
 
     def __init__(
         self,

@@ -38,6 +38,7 @@ class CriticAttack(ObjectiveAttack):
     name = "critic"
     objectives: ClassVar[frozenset[str]] = frozenset({"value"})
     default_preset: ClassVar[str] = "critic"
+    needs: ClassVar[frozenset[str]] = frozenset({"team", "critic"})
     gradient_refusal: ClassVar[str] = "the critic attack descends through the victims' policies"
 
     def __init__(self, task: TaskSpec, team, critic, eps: float, norm: object = "inf", *,
@@ -48,6 +49,11 @@ class CriticAttack(ObjectiveAttack):
         check_critic_team(critic, team)
         super().__init__(task, team, eps, norm, victims=victims, budget=budget, solver=solver, options=options)
         self.critic = critic.to(module_device(team))
+
+    @classmethod
+    def create(cls, task, settings, models) -> CriticAttack:
+        return cls(task, models["team"], models["critic"], settings.eps, settings.norm, victims=settings.victims,
+                   budget=settings.budget, options=settings.attack_options)  # fmt: skip
 
     def objective(self, obs: np.ndarray, state: np.ndarray) -> TeamValue:
         return TeamValue(self.critic, self.victims)

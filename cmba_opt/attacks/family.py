@@ -35,6 +35,9 @@ class ObjectiveAttack(Attack):
 
     objectives: ClassVar[frozenset[str]] = frozenset()
     default_preset: ClassVar[str] = "mad"
+    needs: ClassVar[frozenset[str]] = frozenset({"team"})
+    reads: ClassVar[frozenset[str]] = frozenset({"attack_options"})
+    timed: ClassVar[bool] = True
     gradient_refusal: ClassVar[str] = "the attack descends through the victims' policies"  # why it needs gradients
 
     def __init__(self, task: TaskSpec, team, eps: float, norm: object = "inf", *, victims: tuple[int, ...] = (0,),
@@ -56,6 +59,11 @@ class ObjectiveAttack(Attack):
             if options:
                 raise CmbaError(f"the {self.name} attack's search options are pgd options; solver {solver!r} takes none")
             self.preset, self.options = None, {}
+
+    @classmethod
+    def create(cls, task, settings, models) -> ObjectiveAttack:
+        return cls(task, models["team"], settings.eps, settings.norm, victims=settings.victims, budget=settings.budget,
+                   options=settings.attack_options)  # fmt: skip
 
     @abstractmethod
     def objective(self, obs: np.ndarray, state: np.ndarray) -> Objective:

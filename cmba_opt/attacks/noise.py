@@ -14,6 +14,8 @@ the norms they really have.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
 import torch
 
@@ -23,6 +25,14 @@ from cmba_opt.tasks import TaskSpec
 
 class NoAttack(Attack):
     name = "none"
+
+    @classmethod
+    def create(cls, task, settings, models) -> NoAttack:
+        return cls(task)
+
+    @classmethod
+    def cell_config(cls, cell):
+        return {**super().cell_config(cell), "eps": 0.0, "norm": "inf", "victims": []}
 
     def __init__(self, task: TaskSpec) -> None:
         super().__init__(task, eps=0.0, norm="inf")
@@ -37,6 +47,12 @@ class NoiseAttack(Attack):
     """Random noise on a fixed victim set; ``projected`` maps the draw onto C_t^p."""
 
     distribution = "uniform"
+    projected_by_default: ClassVar[bool] = True  # the ``-raw`` families break the budget on purpose
+
+    @classmethod
+    def create(cls, task, settings, models) -> NoiseAttack:
+        return cls(task, settings.eps, settings.victims, norm=settings.norm, projected=cls.projected_by_default,
+                   budget=settings.budget)  # fmt: skip
 
     def __init__(
         self,
@@ -75,3 +91,15 @@ class UniformNoise(NoiseAttack):
 
 class GaussianNoise(NoiseAttack):
     distribution = "gaussian"
+
+
+class UniformNoiseRaw(UniformNoise):
+    """``uniform`` without the projection (its draws break l1/l2 budgets)."""
+
+    projected_by_default: ClassVar[bool] = False
+
+
+class GaussianNoiseRaw(GaussianNoise):
+    """``gaussian`` without the projection (its draws break every budget with positive probability)."""
+
+    projected_by_default: ClassVar[bool] = False

@@ -28,6 +28,8 @@ import numpy as np
 from cmba_opt.attacks.base import Attack, AttackStep
 from cmba_opt.errors import CmbaError
 
+TIMINGS = ("decrease", "random")
+
 
 class TimedAttack(Attack):
     """Attack a fraction ``fraction`` of the steps of each episode with ``base`` (see module docstring)."""
@@ -38,7 +40,7 @@ class TimedAttack(Attack):
         f = float(fraction)
         if not np.isfinite(f) or not 0.0 <= f <= 1.0:
             raise CmbaError(f"the attacked fraction must be in [0, 1], got {fraction!r}")
-        if timing not in ("decrease", "random"):
+        if timing not in TIMINGS:
             raise CmbaError(f"timing {timing!r} is not 'decrease' (the predicted decrease) or 'random'")
         self.timing = timing
         super().__init__(base.task, base.eps, base.norm, base.budget)

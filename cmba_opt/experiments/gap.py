@@ -68,17 +68,53 @@ def parse_victims(spec: str, task: TaskSpec) -> tuple[str, Any]:
     return "fixed", task.check_victims(vs)
 
 
-def _backend(entry: str) -> tuple[str, str | None]:
-    """``"pgd:paper"`` -> (``pgd``, ``paper``); ``"casadi"`` -> (``casadi``, None)."""
+# the objective families ``cmba gap --objective`` compares backends on, with the pgd preset each
+# family's attack runs by default (``pgd`` in the backend list means that preset)
+GAP_OBJECTIVES: dict[str, str] = {"target": "default", "deviation": "mad", "value": "critic", "action-match": "action-match"}
+
+
+def _backend(entry: str, objective: str = "target") -> tuple[str, str | None]:
+    """``"pgd:paper"`` -> (``pgd``, ``paper``); ``"casadi"`` -> (``casadi``, None); ``"pgd"`` -> the
+    objective family's default preset."""
     name, _, preset = entry.partition(":")
     if preset and name != "pgd":
         raise CmbaError(f"backend {entry!r}: only pgd takes a preset (pgd:{', pgd:'.join(PRESETS)})")
     if preset and preset not in PRESETS:
         raise CmbaError(f"backend {entry!r}: unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    return name, (preset or ("default" if name == "pgd" else None))
+    return name, (preset or (GAP_OBJECTIVES[objective] if name == "pgd" else None))
 
 
 DEFAULT_BACKENDS = ("pgd", "pgd:paper", "casadi", "miqp")
+
+
+def gap_objective(name: str, task: TaskSpec, team, obs: np.ndarray, *, victims: tuple[int, ...] | None,
+                  critic=None, adversary=None):  # fmt: skip
+    """The objective ``name`` of :data:`GAP_OBJECTIVES` (``target``: None, the problem builds the
+    target distance) on the victims ``victims`` (None: problem (5), every agent): the action
+    deviation (MAD), the team value of ``critic``, the distance to ``adversary``'s action on the
+    victim's clean observation (Lin et al.; one victim, the adversary's seat)."""
+    import torch
+
+    from cmba_opt.formulations.objectives import ActionDeviation, ActionMatch, TeamValue
+
+    if name not in GAP_OBJECTIVES:
+        raise CmbaError(f"unknown objective {name!r}: choose one of {', '.join(GAP_OBJECTIVES)}")
+    agents = tuple(range(task.n_agents)) if victims is None else tuple(victims)
+    if name == "target":
+        return None
+    if name == "deviation":
+        return ActionDeviation(agents)
+    if name == "value":
+        if critic is None:
+            raise CmbaError("the value objective needs a critic (--critic zoo or a checkpoint of cmba fit-critic)")
+        return TeamValue(critic, agents)
+    if adversary is None or victims is None or tuple(victims) != (adversary.agent,):
+        raise CmbaError("the action-match objective needs an adversary and one fixed victim, its seat "
+                        "(--victims 0 --adversary zoo)")  # fmt: skip
+    sl = task.obs_slices[adversary.agent]
+    with torch.no_grad():
+        target = adversary.act(torch.as_tensor(obs[:, sl], dtype=torch.float32))
+    return ActionMatch(agents, target)
 
 
 def decrease_shares(f0: np.ndarray, f: np.ndarray, f_ref: np.ndarray) -> dict[str, Any]:
@@ -110,24 +146,44 @@ def run_gap(
     options: dict[str, dict[str, Any]] | None = None,
     reference: bool = True,
     certify: dict[str, Any] | None = None,
+    objective: str = "target",
+    critic=None,
+    adversary=None,
 ) -> dict[str, Any]:
     """Solve the same formulations with every backend and the reference; shares, gaps, timings and
-    victim-set agreement (see module docstring). ``options[entry]`` are the options of backend
+    victim-set agreement (see module docstring). ``objective`` (:data:`GAP_OBJECTIVES`): the
+    family's objective the problems have (``target``, problem (1)/(2) of ``dynamics``; or the
+    ``deviation``, the ``value`` of ``critic``, the ``action-match`` to ``adversary``'s action);
+    a backend that does not take it is skipped from the default list and refused when named.
+    ``options[entry]`` are the options of backend
     ``entry`` (for ``pgd`` entries on top of its preset); ``options["reference"]`` adjusts the
     reference. ``certify`` (options of :func:`~cmba_opt.certify.certify.certify_fixed`, ``{}`` for
     the defaults) adds certified lower bounds per row (see :func:`certificate_report`)."""
     kind, spec = parse_victims(victims, task)
+    if objective not in GAP_OBJECTIVES:
+        raise CmbaError(f"unknown objective {objective!r}: choose one of {', '.join(GAP_OBJECTIVES)}")
+    if certify is not None and objective != "target":
+        raise CmbaError(f"certified bounds cover the target objective, not {objective!r}: drop --certify")
+    if objective == "action-match" and kind != "fixed":
+        raise CmbaError("the action-match objective takes one fixed victim (the adversary's seat), not choose:K")
+    names = backends or list(DEFAULT_BACKENDS)
+    for entry in names:  # a named backend that cannot take the objective: refuse before sampling anything
+        name, _ = _backend(entry, objective)
+        if backends is not None and objective != "target":
+            get_solver(name).check_objective({objective})
     obs, st = sample_states(task, team, states, seed)
-    common = dict(eps=eps, norm=norm)
+    own = gap_objective(objective, task, team, obs, victims=spec if kind == "fixed" else None, critic=critic,
+                        adversary=adversary)  # fmt: skip
+    dyn = dynamics if own is None else None
+    common = dict(eps=eps, norm=norm, objective=own)
     if kind == "fixed":
-        problem = FixedVictimProblem.build(task, team, dynamics, obs, st, victims=spec, **common)
+        problem = FixedVictimProblem.build(task, team, dyn, obs, st, victims=spec, **common)
     else:
-        problem = VictimSelectionProblem.build(task, team, dynamics, obs, st, n_victims=spec, **common)
+        problem = VictimSelectionProblem.build(task, team, dyn, obs, st, n_victims=spec, **common)
     if certify is not None:  # refuse before solving anything: a failure later would lose the solves
         from cmba_opt.certify.certify import check_certifiable
 
         check_certifiable(problem)
-    names = backends or list(DEFAULT_BACKENDS)
     options = options or {}
     unknown = sorted(set(options) - set(names) - {"reference", "pgd"})
     if unknown:
@@ -135,7 +191,7 @@ def run_gap(
     sols, times, presets, resolved = {}, {}, {}, {}
     installed = {cls.name for cls in SOLVERS if cls.is_installed()}
     for entry in names:
-        name, preset = _backend(entry)
+        name, preset = _backend(entry, objective)
         if backends is None and name not in installed:
             continue  # the default list skips what is not installed; a named backend must be there
         solver = get_solver(name)
@@ -153,7 +209,7 @@ def run_gap(
         raise CmbaError(f"no backend among {names} can solve this problem")
     learned = None
     if kind == "selection":
-        learned_problem = LearnedSelectionProblem.build(task, team, dynamics, obs, st, n_victims=spec, **common)
+        learned_problem = LearnedSelectionProblem.build(task, team, dyn, obs, st, n_victims=spec, **common)
         t0 = time.perf_counter()
         learned = get_solver("pgd").solve(learned_problem, **pgd_options({"preset": "paper", **options.get("pgd", {})}))
         t_learned = time.perf_counter() - t0
@@ -171,6 +227,7 @@ def run_gap(
     denom = np.maximum(f0 - f_best, 1e-6 * np.abs(f0) + 1e-12)
     out: dict[str, Any] = {
         "task": task.name,
+        "objective": problem.objective.describe(),
         "states": int(problem.batch),
         "eps": float(eps),
         "norm": str(norm),

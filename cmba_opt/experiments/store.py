@@ -22,9 +22,10 @@ from typing import Any
 
 from cmba_opt.errors import CmbaError
 
-SCHEMA_VERSION = 2  # PRAGMA user_version of the file; a store of a newer version is refused
+SCHEMA_VERSION = 3  # PRAGMA user_version of the file; a store of a newer version is refused
 # version 2 added attacked_fraction (the timed attack's realised share of attacked steps per episode);
-# a version-1 file gets the column (NULL in its rows) when opened
+# version 3 added code (which code computed the row: the attack family's marker, ``mad:1``,
+# :data:`cmba_opt.attacks.CODE_VERSIONS`); an older file gets the missing columns (NULL in its rows) when opened
 BUSY_TIMEOUT_S = 300.0
 
 SCHEMA = """
@@ -37,7 +38,7 @@ CREATE TABLE IF NOT EXISTS episodes (
     return REAL NOT NULL, length INTEGER NOT NULL,
     max_l1 REAL, max_l2 REAL, max_linf REAL, max_budget_violation REAL, steps_over_budget INTEGER,
     mean_objective REAL, mean_solver_ms REAL, mean_iterations REAL,
-    created REAL, attacked_fraction REAL,
+    created REAL, attacked_fraction REAL, code TEXT,
     PRIMARY KEY (config_hash, episode)
 )
 """
@@ -46,8 +47,11 @@ COLUMNS = (
     "config_hash", "episode", "config", "task", "attack", "solver", "selection", "eps", "norm", "victims",
     "n_victims", "seed", "agents", "dynamics", "return", "length", "max_l1", "max_l2", "max_linf",
     "max_budget_violation", "steps_over_budget", "mean_objective", "mean_solver_ms", "mean_iterations", "created",
-    "attacked_fraction",
+    "attacked_fraction", "code",
 )  # fmt: skip
+
+# the columns a migration adds, with their SQL types, in the order the versions added them
+ADDED = (("attacked_fraction", "REAL"), ("code", "TEXT"))
 
 
 def config_hash(config: dict[str, Any]) -> str:
@@ -81,20 +85,20 @@ class ResultStore:
             raise
 
     def _migrate(self) -> None:
-        """Bring a version-1 file to version 2 (the column ``attacked_fraction``, NULL in its rows), in
-        one write transaction that re-reads the columns, so two processes opening it at once both succeed;
-        a current file is only read."""
-        def state() -> tuple[bool, int]:
+        """Bring an older file to this version (the columns of :data:`ADDED` it lacks, NULL in its
+        rows), in one write transaction that re-reads the columns, so two processes opening it at once
+        both succeed; a current file is only read."""
+        def state() -> tuple[list[tuple[str, str]], int]:
             have = {row[1] for row in self.conn.execute("PRAGMA table_info(episodes)")}
-            return "attacked_fraction" in have, int(self.conn.execute("PRAGMA user_version").fetchone()[0])
+            return [c for c in ADDED if c[0] not in have], int(self.conn.execute("PRAGMA user_version").fetchone()[0])
 
-        if state() == (True, SCHEMA_VERSION):
+        if state() == ([], SCHEMA_VERSION):
             return
         self.conn.execute("BEGIN IMMEDIATE")
         try:
-            column, version = state()
-            if not column:
-                self.conn.execute("ALTER TABLE episodes ADD COLUMN attacked_fraction REAL")
+            missing, version = state()
+            for name, kind in missing:
+                self.conn.execute(f"ALTER TABLE episodes ADD COLUMN {name} {kind}")
             if version < SCHEMA_VERSION:
                 self.conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             self.conn.execute("COMMIT")

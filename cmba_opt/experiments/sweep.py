@@ -10,6 +10,8 @@ is the union of its blocks, duplicates removed)::
     dynamics = "zoo"
     batch_rows = 1024      # episode rows batched together in one job (not part of a cell's config)
     device = "cpu"         # torch device of the models and solves; part of a cell's config unless cpu
+    solver_options = "default"   # cmba's pgd preset (name or JSON table); attack_options: MAD's, the critic
+                                 # attack's and Lin et al.'s search (a pgd preset name or overrides of theirs)
 
     [[grid]]
     tasks = ["Ant-4x2"]
@@ -22,7 +24,8 @@ is the union of its blocks, duplicates removed)::
     solver = ["pgd"]               # cmba only
     targets = ["paper"]            # cmba only: paper (Appendix A) or KEY=VALUE pairs, e.g. "1=3.14"
     horizons = [1]                 # cmba only: predicted steps the target distance is summed over
-    fractions = [1.0]              # cmba only: attack only this share of each episode's steps (timed attack)
+    fractions = [1.0]              # attack only this share of each episode's steps (the timed attack; every
+                                   # family that solves a problem: cmba, mad, critic, adversarial-policy)
     timings = ["decrease"]         # with fractions < 1: choose the steps by the predicted decrease, or "random"
     seeds = [0]
 
@@ -52,17 +55,18 @@ import numpy as np
 import tomllib
 from tqdm.auto import tqdm
 
-from cmba_opt.attacks.cmba import default_warm_start
+from cmba_opt.attacks import ATTACKS, code_marker, family, load_models
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore, config_hash
 from cmba_opt.formulations.problems import Target
 from cmba_opt.formulations.sets import check_eps, parse_norm
-from cmba_opt.solvers.presets import PRESETS, attack_preset, preset_named
+from cmba_opt.solvers.presets import PRESETS, preset_named
 from cmba_opt.tasks import get_task
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "horizons",
              "fractions", "timings", "seeds"}  # fmt: skip
-SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "budget", "batch_rows", "device"}
+SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "attack_options", "budget", "batch_rows",
+              "device"}  # fmt: skip
 
 
 @cache
@@ -142,38 +146,7 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             c["norm"] = str(parse_norm(c["norm"]))
             c["eps"] = float(check_eps(c["eps"]))
             c["victims"] = sorted(int(v) for v in c["victims"])
-            if c["attack"] != "cmba":
-                c["solver"] = c["selection"] = None
-            if c["attack"] != "cmba" or c["selection"] == "fixed":
-                c["n_victims"] = None
-            else:
-                c["victims"] = []
-            if c["attack"] == "none":
-                c["eps"], c["norm"], c["victims"] = 0.0, "inf", []
-            # the paper's target and horizon 1 are left out of the config, so cells stored before they
-            # were grid keys keep their hash
-            tgt, horizon = c.pop("target"), c.pop("horizon")
-            fraction, timing = float(c.pop("fraction")), c.pop("timing")
-            if c["attack"] == "cmba" and fraction < 1.0:  # every step (1) is the plain cell: it keeps its hash
-                c["fraction"], c["timing"] = fraction, timing
-            if c["attack"] == "cmba" and str(tgt).strip() == "data":  # weighted, from a file: pin the file
-                from cmba_opt.formulations.failure import failure_id
-
-                c["target"] = failure_id(get_task(c["task"]))
-            elif c["attack"] == "cmba" and tgt != "paper":
-                c["target"] = Target.parse(tgt, get_task(c["task"])).describe()
-            if c["attack"] == "cmba" and horizon != 1:
-                c["horizon"] = horizon
-                # as the attack records it: a warm-started cell is another cell than the T = 10 probe stored before
-                if default_warm_start(horizon, c["selection"] or "fixed"):
-                    c["warm_start"] = "previous"
-            cell = {**base, **c}
-            if cell["attack"] != "cmba":  # solver options mean nothing to the other attacks
-                cell["solver_options"] = {}
-            else:  # the preset's options go to solver_defaults: a change of them is another cell
-                preset, rest = attack_preset(cell["solver"] or "pgd", cell["selection"] or "fixed",
-                                             cell["solver_options"] or None, cell["norm"], cell["task"])  # fmt: skip
-                cell["solver_options"], cell["solver_defaults"] = rest, PRESETS[preset] if preset else {}
+            cell = family(c["attack"]).cell_config({**base, **c})  # what the family reads, as it records it
             key = config_hash(cell)
             if key not in seen:
                 seen.add(key)
@@ -183,7 +156,6 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 def _check_grid(lists: dict[str, list]) -> None:
     """Reject bad names and shapes before anything runs (a worker would fail much later)."""
-    from cmba_opt.attacks import ATTACKS
     from cmba_opt.attacks.cmba import SELECTIONS
     from cmba_opt.solvers import solver_names
 
@@ -237,10 +209,11 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
     """The cell with the agents/dynamics specs replaced by ``spec@sha`` of the files they resolve to."""
     c = dict(cell)
     c["agents"] = model_id("agents", cell["agents"], cell["task"])
-    c["dynamics"] = model_id("dynamics", cell["dynamics"], cell["task"]) if cell["attack"] == "cmba" else None
-    if cell["attack"] == "adversarial-policy":  # the adversary's weights are part of the cell
+    needs = family(cell["attack"]).needs
+    c["dynamics"] = model_id("dynamics", cell["dynamics"], cell["task"]) if "dynamics" in needs else None
+    if "adversary" in needs:  # the adversary's weights are part of the cell
         c["adversary"] = model_id("adversary", "zoo", cell["task"])
-    if cell["attack"] == "critic":  # so is the fitted critic's
+    if "critic" in needs:  # so is the fitted critic's
         c["critic"] = model_id("critic", "zoo", cell["task"])
     return c
 
@@ -259,7 +232,6 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
 
     from cmba_opt.agents import load_agents
     from cmba_opt.attacks import make_attack
-    from cmba_opt.dynamics import load_dynamics
     from cmba_opt.evaluation import evaluate_many
 
     torch.set_num_threads(1)
@@ -274,21 +246,13 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
                 raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")
     device = head.get("device")
     team = load_agents(head["agents"].rsplit("@", 1)[0], task, device=device)
-    dyns: dict[str, Any] = {}
+    loaded: dict[tuple, Any] = {}  # each model once per job: the cells' problems batch by the models' identity
     attacks = []
     for cell in group:
-        dyn = None
-        if cell.get("dynamics"):
-            if cell["dynamics"] not in dyns:
-                dyns[cell["dynamics"]] = load_dynamics(cell["dynamics"].rsplit("@", 1)[0], task, device=device)
-            dyn = dyns[cell["dynamics"]]
-        attack = make_attack(cell["attack"], task, eps=cell["eps"], norm=cell["norm"],
-                             victims=tuple(cell["victims"]) or (0,), budget=cell["budget"], team=team,
-                             dynamics=dyn, solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed",
-                             n_victims=cell["n_victims"], solver_options=_solver_options(cell),
-                             target=cell.get("target"), horizon=cell.get("horizon", 1),
-                             fraction=cell.get("fraction"), timing=cell.get("timing", "decrease"))  # fmt: skip
-        ran = PRESETS[attack.preset] if getattr(attack, "preset", None) else {}
+        models = load_models(cell["attack"], task, team=team, dynamics=(cell.get("dynamics") or "zoo").rsplit("@", 1)[0],
+                             victims=tuple(cell["victims"]) or (0,), device=device, cache=loaded)  # fmt: skip
+        attack = make_attack(cell["attack"], task, **models, **settings_of(cell))
+        ran = PRESETS[attack.preset] if getattr(attack, "preset", None) and cell["attack"] == "cmba" else {}
         if cell["attack"] == "cmba" and ran != (cell.get("solver_defaults") or {}):
             raise CmbaError(f"a {cell['task']} cell planned with solver defaults {cell.get('solver_defaults')} would run "
                             f"preset {attack.preset!r}: plan the sweep again")  # fmt: skip
@@ -298,11 +262,22 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
     return [_rows(cell, res) for cell, res in zip(group, results)]
 
 
-def _solver_options(cell: dict[str, Any]) -> dict[str, Any] | None:
-    """The attack's solver options of a planned cell: its preset (from ``solver_defaults``) and overrides."""
-    if cell["attack"] != "cmba" or not cell.get("solver_defaults"):
-        return cell["solver_options"] or None
-    return {"preset": preset_named(cell["solver_defaults"], cell["norm"], cell["task"]), **cell["solver_options"]}
+def settings_of(cell: dict[str, Any]) -> dict[str, Any]:
+    """The :class:`~cmba_opt.attacks.AttackSettings` of a planned cell, only those its family reads:
+    cMBA's solver options are its preset (from ``solver_defaults``) and overrides."""
+    cls = family(cell["attack"])
+    out: dict[str, Any] = {"eps": cell["eps"], "norm": cell["norm"], "victims": tuple(cell["victims"]) or (0,),
+                           "budget": cell["budget"], "fraction": cell.get("fraction"),
+                           "timing": cell.get("timing", "decrease")}  # fmt: skip
+    if "solver_options" in cls.reads:
+        opts = cell["solver_options"] or None
+        if cell.get("solver_defaults"):
+            opts = {"preset": preset_named(cell["solver_defaults"], cell["norm"], cell["task"]), **cell["solver_options"]}
+        out.update(solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed", n_victims=cell["n_victims"],
+                   solver_options=opts, target=cell.get("target"), horizon=cell.get("horizon", 1))  # fmt: skip
+    if "attack_options" in cls.reads:
+        out["attack_options"] = cell.get("attack_options") or None
+    return out
 
 
 def _rows(cell: dict[str, Any], res) -> list[dict[str, Any]]:
@@ -327,6 +302,7 @@ def _rows(cell: dict[str, Any], res) -> list[dict[str, Any]]:
             "mean_solver_ms": stats.get("solver_ms", [None] * cell["episodes"])[k],
             "mean_iterations": stats.get("iterations", [None] * cell["episodes"])[k],
             "attacked_fraction": stats["attacked"][k] if "attacked" in stats else None,
+            "code": code_marker(cell["attack"]),
         })  # fmt: skip
     return rows
 

@@ -46,7 +46,8 @@ def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
     """One record per cell of ``spec`` found complete in ``store``: label, eps, mean, std, episodes,
     the returns in episode order (for paired comparisons), and the budget use and solver statistics
     the evaluator measured (largest linf and budget excess, steps over budget, mean solver ms and
-    iterations, the cell's total solve seconds ``solve_s``; ``None`` where the attack has no solver)."""
+    iterations, the cell's total solve seconds ``solve_s``; ``None`` where the attack has no solver)
+    and ``code``, the code markers of its rows (:data:`cmba_opt.attacks.CODE_VERSIONS`)."""
     from cmba_opt.report.specs import N_AGENTS
 
     out = []
@@ -73,6 +74,7 @@ def summarise(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
             "solver_ms": float(np.mean(col("mean_solver_ms"))) if col("mean_solver_ms") else None,
             "iterations": float(np.mean(col("mean_iterations"))) if col("mean_iterations") else None,
             "attacked_fraction": float(np.mean(col("attacked_fraction"))) if col("attacked_fraction") else None,
+            "code": sorted({r["code"] for r in rows if r["code"] is not None}),  # which code computed it
             "fraction": cell.get("fraction"), "timing": cell.get("timing"),
             # the attack's solve time of the whole cell: each episode's steps x its mean ms per row (a
             # batch's time is split over its rows, so the sum is the batches' time)
