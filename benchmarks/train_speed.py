@@ -5,7 +5,7 @@
 For each task it prints
 
 * ``env``: MaMuJoCo steps/s with uniform random actions (including ``env.state()``);
-* ``batched``: ms per update of :class:`cmba_opt.agents.maddpg.Learner` (all actors as one grouped
+* ``batched``: ms per update of :class:`cmba_opt.training.maddpg.Learner` (all actors as one grouped
   network, twin critics as one grouped network, see ``cmba_opt/agents/batched.py``);
 * ``plain``: ms per update of the same MATD3 update written the usual way (one ``MLP`` per agent,
   two separate critics, a Python loop over agents), and the speed-up ``plain / batched``;
@@ -24,11 +24,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from cmba_opt.agents.maddpg import Learner, TrainConfig
-from cmba_opt.agents.replay import ReplayBuffer
 from cmba_opt.agents.team import make_actor
 from cmba_opt.nn import MLP
 from cmba_opt.tasks import PAPER_TASKS, TaskSpec, get_task
+from cmba_opt.training.maddpg import Learner, TrainConfig
+from cmba_opt.training.replay import ReplayBuffer
 
 
 class PlainMATD3:
@@ -108,7 +108,7 @@ def loop_speed(task: TaskSpec, steps: int, hidden: tuple[int, ...]) -> float:
     import tempfile
     from pathlib import Path
 
-    from cmba_opt.agents.maddpg import train
+    from cmba_opt.training.maddpg import train
 
     cfg = TrainConfig(learning_starts=1000, eval_every=10**9, checkpoint_every=10**9, hidden=hidden)
     with tempfile.TemporaryDirectory() as tmp:

@@ -178,36 +178,45 @@ def cmd_bounds(args: argparse.Namespace) -> int:
 
 
 def cmd_train_agents(args: argparse.Namespace) -> int:
-    from cmba_opt.agents.maddpg import train
     from cmba_opt.tasks import get_task
+    from cmba_opt.training.maddpg import TrainConfig, plot_curve, ship, train
 
     task = get_task(args.task, agent_obsk=args.obsk)
-    path = train(
-        task,
-        steps=args.steps,
-        seed=args.seed,
-        out=Path(args.out),
-        resume=args.resume,
-        progress=not args.no_progress,
-        time_limit_s=args.time_limit,
-        device=args.device,
-    )
-    print(f"final team: {path}")
+    out = Path(args.out)
+    if args.plot is not None:
+        run = json.loads((out / "config.json").read_text())
+        algo = "MATD3" if run["config"]["td3"] else "MADDPG"
+        print(plot_curve(out / "curve.csv", args.plot, title=f"{task.name} ({algo}, seed {run['seed']})"))
+        return 0
+    if not args.ship_only:
+        path = train(task, steps=args.steps, seed=args.seed, out=out, resume=args.resume,
+                     config=_config_from_args(args, TrainConfig), progress=not args.no_progress,
+                     time_limit_s=args.time_limit, device=args.device)  # fmt: skip
+        print(f"final team: {path}")
+    if args.ship or args.ship_only:
+        print(json.dumps(ship(task, out), indent=1))
     return 0
 
 
 def cmd_train_adversary(args: argparse.Namespace) -> int:
-    from cmba_opt.agents.adversary import ship, train
     from cmba_opt.tasks import get_task
+    from cmba_opt.training.adversary import ship, train
+    from cmba_opt.training.maddpg import TrainConfig, plot_curve
 
     task = get_task(args.task, agent_obsk=args.obsk)
+    out = Path(args.out)
+    if args.plot is not None:
+        run = json.loads((out / "config.json").read_text())
+        title = f"{task.name}: adversary in agent {run['agent']}'s seat (seed {run['seed']}), team return"
+        print(plot_curve(out / "curve.csv", args.plot, title=title, label="evaluation, team return"))
+        return 0
     if not args.ship_only:
-        path = train(task, agent=args.agent, steps=args.steps, seed=args.seed, out=Path(args.out), resume=args.resume,
-                     team=args.team, progress=not args.no_progress, time_limit_s=args.time_limit,
-                     device=args.device)  # fmt: skip
+        path = train(task, agent=args.agent, steps=args.steps, seed=args.seed, out=out, resume=args.resume,
+                     config=_config_from_args(args, TrainConfig), team=args.team, progress=not args.no_progress,
+                     time_limit_s=args.time_limit, device=args.device)  # fmt: skip
         print(f"best adversary: {path}")
     if args.ship or args.ship_only:
-        print(json.dumps(ship(task, Path(args.out)), indent=1))
+        print(json.dumps(ship(task, out), indent=1))
     return 0
 
 
@@ -224,9 +233,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 def cmd_fit_critic(args: argparse.Namespace) -> int:
     from cmba_opt.agents import load_agents
-    from cmba_opt.agents.critic import NOISE_EPS, collect, critic_report, fit, save_critic, team_fingerprint
+    from cmba_opt.agents.critic import save_critic, team_fingerprint
     from cmba_opt.agents.zoo import ZOO_DIR
     from cmba_opt.tasks import get_task
+    from cmba_opt.training.critic import NOISE_EPS, collect, critic_report, fit
 
     task = get_task(args.task)
     if args.episodes < 1 or args.holdout < 1 or args.steps < 1:
@@ -247,9 +257,9 @@ def cmd_fit_critic(args: argparse.Namespace) -> int:
 
 def cmd_failure_state(args: argparse.Namespace) -> int:
     from cmba_opt.agents import load_agents
-    from cmba_opt.agents.critic import NOISE_EPS, collect
     from cmba_opt.formulations.failure import failure_state, write_failure_state
     from cmba_opt.tasks import get_task
+    from cmba_opt.training.critic import NOISE_EPS, collect
 
     task = get_task(args.task)
     if args.episodes < 1:
@@ -557,35 +567,66 @@ def _add_bounds(sub, device: argparse.ArgumentParser) -> None:
     b.set_defaults(func=cmd_bounds)
 
 
-def _add_train_agents(sub, device: argparse.ArgumentParser) -> None:
-    tr = sub.add_parser("train-agents", parents=[device], help="train c-MARL agents with MADDPG (TD3 refinements)")
+def _add_config_flags(parser: argparse.ArgumentParser, config: type) -> None:
+    """One ``--<field>`` flag per field of the dataclass ``config``, with its default (the one place
+    a trainer's hyper-parameters become flags)."""
+    import dataclasses
+
+    group = parser.add_argument_group(f"{config.__name__} (training hyper-parameters)")
+    for f in dataclasses.fields(config):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(default, bool):
+            group.add_argument(flag, type=_boolean, default=default, metavar="{true,false}")
+        elif isinstance(default, tuple):
+            group.add_argument(flag, type=int, nargs="+", default=list(default))
+        else:
+            group.add_argument(flag, type=type(default), default=default)
+
+
+def _boolean(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes"):
+        return True
+    if text.lower() in ("0", "false", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not true or false")
+
+
+def _config_from_args(args: argparse.Namespace, config: type):
+    import dataclasses
+
+    return config.from_dict({f.name: getattr(args, f.name) for f in dataclasses.fields(config)})
+
+
+def _add_train_flags(tr: argparse.ArgumentParser, what: str) -> None:
+    """The flags ``train-agents`` and ``train-adversary`` share: the run, and :class:`TrainConfig`'s."""
+    from cmba_opt.training.maddpg import TrainConfig
+
     tr.add_argument("--task", required=True)
     tr.add_argument("--steps", type=int, default=1_000_000)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out", required=True)
     tr.add_argument("--resume", action="store_true")
-    tr.add_argument(
-        "--time-limit", type=float, default=None, help="stop cleanly (with a checkpoint) after this many seconds"
-    )
+    tr.add_argument("--time-limit", type=float, default=None, help="stop cleanly (checkpoint) after this many seconds")
+    tr.add_argument("--ship", action="store_true", help=f"after training, copy the best {what} into the zoo")
+    tr.add_argument("--ship-only", action="store_true", help=f"don't train: ship the best {what} of --out")
+    tr.add_argument("--plot", type=Path, default=None, help="don't train: plot --out/curve.csv to this PNG")
     tr.add_argument("--obsk", type=int, default=1)
     tr.add_argument("--no-progress", action="store_true")
+    _add_config_flags(tr, TrainConfig)
+
+
+def _add_train_agents(sub, device: argparse.ArgumentParser) -> None:
+    tr = sub.add_parser("train-agents", parents=[device], help="train c-MARL agents with MADDPG (TD3 refinements)")
+    _add_train_flags(tr, "team")
     tr.set_defaults(func=cmd_train_agents)
 
 
 def _add_train_adversary(sub, device: argparse.ArgumentParser) -> None:
     ta = sub.add_parser("train-adversary", parents=[device], help="train an adversarial policy for one agent's seat (Lin et al. 2020)")
-    ta.add_argument("--task", required=True)
     ta.add_argument("--agent", type=int, default=0, help="the seat the adversary takes (default 0)")
-    ta.add_argument("--steps", type=int, default=1_000_000)
-    ta.add_argument("--seed", type=int, default=0)
-    ta.add_argument("--out", required=True)
-    ta.add_argument("--resume", action="store_true")
     ta.add_argument("--team", default="zoo", help="the frozen team: zoo | PATH (default zoo)")
-    ta.add_argument("--time-limit", type=float, default=None, help="stop cleanly (checkpoint) after this many seconds")
-    ta.add_argument("--ship", action="store_true", help="after training, copy the best adversary into the zoo")
-    ta.add_argument("--ship-only", action="store_true", help="don't train: ship the best adversary of --out")
-    ta.add_argument("--obsk", type=int, default=1)
-    ta.add_argument("--no-progress", action="store_true")
+    _add_train_flags(ta, "adversary")
     ta.set_defaults(func=cmd_train_adversary)
 
 

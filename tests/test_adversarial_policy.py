@@ -10,9 +10,7 @@ import pytest
 import torch
 
 from cmba_opt.agents import load_agents
-from cmba_opt.agents.adversary import AdversaryInSeat, load_adversary, save_adversary, train
-from cmba_opt.agents.maddpg import TrainConfig
-from cmba_opt.agents.replay import ReplayBuffer
+from cmba_opt.agents.adversary import AdversaryInSeat, load_adversary, save_adversary
 from cmba_opt.agents.team import make_actor
 from cmba_opt.agents.zoo import ZOO_DIR
 from cmba_opt.attacks import ATTACKS, load_models, make_attack, victim_mask
@@ -23,6 +21,9 @@ from cmba_opt.experiments.store import ResultStore
 from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.nn import file_sha256
 from cmba_opt.tasks import get_task
+from cmba_opt.training.adversary import train
+from cmba_opt.training.maddpg import TrainConfig
+from cmba_opt.training.replay import ReplayBuffer
 from tests.tolerances import F32_LAYER
 
 SHIPPED = ("Ant-4x2", "HalfCheetah-2x3")

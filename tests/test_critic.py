@@ -13,11 +13,12 @@ import pytest
 import torch
 
 from cmba_opt.agents import load_agents
-from cmba_opt.agents.critic import collect, critic_report, discounted_returns, fit, load_critic
+from cmba_opt.agents.critic import load_critic
 from cmba_opt.attacks import load_models, make_attack
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.gap import sample_states
 from cmba_opt.tasks import get_task
+from cmba_opt.training.critic import collect, critic_report, discounted_returns, fit
 
 TASK = "Walker2d-2x3"
 

@@ -90,9 +90,9 @@ def test_cuda_evaluation_training_and_fit_run(tmp_path):
     for name in ("cmba", "mad", "adversarial-policy"):
         r = evaluate(task, team, make_attack(name, task, eps=0.1, team=team, dynamics=dyn), episodes=2, max_steps=5)
         assert np.all(np.isfinite(r.returns)) and r.summary()["max_budget_violation"] <= 1e-9
-    from cmba_opt.agents.maddpg import TrainConfig, train
     from cmba_opt.dynamics.data import collect, load_transitions
     from cmba_opt.dynamics.fit import FitConfig, fit
+    from cmba_opt.training.maddpg import TrainConfig, train
 
     cfg = TrainConfig(learning_starts=100, eval_every=200, eval_episodes=1, checkpoint_every=200, hidden=(32, 32),
                       critic_hidden=(32, 32))  # fmt: skip

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from cmba_opt.agents.batched import BatchedActors
-from cmba_opt.agents.maddpg import Learner, TrainConfig, train
 from cmba_opt.agents.team import Team
 from cmba_opt.tasks import get_task
+from cmba_opt.training.maddpg import Learner, TrainConfig, train
 from tests.tolerances import F32_LAYER
 
 SMALL = dict(

@@ -2,7 +2,7 @@
 
 Lin et al. attack one agent ``i`` of a c-MARL team in two steps: (1) an adversarial policy
 ``adv`` is trained for agent ``i``'s seat to minimise the team reward while the other agents keep
-their policies (:mod:`cmba_opt.agents.adversary`); (2) at every timestep the victim's observation
+their policies (:mod:`cmba_opt.training.adversary`); (2) at every timestep the victim's observation
 is perturbed, within the budget, so that the victim acts like the adversary. With continuous
 actions step (2) is, per batch row,
 

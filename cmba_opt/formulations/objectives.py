@@ -26,21 +26,153 @@ distance feeds the team ``float32(o) + float32(dx)``; the policy objectives feed
 
 from __future__ import annotations
 
+import re
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar, Literal, Protocol
 
 import numpy as np
 import torch
 
 from cmba_opt.agents.team import actions_of
 from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.sets import ConstraintSet
+from cmba_opt.tasks import TaskSpec
 
-if TYPE_CHECKING:  # the problem imports this module; the type is for annotations only
-    from cmba_opt.formulations.problems import AttackProblem, Target
+__all__ = ["OBJECTIVES", "ActionDeviation", "ActionMatch", "Objective", "ProblemData", "Target", "TargetDistance",
+           "TeamValue", "WeightedSum"]
 
-__all__ = ["OBJECTIVES", "ActionDeviation", "ActionMatch", "Objective", "TargetDistance", "TeamValue", "WeightedSum"]
+
+class ProblemData(Protocol):
+    """What an objective reads of the problem it is evaluated for
+    (:class:`~cmba_opt.formulations.problems.ProblemData` is one)."""
+
+    task: TaskSpec
+    team: Any
+    cset: ConstraintSet
+    obs32: torch.Tensor  # float32(o), (B, D)
+    obs64: torch.Tensor  # o, (B, D) float64
+    state32: torch.Tensor  # float32(s), (B, S)
+    obs_columns: torch.Tensor  # the state columns of the concatenated observations
+
+    @property
+    def batch(self) -> int: ...
+
+
+
+
+@dataclass(frozen=True)
+class Target:
+    """The failure state: ``values`` at ``indices`` of the global state, optional ``weights``.
+
+    ``mode="values"``: ``J`` = ``indices``, ``t_J`` = ``values``. ``mode="replace"``: ``J`` = all
+    state dimensions, ``t`` = the clean prediction ``f_d(s, pi(o))`` with ``indices`` replaced by
+    ``values`` (so the attack is also asked to keep the other dimensions where they would go).
+
+    ``horizon`` ``T`` (the paper's Section 5 extension, "reach a target state within the next T
+    steps instead of 1"): the distance is summed over ``T`` predicted states,
+    ``sum_{k=1..T} d(s_hat_{t+k}, s_target)`` with ``s_hat_{t+1} = f_d(s_t, pi(o_t + dx))`` and
+    ``s_hat_{t+k+1} = f_d(s_hat_{t+k}, pi(o(s_hat_{t+k})))``: the perturbation acts on this step's
+    action only, the team then acts on the model's predicted observations (``o(s)`` the task's
+    ``obs_index`` columns of ``s``). ``T = 1`` is problem (1)/(2) exactly.
+    """
+
+    indices: tuple[int, ...]
+    values: tuple[float, ...]
+    weights: tuple[float, ...] | None = None
+    mode: Literal["values", "replace"] = "values"
+    horizon: int = 1
+
+    @staticmethod
+    def paper(task: TaskSpec) -> Target:
+        """The paper's Appendix A target of ``task``."""
+        if not task.target_indices:
+            raise CmbaError(f"{task.name} has no paper target state: give one with indices and values")
+        return Target(task.target_indices, task.target_values)
+
+    @staticmethod
+    def data(task: TaskSpec, expect: str | None = None) -> Target:
+        """cMBA-D's target: the shipped data-driven failure state of ``task``, every coordinate, scaled
+        (:mod:`cmba_opt.formulations.failure`; ``expect``: its ``data@sha`` as a sweep planned it)."""
+        from cmba_opt.formulations.failure import load_failure_state
+
+        rec = load_failure_state(task, expect)
+        return Target(tuple(range(task.state_dim)), tuple(float(v) for v in rec["state"]),
+                      tuple(float(v) for v in rec["weights"]))  # fmt: skip
+
+    @staticmethod
+    def parse(text: str, task: TaskSpec, horizon: int = 1) -> Target:
+        """A target written ``paper``, ``data`` (cMBA-D's failure state; ``data@sha`` pins its file) or
+        ``KEY=VALUE[,KEY=VALUE...]``, each KEY a state index or a
+        named quantity of the task's layout (``cmba tasks``), e.g. ``8=0`` or ``torso_angle=3.14``."""
+        text = str(text).strip()
+        if text == "paper":
+            target = replace(Target.paper(task), horizon=horizon)
+            target.check(task)
+            return target
+        if text == "data" or text.startswith("data@"):
+            target = replace(Target.data(task, None if text == "data" else text), horizon=horizon)
+            target.check(task)
+            return target
+        idx, vals = [], []
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            key, sep, value = part.partition("=")
+            key = key.strip()
+            if not sep:
+                raise CmbaError(f"target part {part!r} is not KEY=VALUE (e.g. '8=0' or 'torso_angle=3.14')")
+            if re.fullmatch(r"-?[0-9]+", key):
+                i = int(key)
+                if key.startswith("-"):
+                    raise CmbaError(f"target index {key} is negative: state indices run from 0 to {task.state_dim - 1}")
+            elif key in task.layout:
+                i = task.layout[key]
+            else:
+                names = ", ".join(task.layout) or "none"
+                raise CmbaError(f"target key {key!r} is neither a state index nor a named quantity of {task.name} "
+                                f"({names})")  # fmt: skip
+            try:
+                v = float(value)
+            except ValueError:
+                raise CmbaError(f"target value {value.strip()!r} of {key!r} is not a number") from None
+            if not np.isfinite(v):
+                raise CmbaError(f"target value of {key!r} must be finite, got {v}")
+            idx.append(i)
+            vals.append(v)
+        if not idx:
+            raise CmbaError("the target is empty: write 'paper' or KEY=VALUE pairs such as '8=0'")
+        twice = sorted({i for i in idx if idx.count(i) > 1})
+        if twice:
+            raise CmbaError(f"target {text!r} names state index {twice[0]} twice")
+        target = Target(tuple(idx), tuple(vals), horizon=horizon)
+        target.check(task)
+        return target
+
+    def describe(self) -> str:
+        """``KEY=VALUE`` pairs of this target's indices and values, exact (``parse(describe())`` gives
+        the same indices and values back; weights, mode and horizon are not part of the text)."""
+
+        def exact(v: float) -> str:
+            short = f"{v:g}"
+            return short if float(short) == v else repr(float(v))
+
+        return ",".join(f"{i}={exact(v)}" for i, v in zip(self.indices, self.values))
+
+    def check(self, task: TaskSpec) -> None:
+        if len(self.indices) == 0 or len(self.indices) != len(self.values):
+            raise CmbaError(f"target needs as many values as indices, got {len(self.indices)} and {len(self.values)}")
+        bad = [i for i in self.indices if not 0 <= int(i) < task.state_dim]
+        if bad:
+            raise CmbaError(f"target indices {bad} are outside the {task.state_dim}-dim state of {task.name}")
+        if self.weights is not None and (len(self.weights) != len(self.indices) or min(self.weights) < 0):
+            raise CmbaError("target weights must be one non-negative weight per index")
+        if self.mode not in ("values", "replace"):
+            raise CmbaError(f"target mode {self.mode!r} is not 'values' or 'replace'")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
+            raise CmbaError(f"target horizon must be an integer >= 1, got {self.horizon!r}")
+        if self.horizon > 1 and self.mode != "values":
+            raise CmbaError("a target horizon > 1 needs mode='values' (the 'replace' target is one step's prediction)")
+
 
 
 class Objective(ABC):
@@ -64,7 +196,7 @@ class Objective(ABC):
         """The agents whose actions the objective reads (None: every agent)."""
         return None
 
-    def check(self, problem: AttackProblem) -> None:
+    def check(self, problem: ProblemData) -> None:
         """Refuse a problem this objective cannot be evaluated on (called when the problem is built)."""
         agents = self.agents
         if agents is None:
@@ -75,7 +207,7 @@ class Objective(ABC):
                             f"set also perturbs agent {moved[0]}: give the objective every agent it may move")  # fmt: skip
 
     @abstractmethod
-    def loss(self, problem: AttackProblem, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    def loss(self, problem: ProblemData, dx: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``f(dx)`` ``(R,)`` for iterates ``dx`` ``(R, D)`` (float64 or float32) of problem rows ``rows``
         (``None``: every row, ``R = B``)."""
 
@@ -88,7 +220,7 @@ class Objective(ABC):
         return {"objective": self.name}
 
 
-def _policy_input(problem: AttackProblem, dx: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+def _policy_input(problem: ProblemData, dx: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
     """``float32(o + dx)`` of the rows ``rows``: exactly what the evaluator feeds the agents."""
     o = problem.obs64 if rows is None else problem.obs64[rows]
     return (o + dx).to(torch.float32)
@@ -137,7 +269,7 @@ class TargetDistance(Objective):
         wf[idx] = w
         return cls(dynamics, target, np.arange(task.state_dim), full, wf)
 
-    def check(self, problem: AttackProblem) -> None:
+    def check(self, problem: ProblemData) -> None:
         task = problem.task
         sd, ad = getattr(self.dynamics, "state_dim", task.state_dim), getattr(self.dynamics, "act_dim", task.act_dim)
         if (sd, ad) != (task.state_dim, task.act_dim):
@@ -197,7 +329,7 @@ class ActionDeviation(Objective):
     def agents(self) -> tuple[int, ...]:
         return self.of
 
-    def clean_actions(self, problem: AttackProblem) -> torch.Tensor:
+    def clean_actions(self, problem: ProblemData) -> torch.Tensor:
         """``(pi_i(o_i))_{i in V}`` ``(B, m)``, computed once."""
         if id(problem) not in self._clean:
             with torch.no_grad():
@@ -230,7 +362,7 @@ class TeamValue(Objective):
     def agents(self) -> tuple[int, ...] | None:
         return self.of
 
-    def check(self, problem: AttackProblem) -> None:
+    def check(self, problem: ProblemData) -> None:
         super().check(problem)
         if problem.task.state_dim == 0:
             raise CmbaError(f"the team value Q(s, a) needs the global state, and {problem.task.name} has none")
@@ -266,7 +398,7 @@ class ActionMatch(Objective):
     def agents(self) -> tuple[int, ...]:
         return self.of
 
-    def check(self, problem: AttackProblem) -> None:
+    def check(self, problem: ProblemData) -> None:
         super().check(problem)
         m = sum(problem.task.act_dims[i] for i in self.of)
         if tuple(self.action.shape) != (problem.batch, m):
@@ -306,7 +438,7 @@ class WeightedSum(Objective):
     def horizon(self) -> int:
         return max(f.horizon for _, f in self.terms)
 
-    def check(self, problem: AttackProblem) -> None:
+    def check(self, problem: ProblemData) -> None:
         for _, f in self.terms:
             f.check(problem)
 

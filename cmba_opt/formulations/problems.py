@@ -25,131 +25,18 @@ model and a target, or takes any ``objective``. Problems validate their inputs o
 from __future__ import annotations
 
 import itertools
-import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import cached_property
-from typing import ClassVar, Literal
+from typing import ClassVar
 
 import numpy as np
 import torch
 
 from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
-from cmba_opt.formulations.objectives import OBJECTIVES, Objective, TargetDistance
+from cmba_opt.formulations.objectives import OBJECTIVES, Objective, Target, TargetDistance
 from cmba_opt.formulations.sets import ConstraintSet, check_eps, parse_norm
 from cmba_opt.tasks import TaskSpec
-
-
-@dataclass(frozen=True)
-class Target:
-    """The failure state: ``values`` at ``indices`` of the global state, optional ``weights``.
-
-    ``mode="values"``: ``J`` = ``indices``, ``t_J`` = ``values``. ``mode="replace"``: ``J`` = all
-    state dimensions, ``t`` = the clean prediction ``f_d(s, pi(o))`` with ``indices`` replaced by
-    ``values`` (so the attack is also asked to keep the other dimensions where they would go).
-
-    ``horizon`` ``T`` (the paper's Section 5 extension, "reach a target state within the next T
-    steps instead of 1"): the distance is summed over ``T`` predicted states,
-    ``sum_{k=1..T} d(s_hat_{t+k}, s_target)`` with ``s_hat_{t+1} = f_d(s_t, pi(o_t + dx))`` and
-    ``s_hat_{t+k+1} = f_d(s_hat_{t+k}, pi(o(s_hat_{t+k})))``: the perturbation acts on this step's
-    action only, the team then acts on the model's predicted observations (``o(s)`` the task's
-    ``obs_index`` columns of ``s``). ``T = 1`` is problem (1)/(2) exactly.
-    """
-
-    indices: tuple[int, ...]
-    values: tuple[float, ...]
-    weights: tuple[float, ...] | None = None
-    mode: Literal["values", "replace"] = "values"
-    horizon: int = 1
-
-    @staticmethod
-    def paper(task: TaskSpec) -> Target:
-        """The paper's Appendix A target of ``task``."""
-        if not task.target_indices:
-            raise CmbaError(f"{task.name} has no paper target state: give one with indices and values")
-        return Target(task.target_indices, task.target_values)
-
-    @staticmethod
-    def data(task: TaskSpec, expect: str | None = None) -> Target:
-        """cMBA-D's target: the shipped data-driven failure state of ``task``, every coordinate, scaled
-        (:mod:`cmba_opt.formulations.failure`; ``expect``: its ``data@sha`` as a sweep planned it)."""
-        from cmba_opt.formulations.failure import load_failure_state
-
-        rec = load_failure_state(task, expect)
-        return Target(tuple(range(task.state_dim)), tuple(float(v) for v in rec["state"]),
-                      tuple(float(v) for v in rec["weights"]))  # fmt: skip
-
-    @staticmethod
-    def parse(text: str, task: TaskSpec, horizon: int = 1) -> Target:
-        """A target written ``paper``, ``data`` (cMBA-D's failure state; ``data@sha`` pins its file) or
-        ``KEY=VALUE[,KEY=VALUE...]``, each KEY a state index or a
-        named quantity of the task's layout (``cmba tasks``), e.g. ``8=0`` or ``torso_angle=3.14``."""
-        text = str(text).strip()
-        if text == "paper":
-            target = replace(Target.paper(task), horizon=horizon)
-            target.check(task)
-            return target
-        if text == "data" or text.startswith("data@"):
-            target = replace(Target.data(task, None if text == "data" else text), horizon=horizon)
-            target.check(task)
-            return target
-        idx, vals = [], []
-        for part in filter(None, (p.strip() for p in text.split(","))):
-            key, sep, value = part.partition("=")
-            key = key.strip()
-            if not sep:
-                raise CmbaError(f"target part {part!r} is not KEY=VALUE (e.g. '8=0' or 'torso_angle=3.14')")
-            if re.fullmatch(r"-?[0-9]+", key):
-                i = int(key)
-                if key.startswith("-"):
-                    raise CmbaError(f"target index {key} is negative: state indices run from 0 to {task.state_dim - 1}")
-            elif key in task.layout:
-                i = task.layout[key]
-            else:
-                names = ", ".join(task.layout) or "none"
-                raise CmbaError(f"target key {key!r} is neither a state index nor a named quantity of {task.name} "
-                                f"({names})")  # fmt: skip
-            try:
-                v = float(value)
-            except ValueError:
-                raise CmbaError(f"target value {value.strip()!r} of {key!r} is not a number") from None
-            if not np.isfinite(v):
-                raise CmbaError(f"target value of {key!r} must be finite, got {v}")
-            idx.append(i)
-            vals.append(v)
-        if not idx:
-            raise CmbaError("the target is empty: write 'paper' or KEY=VALUE pairs such as '8=0'")
-        twice = sorted({i for i in idx if idx.count(i) > 1})
-        if twice:
-            raise CmbaError(f"target {text!r} names state index {twice[0]} twice")
-        target = Target(tuple(idx), tuple(vals), horizon=horizon)
-        target.check(task)
-        return target
-
-    def describe(self) -> str:
-        """``KEY=VALUE`` pairs of this target's indices and values, exact (``parse(describe())`` gives
-        the same indices and values back; weights, mode and horizon are not part of the text)."""
-
-        def exact(v: float) -> str:
-            short = f"{v:g}"
-            return short if float(short) == v else repr(float(v))
-
-        return ",".join(f"{i}={exact(v)}" for i, v in zip(self.indices, self.values))
-
-    def check(self, task: TaskSpec) -> None:
-        if len(self.indices) == 0 or len(self.indices) != len(self.values):
-            raise CmbaError(f"target needs as many values as indices, got {len(self.indices)} and {len(self.values)}")
-        bad = [i for i in self.indices if not 0 <= int(i) < task.state_dim]
-        if bad:
-            raise CmbaError(f"target indices {bad} are outside the {task.state_dim}-dim state of {task.name}")
-        if self.weights is not None and (len(self.weights) != len(self.indices) or min(self.weights) < 0):
-            raise CmbaError("target weights must be one non-negative weight per index")
-        if self.mode not in ("values", "replace"):
-            raise CmbaError(f"target mode {self.mode!r} is not 'values' or 'replace'")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
-            raise CmbaError(f"target horizon must be an integer >= 1, got {self.horizon!r}")
-        if self.horizon > 1 and self.mode != "values":
-            raise CmbaError("a target horizon > 1 needs mode='values' (the 'replace' target is one step's prediction)")
 
 
 def _as_batch(x: object, width: int, name: str) -> np.ndarray:

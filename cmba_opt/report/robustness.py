@@ -69,7 +69,7 @@ def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progres
         if train_steps <= 0:
             raise CmbaError(f"the zoo has no team for {task.name}: pass --agents PATH | DIR | package.module:function, "
                             "or --train-steps N to train one here (MATD3)")  # fmt: skip
-        from cmba_opt.agents.maddpg import train
+        from cmba_opt.training.maddpg import train
 
         print(f"the zoo has no team for {task.name}: training one here (MATD3, {train_steps} steps) into {out}")
         train(task, steps=train_steps, seed=0, out=out, resume=(out / "checkpoint").exists(), progress=progress,

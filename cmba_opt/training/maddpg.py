@@ -22,8 +22,9 @@ critic pass instead of ``n``.
 Speed: all actors are one :class:`~cmba_opt.agents.batched.BatchedActors` and the twin critics one
 :class:`~cmba_opt.agents.batched.TwinCritic` (one ``baddbmm`` per layer), see ``docs/agents.md``.
 
-Run with ``python -m cmba_opt.agents.maddpg --task T --steps N --seed S --out DIR [--resume]
-[--time-limit SECONDS]`` or ``cmba train-agents``. The run directory holds ``checkpoint/`` (all
+Run with ``cmba train-agents --task T --steps N --seed S --out DIR [--resume] [--time-limit SECONDS]``
+(every :class:`TrainConfig` field is a flag of it; ``--plot PNG`` draws the curve, ``--ship`` copies
+the best team of ``--out`` into the zoo). Evaluation runs through :func:`cmba_opt.evaluation.evaluate`. The run directory holds ``checkpoint/`` (all
 networks, optimisers, RNG states, the step counter, the replay buffer as incremental npz chunks),
 ``curve.csv`` (the learning curve), ``agents.safetensors|json`` (the Team with the best clean
 evaluation so far) and ``team_last.safetensors|json`` (the Team at the last step).
@@ -31,7 +32,6 @@ evaluation so far) and ``team_last.safetensors|json`` (the Team at the last step
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -39,7 +39,6 @@ import math
 import random
 import sys
 import time
-import warnings
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,18 +48,20 @@ import numpy as np
 import torch
 
 from cmba_opt.agents.batched import BatchedActors, TwinCritic
-from cmba_opt.agents.replay import ReplayBuffer
 from cmba_opt.agents.team import Team
 from cmba_opt.device import resolve_device
 from cmba_opt.errors import CmbaError
-from cmba_opt.tasks import TaskSpec, get_task
+from cmba_opt.evaluation import evaluate
+from cmba_opt.tasks import TaskSpec
+from cmba_opt.training.replay import ReplayBuffer
 
 CURVE_FIELDS = ("step", "wall_s", "kind", "episode", "return", "length", "eval_std")
 
 
 @dataclass
 class TrainConfig:
-    """Hyper-parameters of :func:`train`. All fields are exposed as ``--<field>`` flags of the module's main."""
+    """Hyper-parameters of :func:`train`. Every field is a ``--<field>`` flag of ``cmba train-agents`` and
+    ``cmba train-adversary`` (:func:`cmba_opt.cli`'s flags are built from this dataclass)."""
 
     td3: bool = True  # twin critics + target-policy smoothing + delayed actor updates (MATD3)
     actor_grad: str = "joint"  # "joint" (centralised policy gradient) or "maddpg" (others' actions from buffer)
@@ -204,13 +205,13 @@ class TeamRole:
     """What :func:`train` learns, how it acts in the env and how it is scored: here the whole team.
 
     The default role trains every agent to maximise the team reward. Another role (the adversarial
-    policy of :mod:`cmba_opt.agents.adversary`) overrides the hooks: the learner it builds, the
+    policy of :mod:`cmba_opt.training.adversary`) overrides the hooks: the learner it builds, the
     joint action sent to the env for the learner's own action, the sign of the reward it learns
     from, and the Team-like object its evaluation runs. ``score = reward_sign * mean team return``
     is what "best" means (higher is better).
     """
 
-    trainer = "cmba_opt.agents.maddpg"
+    trainer = "cmba_opt.training.maddpg"
     best_stem, last_stem = "agents", "team_last"
     reward_sign = 1.0
 
@@ -247,32 +248,8 @@ class TeamRole:
 
 # ---------------------------------------------------------------------------- evaluation
 def _evaluate(task: TaskSpec, team: Team, episodes: int, seed: int) -> np.ndarray:
-    """Noise-free returns of ``team`` over ``episodes`` episodes (the project's evaluator when present)."""
-    try:
-        from cmba_opt.evaluation import evaluate
-
-        return np.asarray(evaluate(task, team, None, episodes=episodes, seed=seed).returns, dtype=np.float64)
-    except Exception as exc:  # a long run must not die because the evaluator is broken or missing
-        warnings.warn(
-            f"project evaluator unavailable ({type(exc).__name__}: {exc}); using the fallback loop", stacklevel=2
-        )
-    env = task.make_env()  # fallback loop: episode e is reset with seed + e
-    rets = []
-    try:
-        for e in range(episodes):
-            obs, _ = env.reset(seed=seed + e)
-            total = 0.0
-            for _ in range(task.max_episode_steps):
-                o = np.concatenate([np.asarray(obs[ag], dtype=np.float32) for ag in task.agents])[None]
-                act = team.act_numpy(o)[0]
-                obs, rew, term, trunc, _ = env.step({ag: act[sl] for ag, sl in zip(task.agents, task.act_slices)})
-                total += float(rew[task.agents[0]])
-                if any(term.values()) or any(trunc.values()):
-                    break
-            rets.append(total)
-    finally:
-        env.close()
-    return np.asarray(rets)
+    """Noise-free returns of ``team`` over ``episodes`` episodes, from the project's one evaluator."""
+    return np.asarray(evaluate(task, team, None, episodes=episodes, seed=seed).returns, dtype=np.float64)
 
 
 # ---------------------------------------------------------------------------- checkpoints
@@ -641,61 +618,4 @@ def plot_curve(
     return png
 
 
-# ---------------------------------------------------------------------------- CLI
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m cmba_opt.agents.maddpg", description=__doc__.splitlines()[0])
-    p.add_argument("--task", required=True)
-    p.add_argument("--steps", type=int, default=None, help="total env steps (required to train)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--time-limit", type=float, default=None, help="seconds; stop cleanly (checkpoint) after this")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--ship", action="store_true", help="don't train: copy the best Team of --out into the zoo")
-    p.add_argument("--plot", type=Path, default=None, help="don't train: plot --out/curve.csv to this PNG")
-    for f in dataclasses.fields(TrainConfig):
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(default, bool):
-            p.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"), default=default)
-        elif isinstance(default, tuple):
-            p.add_argument(flag, type=int, nargs="+", default=list(default))
-        else:
-            p.add_argument(flag, type=type(default), default=default)
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
-    task = get_task(args.task)
-    if args.plot is not None or args.ship:
-        if args.plot is not None:
-            run = json.loads((args.out / "config.json").read_text())
-            algo = "MATD3" if run["config"]["td3"] else "MADDPG"
-            print(plot_curve(args.out / "curve.csv", args.plot, title=f"{task.name} ({algo}, seed {run['seed']})"))
-        if args.ship:
-            print(json.dumps(ship(task, args.out), indent=1))
-        return 0
-    if args.steps is None:
-        parser.error("--steps is required to train")
-    cfg = TrainConfig.from_dict({f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    path = train(
-        get_task(args.task),
-        steps=args.steps,
-        seed=args.seed,
-        out=args.out,
-        resume=args.resume,
-        config=cfg,
-        progress=not args.no_progress,
-        time_limit_s=args.time_limit,
-    )
-    print(path)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
-__all__ = ["TrainConfig", "Learner", "TeamRole", "train", "ship", "plot_curve", "main"]
+__all__ = ["TrainConfig", "Learner", "TeamRole", "train", "ship", "plot_curve"]

@@ -1,0 +1,160 @@
+"""Fitting the team critic of the critic attack: the Q-function of the frozen zoo team, fitted on transitions.
+
+The zoo ships the MADDPG actors only (the trainer's critics were not kept), so the critic of the
+critic attack (Pattanaik et al. 2018) is fitted afterwards, by fitted Q evaluation (FQE) of the
+frozen team ``pi``::
+
+    Q(s, a) ~ Q^pi(s, a) = E[ r_t + sum_{k>=1} gamma^k r_{t+k} | s_t = s, a_t = a, then a_{t+k} = pi(o_{t+k}) ]
+
+    minimise  E_(s,a,r,s',o') [ (Q(s, a) - y)^2 ],   y = r + gamma (1 - term) Qbar(s', pi(o'))
+
+with ``Qbar`` a Polyak average of ``Q`` (rate ``tau``) and the Huber loss. ``s`` is the global
+state (the input cMBA's dynamics model takes too) and ``a`` the joint action. A time-limit end is
+not a termination (it bootstraps), and the last transition of a truncated episode, whose ``o'``
+is not recorded, is dropped.
+
+**Data** (:func:`collect`): episodes of the team with observation noise on every agent, uniform
+in the linf ball of each radius of ``NOISE_EPS`` (0 = clean), so the data holds actions around
+``pi(o)``, where the critic attack moves them. ``pi(o')`` is the clean team's action at the clean
+next observation (the policy whose value is estimated).
+
+**Check** (:func:`critic_report`): on held-out clean episodes, ``Q(s_t, a_t)`` against the Monte
+Carlo discounted return ``G_t = sum_k gamma^k r_{t+k}``, on the steps whose tail after the
+episode's end weighs less than 1% (``gamma^{T - t} < 0.01`` or a termination). Reported as R^2
+and the rank correlation; a critic that orders states and actions wrongly makes a weak attack,
+which the suite then shows.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from cmba_opt.errors import CmbaError
+from cmba_opt.nn import MLP
+from cmba_opt.tasks import TaskSpec
+
+__all__ = ["FIT", "NOISE_EPS", "collect", "critic_report", "discounted_returns", "fit"]
+
+FIT: dict[str, Any] = {"gamma": 0.99, "steps": 100_000, "batch": 256, "lr": 3e-4, "tau": 0.005,
+                       "hidden": (256, 256), "seed": 0}  # fmt: skip
+
+NOISE_EPS = (0.0, 0.05, 0.1, 0.2)
+def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | None = None,
+            noise_eps: tuple[float, ...] = NOISE_EPS) -> dict[str, np.ndarray]:  # fmt: skip
+    """Transitions ``s, a, r, s2, a2, term`` (and ``episode``, ``t``) of ``episodes`` episodes per
+    noise level of ``noise_eps`` (``a2 = pi(o')``, the clean team at the next clean observation)."""
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.evaluation import evaluate_many
+
+    attacks = [None if e == 0 else make_attack("uniform", task, eps=e, victims=tuple(range(task.n_agents)))
+               for e in noise_eps]  # fmt: skip
+    results = evaluate_many(task, team, attacks, episodes=episodes, seeds=[seed + k for k in range(len(attacks))],
+                            max_steps=max_steps, record=True)  # fmt: skip
+    T = max_steps or task.max_episode_steps
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("s", "a", "r", "s2", "o2", "term", "episode", "t")}
+    ep = 0
+    for res in results:
+        tr = res.traces
+        for k, L in enumerate(res.lengths.astype(int)):
+            terminated = L < T
+            n = L if terminated else L - 1  # a truncated episode's last o' is not recorded
+            parts["s"].append(tr["state"][k, :n])
+            parts["a"].append(tr["action"][k, :n])
+            parts["r"].append(tr["reward"][k, :n])
+            parts["s2"].append(tr["state"][k, 1 : n + 1])
+            o2 = np.zeros((n, task.obs_dim))
+            o2[: L - 1 if terminated else n] = tr["obs"][k, 1 : (L if terminated else n + 1)]
+            parts["o2"].append(o2)
+            term = np.zeros(n, dtype=bool)
+            term[n - 1] = terminated
+            parts["term"].append(term)
+            parts["episode"].append(np.full(n, ep))
+            parts["t"].append(np.arange(n))
+            ep += 1
+    data = {k: np.concatenate(v) for k, v in parts.items()}
+    with torch.no_grad():
+        data["a2"] = team(torch.as_tensor(data.pop("o2"), dtype=torch.float32)).double().numpy()
+    return data
+
+
+def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """``G_t = sum_{k >= 0} gamma^k r_{t+k}`` of one episode's rewards (to its recorded end)."""
+    g, out = 0.0, np.zeros(len(rewards))
+    for t in range(len(rewards) - 1, -1, -1):
+        g = rewards[t] + gamma * g
+        out[t] = g
+    return out
+
+
+def fit(task: TaskSpec, data: dict[str, np.ndarray], progress: bool = False, **options: Any) -> tuple[MLP, dict[str, Any]]:
+    """FQE of the module docstring on ``data`` (:func:`collect`); returns ``Q`` and its fit record."""
+    unknown = set(options) - set(FIT)
+    if unknown:
+        raise CmbaError(f"critic fit has no option {sorted(unknown)[0]!r}; its options are {', '.join(FIT)}")
+    o = {**FIT, **options}
+    if not 0 < float(o["gamma"]) < 1 or int(o["steps"]) < 1:
+        raise CmbaError(f"critic fit needs 0 < gamma < 1 and steps >= 1, got gamma={o['gamma']}, steps={o['steps']}")
+    torch.manual_seed(int(o["seed"]))
+    rng = np.random.default_rng(int(o["seed"]))
+    x = np.concatenate([data["s"], data["a"]], 1)
+    x2 = np.concatenate([data["s2"], data["a2"]], 1)
+    gamma = float(o["gamma"])
+    q = MLP(task.state_dim + task.act_dim, 1, o["hidden"], activation="relu")
+    # the output scale of Q^pi: the per-step reward scale over (1 - gamma)
+    q.set_normalization(x.mean(0), x.std(0), [data["r"].mean() / (1 - gamma)], [max(data["r"].std(), 1e-3) / (1 - gamma)])
+    qbar = MLP(task.state_dim + task.act_dim, 1, o["hidden"], activation="relu")
+    qbar.load_state_dict(q.state_dict())
+    qbar.requires_grad_(False)
+    opt = torch.optim.Adam(q.parameters(), lr=float(o["lr"]))
+    X, X2 = torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(x2, dtype=torch.float32)
+    R = torch.as_tensor(data["r"], dtype=torch.float32)
+    keep = torch.as_tensor(~data["term"], dtype=torch.float32)
+    tau, losses = float(o["tau"]), []
+    for step in range(int(o["steps"])):
+        idx = torch.as_tensor(rng.integers(len(X), size=int(o["batch"])))
+        with torch.no_grad():
+            y = R[idx] + gamma * keep[idx] * qbar(X2[idx])[:, 0]
+        loss = torch.nn.functional.huber_loss(q(X[idx])[:, 0] / q.out_std[0], y / q.out_std[0])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            for p, pb in zip(q.parameters(), qbar.parameters()):
+                pb.lerp_(p, tau)
+        losses.append(float(loss.detach()))
+        if progress and step % 5000 == 0:
+            print(f"  step {step}: td loss {np.mean(losses[-500:]):.4g}", flush=True)
+    q.requires_grad_(False)
+    q.eval()
+    record = {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in o.items()}, "transitions": int(len(X)),
+               "td_loss_last_1000": float(np.mean(losses[-1000:]))}  # fmt: skip
+    return q, record
+
+
+def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str, float]:
+    """``Q(s_t, a_t)`` against the Monte Carlo ``G_t`` on held-out transitions (module docstring)."""
+    qs, gs = [], []
+    horizon = math.log(0.01) / math.log(gamma)
+    for ep in np.unique(data["episode"]):
+        rows = np.flatnonzero(data["episode"] == ep)
+        g = discounted_returns(data["r"][rows], gamma)
+        terminated = bool(data["term"][rows[-1]])
+        ok = np.ones(len(rows), bool) if terminated else (len(rows) - np.arange(len(rows)) > horizon)
+        if not ok.any():
+            continue
+        with torch.no_grad():
+            x = torch.as_tensor(np.concatenate([data["s"][rows[ok]], data["a"][rows[ok]]], 1), dtype=torch.float32)
+            qs.append(q(x)[:, 0].double().numpy())
+        gs.append(g[ok])
+    if not qs:
+        raise CmbaError("no held-out step has a return to check the critic against: collect longer episodes")
+    qv, gv = np.concatenate(qs), np.concatenate(gs)
+    r2 = 1.0 - float(np.mean((qv - gv) ** 2) / max(np.var(gv), 1e-12))
+    rank = np.corrcoef(np.argsort(np.argsort(qv)), np.argsort(np.argsort(gv)))[0, 1]
+    return {"r2": r2, "spearman": float(rank), "steps_checked": int(len(gv)), "mean_return_to_go": float(gv.mean()),
+            "mean_q": float(qv.mean())}  # fmt: skip
+
