@@ -46,7 +46,7 @@ EXPLORE = [
     ("code", """from cmba_opt.formulations.problems import FixedVictimProblem
 prob = FixedVictimProblem.build(task, team, dyn, obs[:1], state[:1], eps=0.1, norm="inf", victims=(0,))
 print("objective at dx = 0:", prob.clean_value())
-print("target indices", prob.target_index, "target values", prob.target_value)"""),
+print("target indices", prob.objective.target_index, "target values", prob.objective.target_value)"""),
     ("code", """from cmba_opt.solvers import get_solver
 pgd = get_solver("pgd")
 curve = [pgd.solve(prob, steps=k).objective[0] for k in range(0, 31, 5)]

@@ -45,6 +45,16 @@ CLI_CASES = [
      "unknown preset 'fast'"),
     ("gap: preset on casadi", ["gap", "--task", "HalfCheetah-2x3", "--states", "2", "--backends", "casadi:paper"],
      "only pgd takes a preset"),
+    ("gap: unknown objective", ["gap", "--task", "HalfCheetah-2x3", "--states", "2", "--objective", "return"],
+     "--objective 'return' is not one of target, deviation, value, action-match"),
+    ("gap: backend without the objective", ["gap", "--task", "HalfCheetah-2x3", "--states", "2", "--objective",
+                                            "value", "--backends", "pgd,miqp"],
+     "solver 'miqp' does not take the 'value' objective (it takes: target)"),
+    ("attack options on a noise attack", [*EVAL, "--attack", "uniform", "--attack-options", "mad"],
+     "attack_options is one of the options of the adversarial-policy, mad, critic attack, not of 'uniform'"),
+    ("unknown attack option", [*EVAL, "--attack", "mad", "--attack-options", '{"stepz": 1}'], "mad has no option 'stepz'"),
+    ("bad attack options JSON", [*EVAL, "--attack", "mad", "--attack-options", "{x"], "--attack-options is neither a preset"),
+    ("target on MAD", [*EVAL, "--attack", "mad", "--target", "8=0"], "target is one of the options of the cmba attack"),
 ]
 
 

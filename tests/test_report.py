@@ -120,7 +120,7 @@ def test_the_64_episode_replicate_reads_each_cells_first_16_episodes():
 
 
 def test_mean_difference_interval_covers_a_known_shift_and_is_reproducible():
-    from cmba_opt.report.tables import mean_difference_ci
+    from cmba_opt.report.bootstrap import mean_difference_ci
 
     rng = np.random.default_rng(3)
     cover = 0
@@ -177,7 +177,7 @@ def test_quick_figure4_has_every_selection_variant(tmp_path):
 
 
 def test_paired_interval_removes_the_shared_episode_noise_and_covers_the_shift():
-    from cmba_opt.report.tables import mean_difference_ci, paired_difference_ci
+    from cmba_opt.report.bootstrap import mean_difference_ci, paired_difference_ci
 
     rng = np.random.default_rng(5)
     cover = 0

@@ -116,3 +116,25 @@ def test_finalize_rechecks_every_answer():
     assert np.all(sol.violation <= 1e-9 * max(1.0, float(known.problem.eps.max())))
     if sol.batch > 2:
         assert set(sol.status[2:]) == {REPAIRED}
+
+
+@pytest.mark.parametrize("objective", ["deviation", "value"])
+def test_gap_compares_backends_on_the_policy_objectives(objective):
+    """``cmba gap --objective``: on real states of the zoo team, every backend that takes the
+    objective (pgd under the family's preset, casadi) is scored against the reference; no share
+    exceeds 1 (the reference starts from their answers) and the reference's is 1."""
+    from cmba_opt.agents import load_agents
+    from cmba_opt.agents.critic import load_critic
+    from cmba_opt.experiments.gap import run_gap
+    from cmba_opt.tasks import get_task
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    critic = load_critic("zoo", task) if objective == "value" else None
+    out = run_gap(task, team, None, states=6, eps=0.1, norm="inf", victims="0", objective=objective, critic=critic,
+                  backends=["pgd", "casadi"], options={"reference": {"restarts": 16, "steps": 40}})  # fmt: skip
+    assert out["objective"]["objective"] == objective and set(out["backends"]) == {"pgd", "casadi"}
+    assert out["backends"]["pgd"]["preset"] == {"deviation": "mad", "value": "critic"}[objective]
+    for b in out["backends"].values():
+        assert -1e-9 <= b["share_of_reference"] <= 1 + 1e-9 and b["max_violation"] <= 1e-9
+    assert out["reference"]["share_of_reference"] == pytest.approx(1.0)

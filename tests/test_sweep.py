@@ -248,3 +248,29 @@ def test_presets_in_a_spec_keep_the_paper_cells_and_learned_selection_single_sta
         else:
             # Table 1 is Ant-4x2's, where the default is default-action (docs/solvers.md)
             assert c["solver_defaults"] == DEFAULT_ACTION and config_hash(c) not in paper
+
+
+def test_attack_options_reach_the_model_free_families_from_a_spec():
+    """``[sweep] attack_options`` is a cell key of the families that read it (MAD, the critic attack,
+    Lin et al.) and of no other; without it a MAD cell keeps the config it always had (so stored
+    cells keep their hashes); the run builds the attack with the options, and a family asked for a
+    setting it does not read is refused."""
+    from cmba_opt.agents import load_agents
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.experiments.sweep import settings_of
+    from cmba_opt.tasks import get_task
+
+    grid = [{"tasks": ["HalfCheetah-2x3"], "attacks": ["uniform", "mad", "cmba"], "eps": [0.1]}]
+    plain = {c["attack"]: c for c in cells({"grid": grid})}
+    tuned = {c["attack"]: c for c in cells({"sweep": {"attack_options": {"restarts": 4, "steps": 5}}, "grid": grid})}
+    assert "attack_options" not in plain["mad"] and tuned["mad"]["attack_options"] == {"restarts": 4, "steps": 5}
+    assert config_hash(tuned["uniform"]) == config_hash(plain["uniform"])  # noise reads no search options
+    assert config_hash(tuned["cmba"]) == config_hash(plain["cmba"])
+    assert config_hash(tuned["mad"]) != config_hash(plain["mad"])
+    task = get_task("HalfCheetah-2x3")
+    attack = make_attack("mad", task, team=load_agents("zoo", task), **settings_of(tuned["mad"]))
+    assert attack.options["restarts"] == 4 and attack.options["steps"] == 5 and attack.preset == "mad"
+    with pytest.raises(CmbaError, match="attack_options is one of the options of the adversarial-policy, mad, critic"):
+        make_attack("uniform", task, eps=0.1, attack_options={"restarts": 4})
+    with pytest.raises(CmbaError, match="mad has no option 'restart'"):
+        make_attack("mad", task, team=load_agents("zoo", task), eps=0.1, attack_options={"restart": 4})

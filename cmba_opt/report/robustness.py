@@ -30,20 +30,13 @@ import numpy as np
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore
 from cmba_opt.experiments.sweep import cells, run_sweep
-from cmba_opt.report.tables import paired_difference_ci, summarise
+from cmba_opt.report.bootstrap import mean_ci, paired_difference_ci
+from cmba_opt.report.tables import summarise
 from cmba_opt.tasks import TaskSpec
 
 NOISE = ("uniform", "gaussian")
 MIN_EPISODES_FOR_VERDICT = 8  # below this a bootstrap interval of a mean is too narrow to call a difference
 NAMES = {"none": "No attack", "uniform": "Uniform", "gaussian": "Gaussian", "cmba": "cMBA"}
-
-
-def mean_ci(x: list[float], level: float = 0.95, draws: int = 4000, seed: int = 0) -> tuple[float, float]:
-    """Percentile-bootstrap ``level`` interval of the mean of ``x`` (fixed seed: reproducible)."""
-    a = np.asarray(x, dtype=np.float64)
-    idx = np.random.default_rng(seed).integers(0, a.size, (draws, a.size))
-    lo, hi = np.quantile(a[idx].mean(1), [(1 - level) / 2, (1 + level) / 2])
-    return float(lo), float(hi)
 
 
 def _in_zoo(task: TaskSpec, stem: str) -> bool:

@@ -14,6 +14,7 @@ import numpy as np
 
 from cmba_opt.experiments.store import ResultStore, config_hash
 from cmba_opt.experiments.sweep import cells, with_model_ids
+from cmba_opt.report.bootstrap import mean_difference_ci, paired_difference_ci
 
 
 def label(cell: dict[str, Any], n_agents: int) -> str:
@@ -151,17 +152,6 @@ def write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
     return path
 
 
-def mean_difference_ci(a: list[float], b: list[float], level: float = 0.95, draws: int = 4000,
-                       seed: int = 0) -> tuple[float, float, float]:  # fmt: skip
-    """``mean(a) - mean(b)`` and its percentile-bootstrap ``level`` interval (episodes resampled
-    with replacement within each cell, ``draws`` times, a fixed seed so a report is reproducible)."""
-    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    rng = np.random.default_rng(seed)
-    d = (x[rng.integers(0, x.size, (draws, x.size))].mean(1) - y[rng.integers(0, y.size, (draws, y.size))].mean(1))
-    lo, hi = np.quantile(d, [(1 - level) / 2, (1 + level) / 2])
-    return float(x.mean() - y.mean()), float(lo), float(hi)
-
-
 def grid_check(records: list[dict[str, Any]], cmba: str = "cMBA") -> tuple[str, list[dict[str, Any]], int, int]:
     """Issue 6's claim, cell by cell: is cMBA's mean return below both Uniform's and Gaussian's?
 
@@ -200,20 +190,6 @@ def grid_check(records: list[dict[str, Any]], cmba: str = "cMBA") -> tuple[str, 
                              "cmba_lowest": bool(win), "cmba_lowest_median": bool(med), "diff_vs_lower_baseline": diff,
                              "diff_ci_low": lo, "diff_ci_high": hi})  # fmt: skip
     return "\n".join(lines) + "\n", rows, wins, total
-
-
-def paired_difference_ci(a: list[float], b: list[float], level: float = 0.95, draws: int = 4000,
-                         seed: int = 0) -> tuple[float, float, float]:  # fmt: skip
-    """``mean(a_k - b_k)`` over paired episodes ``k`` (the same reset seeds in both cells) and its
-    percentile-bootstrap ``level`` interval (episode indices resampled with replacement, the pairs
-    kept together; a fixed seed so a report is reproducible)."""
-    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if x.shape != y.shape:
-        raise ValueError(f"paired cells need the same episodes, got {x.size} and {y.size}")
-    d = x - y
-    idx = np.random.default_rng(seed).integers(0, d.size, (draws, d.size))
-    lo, hi = np.quantile(d[idx].mean(1), [(1 - level) / 2, (1 + level) / 2])
-    return float(d.mean()), float(lo), float(hi)
 
 
 def preset_comparison(records: list[dict[str, Any]], paper: list[dict[str, Any]], preset: str,
