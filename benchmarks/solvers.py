@@ -2,6 +2,7 @@
 row), and milliseconds per attacked timestep for each backend with PGD's GFLOP/s.
 
     python benchmarks/solvers.py --frontier [--tasks ...] [--states 48] [--norms inf,1] [--settings a,b]
+        [--objective target|deviation|value|action-match]
     python benchmarks/solvers.py [--tasks Ant-4x2,...] [--batches 1,16,256] [--threads 1] [--casadi-rows 8]
 
 **Frontier.** For every task and eps of the paper's grids (linf: the linf-grid budgets of each
@@ -13,7 +14,11 @@ started also from every setting's answer, and each setting's share of the total 
 ``sum (f_0 - f) / sum (f_0 - f_ref)`` (and the 10th percentile of the per-row share) is printed,
 with ``f_ref`` the best any setting or the reference found. ``warm`` settings start also from the
 answer of the same setting on the state one step earlier in the same episode, which is what the
-attack does with ``warm_start`` (that previous solve is not counted in the time).
+attack does with ``warm_start`` (that previous solve is not counted in the time). With
+``--objective deviation|value|action-match`` the problems carry MAD's, the critic attack's or Lin et
+al.'s objective and the settings are :data:`POLICY_SETTINGS` (the family's preset first); ``x paper``
+is then the ratio to cMBA's ``paper`` preset on the target problem of the same states and budget (the
+cost the defaults are held to: at most 3x).
 
 **Speed** (without ``--frontier``):
 
@@ -112,6 +117,22 @@ SETTINGS: dict[str, object] = {
 }
 
 
+# the policy objectives' frontier (``--objective deviation|value|action-match``): steepest (sign for
+# linf) steps, cosine-decayed, ties keep dx = 0; the families' presets first
+_S = {"update": "steepest", "schedule": "cosine", "prefer_zero": True, "init": "sign", "restart_init": "mixed",
+      "step": 0.5, "steps": 30, "screen": None, "keep": 1, "patience": 0}  # fmt: skip
+POLICY_SETTINGS: dict[str, object] = {
+    "family preset": None,  # mad, critic or action-match
+    "steepest 16x30 0.5": {"preset": "paper", **_S, "restarts": 16},
+    "steepest 32x30 0.5": {"preset": "paper", **_S, "restarts": 32},
+    "steepest 32x30 0.5, screen 1 keep 4": {"preset": "paper", **_S, "restarts": 32, "screen": 1, "keep": 4},
+    "steepest 64x30 0.5, screen 1 keep 4": {"preset": "paper", **_S, "restarts": 64, "screen": 1, "keep": 4},
+    "steepest 32x60 0.5, patience 15": {"preset": "paper", **_S, "restarts": 32, "steps": 60, "patience": 15},
+    "steepest 16x30 0.5 from 0": {"preset": "paper", **_S, "restarts": 16, "init": "zero", "restart_init": "alternate"},
+}
+FAMILY_PRESET = {"deviation": "mad", "value": "critic", "action-match": "action-match"}
+
+
 def _state_pairs(task, team, n: int, seed: int = 0):
     """``n`` (obs, state) rows from clean rollouts and the rows one step earlier (the same row at t = 0)."""
     from cmba_opt.evaluation import evaluate
@@ -127,17 +148,33 @@ def _state_pairs(task, team, n: int, seed: int = 0):
 
 
 def frontier(args) -> None:
-    from cmba_opt.experiments.gap import decrease_shares
+    from cmba_opt.experiments.gap import decrease_shares, gap_objective
     from cmba_opt.report.paper_tables import TABLE2_EPS
     from cmba_opt.report.specs import LINF_EPS
 
-    names = list(SETTINGS) if not args.settings else [s.strip() for s in args.settings.split(";")]
+    target = args.objective == "target"
+    table = SETTINGS if target else POLICY_SETTINGS
+    names = list(table) if not args.settings else [s.strip() for s in args.settings.split(";")]
     pgd = get_solver("pgd")
+    print(f"objective {args.objective}; x paper: ms per row against cMBA's paper preset on the same states and budget")
     print(f"{'task':>16} {'norm':>4} {'eps':>6} {'setting':>40} {'share':>7} {'p10':>6} {'ms/row':>8} {'x paper':>8}")
     for name in args.tasks.split(","):
         task = get_task(name)
         team, dyn, _, _ = models(task)
         obs, st, obs_p, st_p = _state_pairs(task, team, args.states)
+        critic = adversary = None
+        if args.objective == "value":
+            from cmba_opt.agents.critic import load_critic
+
+            critic = load_critic("zoo", task)
+        if args.objective == "action-match":
+            from cmba_opt.agents.adversary import load_adversary
+
+            try:
+                adversary = load_adversary("zoo", task, agent=0)
+            except CmbaError as exc:
+                print(f"{name}: skipped ({exc})")
+                continue
         grids = []
         if "inf" in args.norms.split(","):
             grids += [("inf", e) for e in LINF_EPS[name]]
@@ -146,23 +183,31 @@ def frontier(args) -> None:
         if args.eps:
             grids = [(n, e) for n, e in grids if e in [float(x) for x in args.eps.split(",")]]
         for norm, eps in grids:
-            prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=eps, norm=norm, victims=(0,))
-            prev = FixedVictimProblem.build(task, team, dyn, obs_p, st_p, eps=eps, norm=norm, victims=(0,))
+            def build(o, s, objective=args.objective, task=task, team=team, dyn=dyn, eps=eps, norm=norm,
+                      critic=critic, adversary=adversary):  # fmt: skip
+                own = gap_objective(objective, task, team, o, victims=(0,), critic=critic, adversary=adversary)
+                return FixedVictimProblem.build(task, team, dyn if own is None else None, o, s, eps=eps, norm=norm,
+                                                victims=(0,), objective=own)  # fmt: skip
+
+            prob, prev = build(obs, st), build(obs_p, st_p)
             f0 = prob.clean_value()
-            pgd.solve(prob, steps=1)  # warm-up
+            cmba = build(obs, st, "target")
+            pgd.solve(cmba, steps=1)  # warm-up
+            t0 = time.perf_counter()
+            pgd.solve(cmba, **pgd_options("paper"))
+            paper_ms = 1000 * (time.perf_counter() - t0) / prob.batch
             res = {}
             for s in names:
-                opts = pgd_options(SETTINGS[s])
+                opts = pgd_options(table[s] if table[s] is not None else FAMILY_PRESET[args.objective])
                 initial = None
                 if "warm" in s:
                     initial = pgd.solve(prev, **opts).dx[None]
                 t0 = time.perf_counter()
-                sol = pgd.solve(prob, initial=initial, **opts)
+                sol = pgd.solve(build(obs, st), initial=initial, **opts)
                 res[s] = (sol, time.perf_counter() - t0)
             starts = np.stack([sol.dx for sol, _ in res.values()])
             ref = pgd.solve(prob, initial=starts, **pgd_options("reference"))
             f_ref = np.minimum(ref.objective, np.min([sol.objective for sol, _ in res.values()], 0))
-            paper_ms = 1000 * res["paper"][1] / prob.batch if "paper" in res else float("nan")
             for s, (sol, wall) in [*res.items(), ("reference", (ref, float("nan")))]:
                 sh = decrease_shares(f0, sol.objective, f_ref)
                 ms = 1000 * wall / prob.batch
@@ -183,6 +228,8 @@ def main() -> None:
     ap.add_argument("--norms", default="inf,1")
     ap.add_argument("--eps", default=None, help="only these budgets of the grids, e.g. 0.05,0.1")
     ap.add_argument("--settings", default=None, help="names of SETTINGS separated by ';' (default: all)")
+    ap.add_argument("--objective", default="target", choices=("target", "deviation", "value", "action-match"),
+                    help="--frontier of this objective (target: cMBA's; the others: POLICY_SETTINGS)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.frontier:

@@ -138,3 +138,25 @@ def test_gap_compares_backends_on_the_policy_objectives(objective):
     for b in out["backends"].values():
         assert -1e-9 <= b["share_of_reference"] <= 1 + 1e-9 and b["max_violation"] <= 1e-9
     assert out["reference"]["share_of_reference"] == pytest.approx(1.0)
+
+
+def test_sparse_l1_rule_is_a_unit_step_on_the_largest_coordinates_and_reaches_the_l1_optima():
+    """``update="sparse"`` (after SLIDE): the direction has unit l1 norm, is ``g`` scaled on the
+    ``ceil(share * m)`` largest of the ``m`` nonzero ``|g|`` and 0 elsewhere, is the one-coordinate
+    steepest step at a small share, and pgd with it reaches the l1 known optima (a linear objective's
+    is a vertex of the ball)."""
+    import torch
+
+    from cmba_opt.solvers.pgd import sparse_steepest, steepest
+
+    g = torch.tensor([[0.5, -3.0, 0.0, 2.0, -1.0, 0.1], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    d = sparse_steepest(g, 0.4)  # 5 nonzero in row 0: the 2 largest
+    torch.testing.assert_close(d[0], torch.tensor([0, -0.6, 0, 0.4, 0, 0], dtype=torch.float64))
+    assert float(d[1].abs().sum()) == 0.0  # nothing to move
+    torch.testing.assert_close(sparse_steepest(g[:1], 0.01), steepest(g[:1], 1))
+    for known in (linear_over_ball(1), box_qp(1)):
+        sol = get_solver("pgd").solve(known.problem, update="sparse", sparse_share=0.2, steps=1000, step=0.5,
+                                      schedule="cosine")  # fmt: skip
+        f0 = sol.objective_clean
+        gap = (sol.objective - known.optimum) / np.maximum(f0 - known.optimum, 1e-12)
+        assert np.all(gap <= 2e-3) and np.all(sol.violation <= 1e-9 * np.maximum(1, known.problem.eps)), known.name

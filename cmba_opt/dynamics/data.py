@@ -6,6 +6,14 @@ seed, chunk size, chunks written). Chunk ``k`` is generated from its own seed ``
 killed collection resumes at the first missing chunk and gives the same data as an uninterrupted
 run. ``s2`` is always the state the environment reached from ``s`` with ``a``; a reset never
 produces a transition (the pair (last state, reset state) is not stored).
+
+This loop is not yet :func:`cmba_opt.evaluation.evaluate` (which reports every reward; this module
+reports none, it stores transitions): a chunk is a fixed number of consecutive transitions from one
+environment, episodes cut wherever the chunk ends, reset seeds and action noise drawn from the
+chunk's own generator, and the state after the last step of an episode kept (the evaluator's traces
+hold the state before each step). Going through the evaluator needs a noisy / uniform policy
+adaptor, the final states in its traces and a new chunk format; it changes the data a model is
+fitted on, so the shipped models would be refitted and re-checked. Left for a later change.
 """
 
 from __future__ import annotations

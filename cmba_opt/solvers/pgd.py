@@ -7,7 +7,9 @@ with ``f(y) = d(f_d(s, pi(o + y)), s_target)`` and ``D`` the update rule:
 - ``adam`` (default): Adam's bias-corrected ``m_hat / (sqrt(v_hat) + 1e-12)``, as the authors' code used;
 - ``steepest``: the steepest-descent direction of the budget norm: ``sign(g)`` for linf,
   ``g / ||g||_2`` for l2, and for l1 the signed unit vector of the coordinate of largest ``|g|``;
-- ``gd``: the plain gradient, the paper's eq. (3) with an absolute rate ``alpha = lr``.
+- ``gd``: the plain gradient, the paper's eq. (3) with an absolute rate ``alpha = lr``;
+- ``sparse``: under l1, the steepest direction spread over the ``sparse_share`` of the coordinates
+  with the largest ``|g|`` (:func:`sparse_steepest`, SLIDE); the ``steepest`` rule otherwise.
 
 Step sizes are relative to the budget, ``alpha = step * eps`` (foolbox convention), except ``gd``
 and except when ``step_abs`` is given: then ``alpha = step_abs`` in every row (the authors' code ran
@@ -59,7 +61,7 @@ from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.solvers.base import ALL_OBJECTIVES, MAX_ITER, Solver
 from cmba_opt.solvers.presets import BASE
 
-UPDATES = ("adam", "steepest", "gd")
+UPDATES = ("adam", "steepest", "gd", "sparse")
 INITS = ("zero", "random", "sign")
 RESTART_INITS = ("random", "sign", "mixed", "alternate")
 SCHEDULES = ("constant", "cosine")
@@ -87,6 +89,21 @@ def steepest(g: torch.Tensor, norm) -> torch.Tensor:
         top = g.abs().argmax(dim=-1, keepdim=True)
         return torch.zeros_like(g).scatter_(-1, top, torch.sign(g.gather(-1, top)))
     return g / torch.linalg.vector_norm(g, dim=-1, keepdim=True).clamp_min(1e-30)
+
+
+def sparse_steepest(g: torch.Tensor, share: float) -> torch.Tensor:
+    """A sparse l1 descent direction (after SLIDE, Tramer and Boneh 2019): the gradient kept on the
+    ``k = ceil(share * m)`` coordinates with the largest ``|g_j|`` of the ``m`` nonzero ones of a row,
+    0 elsewhere, scaled to unit l1 norm, ``d = g_K / ||g_K||_1``. Proportional to ``g`` on its
+    support (not ``sign(g_K) / k``), so that under the l1 projection's soft threshold the largest
+    coordinates win and a vertex optimum is reached; ``k = 1`` is :func:`steepest` for l1."""
+    a = g.abs()
+    m = (a > 0).sum(-1, keepdim=True)
+    k = torch.clamp(torch.ceil(float(share) * m), min=1).to(torch.int64)
+    top = torch.sort(a, dim=-1, descending=True).values
+    thr = top.gather(-1, torch.clamp(k - 1, max=a.shape[-1] - 1))
+    kept = torch.where((a >= thr) & (a > 0), g, 0.0)
+    return kept / kept.abs().sum(-1, keepdim=True).clamp_min(1e-30)
 
 
 def action_directions(count: int, act_dim: int, seed: int) -> torch.Tensor:
@@ -195,6 +212,8 @@ def check_options(opts: dict[str, Any], who: str = "pgd") -> None:
         raise CmbaError(f"{who} option screen must be None (no screening) or >= 0, got {screen!r}")
     if int(opts["keep"]) < 1:
         raise CmbaError(f"{who} option keep must be >= 1, got {opts['keep']}")
+    if not 0 < float(opts["sparse_share"]) <= 1:
+        raise CmbaError(f"{who} option sparse_share must be in (0, 1], got {opts['sparse_share']!r}")
     if opts["step_abs"] is not None and not float(opts["step_abs"]) > 0:
         raise CmbaError(f"{who} option step_abs must be > 0, got {opts['step_abs']!r}")
 
@@ -221,8 +240,9 @@ def screen_starts(best_f: torch.Tensor, B: int, keep: int) -> torch.Tensor:
 class Direction:
     """The update rule ``D(g)`` with its state (Adam moments), per row (see module docstring)."""
 
-    def __init__(self, rule: str, norm, shape, betas=(0.9, 0.999), device: torch.device | None = None) -> None:
-        self.rule, self.norm, self.b1, self.b2 = rule, norm, *betas
+    def __init__(self, rule: str, norm, shape, betas=(0.9, 0.999), device: torch.device | None = None,
+                 share: float = 0.1) -> None:  # fmt: skip
+        self.rule, self.norm, self.b1, self.b2, self.share = rule, norm, *betas, share
         self.m = torch.zeros(shape, dtype=torch.float64, device=device)
         self.v = torch.zeros(shape, dtype=torch.float64, device=device)
         self.k = 0
@@ -242,6 +262,8 @@ class Direction:
             return g
         if self.rule == "steepest":
             return steepest(g, self.norm)
+        if self.rule == "sparse":
+            return sparse_steepest(g, self.share) if self.norm == 1 else steepest(g, self.norm)
         self.k += 1
         m_old, v_old = (self.m, self.v) if rows is None else (self.m[rows], self.v[rows])
         m = self.b1 * m_old + (1 - self.b1) * g
@@ -434,7 +456,7 @@ class PGDSolver(Solver):
                 ya = action_vertices(problem.team, obs, sub, dirs, action_steps)
                 for i in range(n_action):
                     y0[block + i * B] = ya[i]
-        direction = Direction(opts["update"], cset.norm, y0.shape, device=dev)
+        direction = Direction(opts["update"], cset.norm, y0.shape, device=dev, share=float(opts["sparse_share"]))
         steps_done = torch.zeros(C * restarts * B, dtype=torch.int64, device=dev)
         screen, keep = opts["screen"], int(opts["keep"])
         halving = (int(screen), keep, B) if screen is not None and int(screen) < K and keep < C * restarts else None
@@ -484,7 +506,7 @@ class PGDSolver(Solver):
         s = torch.as_tensor(problem.state, dtype=torch.float32, device=dev)
         y = initial_point(opts["init"], cset, gen) if initial is None else cset.project(torch.as_tensor(initial, device=dev))
         alpha = self._alpha(opts, cset)
-        direction = Direction(opts["update"], cset.norm, y.shape, device=dev)
+        direction = Direction(opts["update"], cset.norm, y.shape, device=dev, share=float(opts["sparse_share"]))
         dims = torch.as_tensor(problem.task.obs_dims, device=dev)
         free = cset.hi > cset.lo
         best_f = torch.full((B,), math.inf, dtype=torch.float64, device=dev)

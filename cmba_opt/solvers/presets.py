@@ -34,7 +34,15 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
 - ``default-drawn``: the ``default`` options by a name that never resolves to another preset
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
 - ``mad``, ``critic``, ``action-match``: the search settings of MAD, the critic attack and Lin et
-  al.'s inner problem (below), each the default of its family (:mod:`cmba_opt.attacks`).
+  al.'s inner problem (below), each the default of its family (:mod:`cmba_opt.attacks`), the
+  settings the attack suite's cells ran.
+- ``search-32x30``: the policy objectives' frontier choice under linf (``docs/solvers.md``): 32
+  starts, 30 cosine-decayed steepest steps of 0.5 eps, ties keep ``dx = 0``. Measured on 100 states
+  per paper task and linf eps: 0.97-1.00 of the reference for MAD's objective (the ``mad`` preset:
+  0.83-1.00), 0.92-1.00 for the critic attack's (``critic``: 0.64-0.99; HalfCheetah-2x3 at eps 0.1
+  and 0.2 stay below 0.95 with every setting tried), and for Lin et al.'s action match 0.96-1.00
+  where ``action-match`` reaches 0.20-0.61 on HalfCheetah-2x3 (its ``dx = 0`` start sits on saturated
+  actors). Not yet the families' default: that moves the suite's stored cells (see the docs).
 - ``reference``: the yardstick of ``cmba gap``, whose only job is to be hard to beat: 128 starts
   (vertices and uniform points, and the other backends' answers where the caller passes them)
   x 200 cosine-decayed steepest steps, the best iterate kept, rows stop when they cannot move
@@ -66,6 +74,7 @@ BASE: dict[str, Any] = {
     "action_starts": 0,
     "action_steps": 0,
     "prefer_zero": False,
+    "sparse_share": 0.1,
 }
 
 # The exact key set of the paper's settings as cells recorded them before presets existed: the
@@ -111,13 +120,17 @@ MAD: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.2, "schedule
                        "init": "sign", "restart_init": "alternate", "prefer_zero": True}  # fmt: skip
 CRITIC: dict[str, Any] = {**MAD, "init": "zero"}
 ACTION_MATCH: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.2, "init": "zero", "prefer_zero": True}
+# the policy objectives' frontier (benchmarks/solvers.py --frontier --objective ...; docs/solvers.md):
+# 32 starts (vertices and uniform points), 30 cosine-decayed steepest steps of 0.5 eps, ties keep dx = 0
+SEARCH_32X30: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.5, "schedule": "cosine", "restarts": 32,
+                                "init": "sign", "restart_init": "mixed", "prefer_zero": True}  # fmt: skip
 
 # ``default-drawn`` names the ``default`` options where ``default`` itself resolves to another preset
 # (the same dict, so a cell records the same ``solver_defaults`` under either name)
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
                                       "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
-                                      "action-match": ACTION_MATCH}  # fmt: skip
+                                      "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30}  # fmt: skip
 
 # The linf default per task where the frontier measured another preset better than ``default``
 # (every other task, and every outside config, keeps ``default``).
