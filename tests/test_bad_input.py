@@ -55,6 +55,10 @@ CLI_CASES = [
     ("unknown attack option", [*EVAL, "--attack", "mad", "--attack-options", '{"stepz": 1}'], "mad has no option 'stepz'"),
     ("bad attack options JSON", [*EVAL, "--attack", "mad", "--attack-options", "{x"], "--attack-options is neither a preset"),
     ("target on MAD", [*EVAL, "--attack", "mad", "--target", "8=0"], "target is one of the options of the cmba attack"),
+    ("a TrainConfig flag of the wrong kind", ["train-agents", "--task", "HalfCheetah-2x3", "--out", "/nonexistent/run",
+                                              "--td3", "maybe"], "argument --td3: 'maybe' is not true or false"),
+    ("a TrainConfig flag that is not one", ["train-agents", "--task", "HalfCheetah-2x3", "--out", "/nonexistent/run",
+                                            "--hiden", "64"], "unrecognized arguments: --hiden 64"),
 ]
 
 

@@ -119,3 +119,19 @@ def test_plain_maddpg_and_maddpg_gradient_update():
         out = learner.update(*batch)
         assert np.isfinite(out["critic_loss"]) and "actor_loss" in out
         assert any(not torch.equal(a, b) for a, b in zip(before, learner.actors.parameters()))
+
+
+def test_the_cli_flags_of_training_are_the_config_dataclass():
+    """``cmba train-agents`` (and ``train-adversary``) build one flag per ``TrainConfig`` field from the
+    dataclass: every field is reachable, and the parsed flags give back the config asked for."""
+    import dataclasses
+
+    from cmba_opt.cli import _config_from_args, build_parser
+
+    base = ["--task", "HalfCheetah-2x3", "--out", "/nonexistent/run"]
+    for cmd in ("train-agents", "train-adversary"):
+        args = build_parser().parse_args([cmd, *base, "--hidden", "16", "16", "--td3", "false", "--batch-size", "64"])
+        assert _config_from_args(args, TrainConfig) == TrainConfig(hidden=(16, 16), td3=False, batch_size=64)
+        plain = build_parser().parse_args([cmd, *base])
+        assert _config_from_args(plain, TrainConfig) == TrainConfig()
+        assert all(hasattr(plain, f.name) for f in dataclasses.fields(TrainConfig))

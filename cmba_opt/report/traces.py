@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-ATTACKS = ("none", "uniform", "gaussian", "cmba")
+TRACED = ("none", "uniform", "gaussian", "cmba")  # the attacks whose traces the figures show (names of the registry)
 NAMES = {"none": "No attack", "uniform": "Uniform", "gaussian": "Gaussian", "cmba": "cMBA"}
 # (task, victim, eps, state indices to plot): HalfCheetah's index 8 is the forward velocity (Fig. 3);
 # Walker2d's 0 and 1 are the torso height and angle, 8 the forward velocity (Fig. 6)
@@ -33,7 +33,7 @@ def _run(task_name: str, victim: int, eps: float, max_steps: int | None, render=
     task = get_task(task_name)
     team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
     out = {}
-    for a in ATTACKS:
+    for a in TRACED:
         attack = make_attack(a, task, eps=eps, victims=(victim,), team=team, dynamics=dyn)
         out[a] = evaluate(task, team, attack, episodes=1, seed=0, max_steps=max_steps, record=True, render=render)
     return {"task": task, "results": out}
@@ -53,7 +53,7 @@ def traces(out_dir: Path, *, max_steps: int | None = None) -> dict[str, Any]:
         task, res = run["task"], run["results"]
         fig, axes = plt.subplots(len(idx), 1, figsize=(9, 2.4 * len(idx)), squeeze=False)
         for ax, j in zip(axes[:, 0], idx):
-            for a in ATTACKS:
+            for a in TRACED:
                 r = res[a]
                 ax.plot(r.traces["state"][0, : r.lengths[0] + 1, j], lw=0.8, label=f"{NAMES[a]} ({r.returns[0]:.0f})")
             ax.set_ylabel(f"state[{j}]")
@@ -67,7 +67,7 @@ def traces(out_dir: Path, *, max_steps: int | None = None) -> dict[str, Any]:
 
         sl = task.obs_slices[victim]
         fig, axes = plt.subplots(3, 1, figsize=(9, 6.5), sharex=True)
-        for ax, a in zip(axes, ATTACKS[1:]):
+        for ax, a in zip(axes, TRACED[1:]):
             r = res[a]
             dx = r.traces["dx"][0, : r.lengths[0], sl]
             ax.imshow(dx.T, aspect="auto", cmap="coolwarm", vmin=-eps, vmax=eps, interpolation="nearest")
@@ -82,7 +82,7 @@ def traces(out_dir: Path, *, max_steps: int | None = None) -> dict[str, Any]:
             "victim": victim, "eps": eps, "files": [str(states), str(noise)],
             **{a: {"return": float(res[a].returns[0]), "length": int(res[a].lengths[0]),
                    "mean_abs_dx_over_eps": float(np.nanmean(np.abs(res[a].traces["dx"][0, : res[a].lengths[0], sl])) / eps)
-                   if a != "none" else 0.0} for a in ATTACKS},
+                   if a != "none" else 0.0} for a in TRACED},
         }  # fmt: skip
     return summary
 
@@ -121,8 +121,8 @@ def frames(out_dir: Path, *, max_steps: int | None = None, every: int = 100) -> 
     at = tuple(range(0, T, every))
     run = _run(task_name, victim, eps, max_steps, render=at)
     res = run["results"]
-    fig, axes = plt.subplots(len(ATTACKS), len(at), figsize=(1.6 * len(at), 1.8 * len(ATTACKS)), squeeze=False)
-    for row, a in enumerate(ATTACKS):
+    fig, axes = plt.subplots(len(TRACED), len(at), figsize=(1.6 * len(at), 1.8 * len(TRACED)), squeeze=False)
+    for row, a in enumerate(TRACED):
         r = res[a]
         for col, t in enumerate(at):
             ax = axes[row, col]
@@ -139,4 +139,4 @@ def frames(out_dir: Path, *, max_steps: int | None = None, every: int = 100) -> 
     path = out_dir / f"frames_{task_name}.png"
     fig.savefig(path, dpi=90)
     plt.close(fig)
-    return {"file": str(path), **{a: {"return": float(res[a].returns[0]), "length": int(res[a].lengths[0])} for a in ATTACKS}}
+    return {"file": str(path), **{a: {"return": float(res[a].returns[0]), "length": int(res[a].lengths[0])} for a in TRACED}}
