@@ -13,6 +13,9 @@ clean observations, ``s`` the global state and ``pi`` the team:
 - :class:`ActionMatch`, Lin et al.'s inner problem (2020): ``f(dx) = sum_{i in V} ||pi_i(o_i + dx_i) - a*_i||_2^2``;
 - :class:`WeightedSum`: ``f(dx) = sum_k w_k f_k(dx)``.
 
+:class:`Target` (the failure state of the target distance, with its horizon) lives here with its
+objective; :mod:`cmba_opt.formulations.problems` re-exports it.
+
 ``V`` (``agents``) are the agents whose actions the objective reads; the problem's constraint set
 must not move any other agent (checked when the problem is built). An objective reads the
 problem's data (``obs``, ``state``, ``team``) through the problem it is evaluated for, and holds
@@ -46,7 +49,7 @@ __all__ = ["OBJECTIVES", "ActionDeviation", "ActionMatch", "Objective", "Problem
 
 class ProblemData(Protocol):
     """What an objective reads of the problem it is evaluated for
-    (:class:`~cmba_opt.formulations.problems.ProblemData` is one)."""
+    (:class:`~cmba_opt.formulations.problems.AttackProblem` is one)."""
 
     task: TaskSpec
     team: Any

@@ -31,6 +31,12 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   49.5 min against the paper preset's 53.8 in one run (``docs/solvers.md``). On the cheetahs, whose
   actors saturate, a start aimed by a zero Jacobian is ``dx = 0``, and action starts reach 0.10-0.64
   of the reference at eps 0.05-0.2 on HalfCheetah-2x3: there the drawn, one-step-screened starts of ``default`` stay.
+- ``default-action-l1``: the l1 default on Ant-4x2 (:data:`TASK_DEFAULTS_L1`): 32 action-space
+  starts and ``dx = 0`` screened by value, the best 2 on for 20 cosine-decayed ``sparse`` steps
+  (the gradient on the largest 20% of its coordinates, l1-normalised; after SLIDE). On 48 Ant-4x2
+  states at Table 2's eps 1.5 / 2 / 2.5 it reaches 0.936 / 0.953 / 0.932 of the reference against
+  ``default-l1``'s 0.823 / 0.853 / 0.889, at about the same time (``docs/solvers.md``). Still short
+  of 0.95 at two of the four eps.
 - ``default-drawn``: the ``default`` options by a name that never resolves to another preset
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
 - ``mad``, ``critic``, ``action-match``: the search settings of MAD, the critic attack and Lin et
@@ -125,26 +131,34 @@ ACTION_MATCH: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.2, 
 SEARCH_32X30: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.5, "schedule": "cosine", "restarts": 32,
                                 "init": "sign", "restart_init": "mixed", "prefer_zero": True}  # fmt: skip
 
+# Ant-4x2 under l1: 32 starts aimed in action space and dx = 0, screened by value, the best 2 on for 20
+# cosine-decayed sparse-l1 steps of 0.5 eps (the gradient on its largest 20% coordinates, l1-normalised)
+DEFAULT_ACTION_L1: dict[str, Any] = {**DEFAULT_ACTION, "update": "sparse", "step": 0.5, "keep": 2, "action_starts": 32,
+                                     "sparse_share": 0.2}  # fmt: skip
+
 # ``default-drawn`` names the ``default`` options where ``default`` itself resolves to another preset
 # (the same dict, so a cell records the same ``solver_defaults`` under either name)
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
                                       "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
-                                      "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30}  # fmt: skip
+                                      "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30,
+                                      "default-action-l1": DEFAULT_ACTION_L1}  # fmt: skip
 
 # The linf default per task where the frontier measured another preset better than ``default``
 # (every other task, and every outside config, keeps ``default``).
 TASK_DEFAULTS: dict[str, str] = {"Ant-4x2": "default-action"}
+# the same for l1 budgets (measured on Ant-4x2 at Table 2's eps only; every other task keeps ``default-l1``)
+TASK_DEFAULTS_L1: dict[str, str] = {"Ant-4x2": "default-action-l1"}
 
 
 def resolve_preset(name: str, norm: object, task: str | None = None) -> str:
     """The preset ``name`` means under budget norm ``norm`` on the task named ``task``: ``default``
-    is ``default-l1`` for l1 (measured there), :data:`TASK_DEFAULTS` of the task for linf, and
+    is :data:`TASK_DEFAULTS_L1` of the task or ``default-l1`` for l1, :data:`TASK_DEFAULTS` of the task for linf, and
     ``default`` otherwise (l2 was not measured); every other name is itself."""
     if name != "default":
         return name
     if str(norm) == "1":
-        return "default-l1"
+        return TASK_DEFAULTS_L1.get(task, "default-l1")
     if str(norm) == "inf" and task in TASK_DEFAULTS:
         return TASK_DEFAULTS[task]
     return name
