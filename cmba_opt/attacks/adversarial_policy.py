@@ -53,6 +53,7 @@ class AdversarialPolicyAttack(ObjectiveAttack):
     name = "adversarial-policy"
     objectives: ClassVar[frozenset[str]] = frozenset({"action-match"})
     default_preset: ClassVar[str] = "action-match"
+    legacy_preset: ClassVar[str] = "action-match-30"
     needs: ClassVar[frozenset[str]] = frozenset({"team", "adversary"})
     gradient_refusal: ClassVar[str] = ("Lin et al.'s attack finds the observation perturbation by descending the "
                                        "victim's policy towards the adversary's action")  # fmt: skip

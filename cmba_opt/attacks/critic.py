@@ -38,6 +38,7 @@ class CriticAttack(ObjectiveAttack):
     name = "critic"
     objectives: ClassVar[frozenset[str]] = frozenset({"value"})
     default_preset: ClassVar[str] = "critic"
+    legacy_preset: ClassVar[str] = "critic-8x30"
     needs: ClassVar[frozenset[str]] = frozenset({"team", "critic"})
     gradient_refusal: ClassVar[str] = "the critic attack descends through the victims' policies"
 

@@ -25,7 +25,7 @@ from cmba_opt.formulations.objectives import Objective
 from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.solvers import get_solver
 from cmba_opt.solvers.pgd import check_options, draw_starts
-from cmba_opt.solvers.presets import family_options
+from cmba_opt.solvers.presets import family_options, split_preset
 from cmba_opt.tasks import TaskSpec
 
 
@@ -35,6 +35,8 @@ class ObjectiveAttack(Attack):
 
     objectives: ClassVar[frozenset[str]] = frozenset()
     default_preset: ClassVar[str] = "mad"
+    # the preset the family's cells ran before cells recorded it (those cells have no ``attack_defaults``)
+    legacy_preset: ClassVar[str] = "mad-8x30"
     needs: ClassVar[frozenset[str]] = frozenset({"team"})
     reads: ClassVar[frozenset[str]] = frozenset({"attack_options"})
     timed: ClassVar[bool] = True
@@ -59,6 +61,36 @@ class ObjectiveAttack(Attack):
             if options:
                 raise CmbaError(f"the {self.name} attack's search options are pgd options; solver {solver!r} takes none")
             self.preset, self.options = None, {}
+
+    @classmethod
+    def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
+        """A cell of this family records the search it runs as cMBA's record their preset: the
+        preset's options in ``attack_defaults`` (a change of them is another cell) and the user's
+        overrides in ``attack_options``; a cell that runs :attr:`legacy_preset` records neither, so
+        the cells stored before presets were recorded keep their hashes (and their meaning)."""
+        from cmba_opt.solvers.presets import PRESETS
+
+        c = super().cell_config(cell)
+        opts = c.pop("attack_options", None)
+        family_options(opts, cls.default_preset, cls.name)  # refuse an unknown option when the sweep is planned
+        if opts is None or isinstance(opts, dict) and "preset" not in opts:
+            name, rest = cls.default_preset, dict(opts or {})
+        else:
+            name, rest = split_preset(opts)
+        if PRESETS[name] != PRESETS[cls.legacy_preset]:
+            c["attack_defaults"] = PRESETS[name]
+        if rest:
+            c["attack_options"] = rest
+        return c
+
+    @classmethod
+    def settings_options(cls, cell: dict[str, Any]) -> dict[str, Any]:
+        """The ``attack_options`` a planned cell of this family runs (the inverse of :meth:`cell_config`)."""
+        from cmba_opt.solvers.presets import preset_named
+
+        defaults = cell.get("attack_defaults")
+        name = preset_named(defaults, cell["norm"], cell["task"]) if defaults else cls.legacy_preset
+        return {"preset": name, **(cell.get("attack_options") or {})}
 
     @classmethod
     def create(cls, task, settings, models) -> ObjectiveAttack:

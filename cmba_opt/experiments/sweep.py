@@ -276,7 +276,7 @@ def settings_of(cell: dict[str, Any]) -> dict[str, Any]:
         out.update(solver=cell["solver"] or "pgd", selection=cell["selection"] or "fixed", n_victims=cell["n_victims"],
                    solver_options=opts, target=cell.get("target"), horizon=cell.get("horizon", 1))  # fmt: skip
     if "attack_options" in cls.reads:
-        out["attack_options"] = cell.get("attack_options") or None
+        out["attack_options"] = cls.settings_options(cell)
     return out
 
 

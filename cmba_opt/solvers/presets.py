@@ -142,7 +142,10 @@ PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "defau
                                       "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
                                       "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30,
-                                      "default-action-l1": DEFAULT_ACTION_L1}  # fmt: skip
+                                      "default-action-l1": DEFAULT_ACTION_L1,
+                                      # the settings the families' stored cells ran, by names that keep them
+                                      # when ``mad``, ``critic``, ``action-match`` move to other settings
+                                      "mad-8x30": MAD, "critic-8x30": CRITIC, "action-match-30": ACTION_MATCH}  # fmt: skip
 
 # The linf default per task where the frontier measured another preset better than ``default``
 # (every other task, and every outside config, keeps ``default``).
