@@ -350,8 +350,13 @@ def cmd_gap(args: argparse.Namespace) -> int:
         check_critic_team(critic, team)
     if args.objective == "action-match":
         from cmba_opt.agents.adversary import load_adversary
+        from cmba_opt.experiments.gap import parse_victims
 
-        adversary = load_adversary(args.adversary, task, agent=int(args.victims.split(",")[0]))
+        kind, victims = parse_victims(args.victims, task)
+        if kind != "fixed" or len(victims) != 1:
+            raise CmbaError(f"--objective action-match takes one fixed victim, the adversary's seat (e.g. --victims 0), "
+                            f"not {args.victims!r}")  # fmt: skip
+        adversary = load_adversary(args.adversary, task, agent=victims[0])
     backends = args.backends.split(",") if args.backends else None
     out = run_gap(task, team, dyn, states=args.states, eps=eps, norm=norm, victims=args.victims, seed=args.seed,
                   backends=backends, options=options, reference=not args.no_reference,

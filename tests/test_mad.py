@@ -98,3 +98,20 @@ def test_mad_bad_options():
         make_attack("mad", task, eps=0.1, team=team, attack_options={"stepz": 1})
     with pytest.raises(CmbaError, match="needs the team"):
         make_attack("mad", task, eps=0.1)
+
+
+def test_an_objective_reused_across_problems_reads_each_problems_clean_actions():
+    """The action deviation caches the clean actions of the problem it was last evaluated for; a
+    reused objective must recompute them for the next problem (``D(0) = 0`` on every problem)."""
+    from cmba_opt.formulations.objectives import ActionDeviation
+    from cmba_opt.formulations.problems import FixedVictimProblem
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 40, seed=2, episodes=1)
+    objective = ActionDeviation((0,))
+    for k in range(0, 40, 4):
+        p = FixedVictimProblem.build(task, team, None, obs[k : k + 4], st[k : k + 4], eps=0.1, victims=(0,),
+                                     objective=objective)  # fmt: skip
+        assert np.all(p.clean_value() == 0.0)
+        del p

@@ -160,3 +160,21 @@ def test_sparse_l1_rule_is_a_unit_step_on_the_largest_coordinates_and_reaches_th
         f0 = sol.objective_clean
         gap = (sol.objective - known.optimum) / np.maximum(f0 - known.optimum, 1e-12)
         assert np.all(gap <= 2e-3) and np.all(sol.violation <= 1e-9 * np.maximum(1, known.problem.eps)), known.name
+
+
+def test_drawn_starts_follow_the_cells_generator_start_by_start():
+    """``draw_starts``: one ``B x D`` uniform draw per non-zero start in order (cMBA's stream: a
+    ``zero`` start draws nothing), or also one discarded per ``zero`` start (``zero_draws``, the
+    stream MAD's and the critic attack's stored cells were drawn with)."""
+    from cmba_opt.solvers.pgd import draw_starts
+    from cmba_opt.solvers.presets import pgd_options
+
+    opts = {**pgd_options("paper"), "init": "zero", "restarts": 3, "restart_init": "mixed"}
+    ref = np.random.default_rng(0)
+    want = np.stack([np.zeros((2, 4)), np.sign(ref.uniform(-1, 1, (2, 4))) * 0.1, ref.uniform(-1, 1, (2, 4)) * 0.1])
+    np.testing.assert_array_equal(draw_starts(opts, 2, 4, 0.1, np.random.default_rng(0), zero_draws=False), want)
+    ref = np.random.default_rng(0)
+    ref.uniform(-1, 1, (2, 4))  # the zero start's draw, discarded
+    want[1:] = [np.sign(ref.uniform(-1, 1, (2, 4))) * 0.1, ref.uniform(-1, 1, (2, 4)) * 0.1]
+    np.testing.assert_array_equal(draw_starts(opts, 2, 4, 0.1, np.random.default_rng(0)), want)
+    assert draw_starts({**opts, "restarts": 1}, 2, 4, 0.1, np.random.default_rng(0)) is None  # all zero: no draw

@@ -280,6 +280,9 @@ def test_attack_options_reach_the_model_free_families_from_a_spec():
     assert "attack_defaults" not in plain["mad"]  # the stored cells ran the legacy settings: nothing recorded
     with pytest.raises(CmbaError, match="mad has no option 'restart'"):
         cells({"sweep": {"attack_options": {"restart": 4}}, "grid": grid})  # refused when the sweep is planned
+    with pytest.raises(CmbaError, match="mad option update='bogus'"):
+        cells({"sweep": {"attack_options": {"update": "bogus"}}, "grid": grid})
+    assert make_attack("mad", task, team=load_agents("zoo", task), eps=0.1, target="paper").preset == "mad"
     with pytest.raises(CmbaError, match="attack_options is one of the options of the adversarial-policy, mad, critic"):
         make_attack("uniform", task, eps=0.1, attack_options={"restarts": 4})
     with pytest.raises(CmbaError, match="mad has no option 'restart'"):

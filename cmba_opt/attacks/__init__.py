@@ -38,7 +38,10 @@ __all__ = [
 # writes (column ``code``). Bump a family's version with any change that moves the numbers of its
 # stored cells, and recompute the cells the docs quote (the shipped-store test checks them).
 # Version 1 of the model-free families is the formulation layer (one problem, the pgd backend);
-# it reproduces the cells computed by their earlier private descent loops bit for bit.
+# it reproduces the returns, lengths, norms and mean objectives of the cells computed by their
+# earlier private descent loops bit for bit (Lin et al.'s objective is now re-scored on the whole
+# batch: equal on the 64-episode cell checked, 1e-6 relative apart in small batches), and its rows
+# add the solver's iteration count (``mean_iterations``, NULL in the older rows).
 CODE_VERSIONS: dict[str, int] = {name: 1 for name in REGISTRY}
 
 

@@ -263,7 +263,7 @@ class CMBAAttack(Attack):
             return None, opts
         full = {**BASE, **opts}
         S = 1 if self.selection == "learned" else int(full["restarts"])
-        starts = draw_starts(full, B, self.task.obs_dim, self.eps, rng, starts=S)
+        starts = draw_starts(full, B, self.task.obs_dim, self.eps, rng, starts=S, zero_draws=False)
         if starts is None:
             if warm is None:
                 return None, opts

@@ -72,7 +72,7 @@ class ObjectiveAttack(Attack):
 
         c = super().cell_config(cell)
         opts = c.pop("attack_options", None)
-        family_options(opts, cls.default_preset, cls.name)  # refuse an unknown option when the sweep is planned
+        check_options(family_options(opts, cls.default_preset, cls.name)[1], cls.name)  # refused when planned
         if opts is None or isinstance(opts, dict) and "preset" not in opts:
             name, rest = cls.default_preset, dict(opts or {})
         else:

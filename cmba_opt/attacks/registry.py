@@ -71,8 +71,9 @@ class AttackSettings:
     timing: str = "decrease"
 
     def given(self) -> set[str]:
-        """The settings that differ from their defaults."""
-        return {f.name for f in fields(self) if getattr(self, f.name) != f.default}
+        """The settings that differ from their defaults (``target="paper"`` is the default target)."""
+        return {f.name for f in fields(self) if getattr(self, f.name) != f.default
+                and not (f.name == "target" and getattr(self, f.name) == "paper")}  # fmt: skip
 
 
 def family(name: str) -> type[Attack]:

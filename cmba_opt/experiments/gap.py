@@ -95,7 +95,10 @@ def gap_objective(name: str, task: TaskSpec, team, obs: np.ndarray, *, victims: 
     victim's clean observation (Lin et al.; one victim, the adversary's seat)."""
     import torch
 
+    from cmba_opt.device import module_device
     from cmba_opt.formulations.objectives import ActionDeviation, ActionMatch, TeamValue
+
+    dev = module_device(team)
 
     if name not in GAP_OBJECTIVES:
         raise CmbaError(f"unknown objective {name!r}: choose one of {', '.join(GAP_OBJECTIVES)}")
@@ -107,13 +110,14 @@ def gap_objective(name: str, task: TaskSpec, team, obs: np.ndarray, *, victims: 
     if name == "value":
         if critic is None:
             raise CmbaError("the value objective needs a critic (--critic zoo or a checkpoint of cmba fit-critic)")
-        return TeamValue(critic, agents)
+        return TeamValue(critic.to(dev), agents)
     if adversary is None or victims is None or tuple(victims) != (adversary.agent,):
         raise CmbaError("the action-match objective needs an adversary and one fixed victim, its seat "
                         "(--victims 0 --adversary zoo)")  # fmt: skip
     sl = task.obs_slices[adversary.agent]
+    adversary.actor.to(dev)
     with torch.no_grad():
-        target = adversary.act(torch.as_tensor(obs[:, sl], dtype=torch.float32))
+        target = adversary.act(torch.as_tensor(obs[:, sl], dtype=torch.float32, device=dev))
     return ActionMatch(agents, target)
 
 

@@ -333,12 +333,13 @@ class ActionDeviation(Objective):
         return self.of
 
     def clean_actions(self, problem: ProblemData) -> torch.Tensor:
-        """``(pi_i(o_i))_{i in V}`` ``(B, m)``, computed once."""
-        if id(problem) not in self._clean:
+        """``(pi_i(o_i))_{i in V}`` ``(B, m)``, computed once per problem (the cache holds the problem
+        itself, so another problem is never mistaken for it)."""
+        if self._clean.get("problem") is not problem:
             with torch.no_grad():
-                self._clean.clear()
-                self._clean[id(problem)] = actions_of(problem.team, problem.obs64.to(torch.float32), self.of)
-        return self._clean[id(problem)]
+                self._clean.update(problem=problem,
+                                   actions=actions_of(problem.team, problem.obs64.to(torch.float32), self.of))  # fmt: skip
+        return self._clean["actions"]
 
     def loss(self, problem, dx, rows=None):
         clean = self.clean_actions(problem)
@@ -375,9 +376,9 @@ class TeamValue(Objective):
         n = problem.task.n_agents
         moving = range(n) if self.of is None else self.of
         others = [i for i in range(n) if i not in moving]
-        if others and (self._fixed.get("rows") is not rows or self._fixed.get("problem") != id(problem)):
+        if others and (self._fixed.get("rows") is not rows or self._fixed.get("problem") is not problem):
             with torch.no_grad():  # x is o outside the moving agents' columns: the others act on o
-                self._fixed.update(rows=rows, problem=id(problem), act={i: actions_of(problem.team, x, [i]) for i in others})
+                self._fixed.update(rows=rows, problem=problem, act={i: actions_of(problem.team, x, [i]) for i in others})
         act = [actions_of(problem.team, x, [i]) if i in moving else self._fixed["act"][i] for i in range(n)]
         s = problem.state32 if rows is None else problem.state32[rows]
         return self.critic(s, torch.cat(act, dim=-1))

@@ -176,18 +176,21 @@ def start_kinds(options: dict[str, Any], starts: int | None = None) -> list[str]
 
 
 def draw_starts(options: dict[str, Any], batch: int, dim: int, eps: float, rng: np.random.Generator,
-                starts: int | None = None) -> np.ndarray | None:  # fmt: skip
+                starts: int | None = None, zero_draws: bool = True) -> np.ndarray | None:  # fmt: skip
     """The drawn starts ``(S, B, D)`` of the ``pgd`` options ``options`` (:func:`start_kinds`), from an
     attack's generator ``rng`` instead of the solver's seed, so that a row's starts do not depend on
     which other rows share its batch: start ``j`` is ``eps * sign(u_j)`` (``sign``), ``eps * u_j``
     (``random``) or ``0`` (``zero``), ``u_j`` uniform on ``[-1, 1]^(B x D)``, drawn in order, one
-    ``B x D`` draw per start (a ``zero`` start's draw is discarded). None when every start is
-    ``zero`` (then nothing is drawn)."""
+    ``B x D`` draw per start (a ``zero`` start's draw is discarded; with ``zero_draws=False`` a
+    ``zero`` start draws nothing, cMBA's stream). None when every start is ``zero`` (then nothing
+    is drawn)."""
     kinds = start_kinds(options, starts)
     if all(k == "zero" for k in kinds):
         return None
     out = np.zeros((len(kinds), batch, dim))
     for j, kind in enumerate(kinds):
+        if kind == "zero" and not zero_draws:
+            continue
         u = rng.uniform(-1.0, 1.0, size=(batch, dim))
         if kind != "zero":
             out[j] = (np.sign(u) if kind == "sign" else u) * eps
