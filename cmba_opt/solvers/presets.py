@@ -42,6 +42,9 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
 - ``mad``, ``critic``, ``action-match``: the search settings of MAD, the critic attack and Lin et
   al.'s inner problem (below), each the default of its family (:mod:`cmba_opt.attacks`), the
   settings the attack suite's cells ran.
+- ``mad-8x30``, ``critic-8x30``, ``action-match-30``: the same options as ``mad``, ``critic`` and
+  ``action-match`` today, by names that keep them: the settings the families' stored cells ran
+  (a cell of a family records its preset's options in ``attack_defaults`` unless it runs these).
 - ``search-32x30``: the policy objectives' frontier choice under linf (``docs/solvers.md``): 32
   starts, 30 cosine-decayed steepest steps of 0.5 eps, ties keep ``dx = 0``. Measured on 100 states
   per paper task and linf eps: 0.97-1.00 of the reference for MAD's objective (the ``mad`` preset:
