@@ -84,6 +84,7 @@ SETTINGS: dict[str, object] = {
     "paper": "paper",
     "default": "default",
     "default-l1": "default-l1",
+    "default-action-l1": "default-action-l1",
     "adam-zero-30 (solver base)": {"preset": "default", **{k: BASE[k] for k in ("update", "step", "steps", "init",
                                    "restarts", "restart_init", "schedule", "screen", "keep")}},
     "steepest 16x8 const": {"update": "steepest", "step": 0.5, "steps": 8, "restarts": 16, "restart_init": "random",
@@ -123,6 +124,7 @@ _S = {"update": "steepest", "schedule": "cosine", "prefer_zero": True, "init": "
       "step": 0.5, "steps": 30, "screen": None, "keep": 1, "patience": 0}  # fmt: skip
 POLICY_SETTINGS: dict[str, object] = {
     "family preset": None,  # mad, critic or action-match
+    "search-32x30 (preset)": "search-32x30",
     "steepest 16x30 0.5": {"preset": "paper", **_S, "restarts": 16},
     "steepest 32x30 0.5": {"preset": "paper", **_S, "restarts": 32},
     "steepest 32x30 0.5, screen 1 keep 4": {"preset": "paper", **_S, "restarts": 32, "screen": 1, "keep": 4},

@@ -25,7 +25,7 @@ from cmba_opt.formulations.objectives import Objective
 from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.solvers import get_solver
 from cmba_opt.solvers.pgd import check_options, draw_starts
-from cmba_opt.solvers.presets import family_options, split_preset
+from cmba_opt.solvers.presets import family_options, family_preset
 from cmba_opt.tasks import TaskSpec
 
 
@@ -73,10 +73,7 @@ class ObjectiveAttack(Attack):
         c = super().cell_config(cell)
         opts = c.pop("attack_options", None)
         check_options(family_options(opts, cls.default_preset, cls.name)[1], cls.name)  # refused when planned
-        if opts is None or isinstance(opts, dict) and "preset" not in opts:
-            name, rest = cls.default_preset, dict(opts or {})
-        else:
-            name, rest = split_preset(opts)
+        name, rest = family_preset(opts, cls.default_preset)
         if PRESETS[name] != PRESETS[cls.legacy_preset]:
             c["attack_defaults"] = PRESETS[name]
         if rest:

@@ -228,15 +228,19 @@ def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | N
     return resolve_preset(name, norm, task), rest
 
 
+def family_preset(options: str | dict[str, Any] | None, default: str) -> tuple[str, dict[str, Any]]:
+    """``(preset name, overrides)`` of a model-free family's search options: a preset name, a dict of
+    overrides of the family's ``default`` preset, or a dict with a ``"preset"`` key and overrides."""
+    if options is None or isinstance(options, dict) and "preset" not in options:
+        return default, dict(options or {})
+    return split_preset(options)
+
+
 def family_options(options: str | dict[str, Any] | None, default: str, who: str) -> tuple[str, dict[str, Any]]:
     """``(preset, complete pgd options)`` of a model-free family's search (``who``: its name in the
-    messages): ``options`` written as a preset name, a dict of overrides of the family's ``default``
-    preset, or a dict with a ``"preset"`` key and overrides; an unknown option is refused here, when
-    the attack is built (the values are checked by :func:`cmba_opt.solvers.pgd.check_options`)."""
-    if options is None or isinstance(options, dict) and "preset" not in options:
-        name, rest = default, dict(options or {})
-    else:
-        name, rest = split_preset(options)
+    messages, :func:`family_preset` the forms); an unknown option is refused here, when the attack
+    is built (the values are checked by :func:`cmba_opt.solvers.pgd.check_options`)."""
+    name, rest = family_preset(options, default)
     allowed = [k for k in BASE if k != "theta"]  # theta belongs to learned selection (problem (7))
     unknown = sorted(set(rest) - set(allowed))
     if unknown:
