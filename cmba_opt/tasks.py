@@ -344,3 +344,48 @@ def _state_bounds(name: str, scenario: str, conf: str, agent_obsk: int) -> tuple
         return lo, hi
     lo, hi = collect_state_range(task, steps=5000, seed=0)
     return widen(lo, hi)
+
+
+class Simulator:
+    """One episode's MuJoCo simulation, to look ahead and come back: :meth:`rollout` copies the whole
+    ``MjData`` (``mj_copyData``: the integration state and every quantity derived from it, which the
+    environments read too, e.g. Ant's reward reads the torso's position of the last substep), steps
+    the wrapped single-agent environment (not its time limit, whose step count is left alone) and
+    copies it back, so the episode goes on exactly as if no rollout had run."""
+
+    def __init__(self, task: TaskSpec, env) -> None:
+        import mujoco
+
+        self.task, self.env = task, env
+        self.raw = env.unwrapped if hasattr(env, "unwrapped") else env
+        self.base = self.raw.single_agent_env.unwrapped
+        self._saved = mujoco.MjData(self.base.model)
+
+    def _joint(self, a: np.ndarray) -> np.ndarray:
+        t = self.task
+        return self.raw.map_local_actions_to_global_action({x: a[sl] for x, sl in zip(t.agents, t.act_slices)})
+
+    def _obs(self) -> np.ndarray:
+        o = self.raw._get_obs()
+        return np.concatenate([np.asarray(o[x], dtype=np.float64) for x in self.task.agents])
+
+    def rollout(self, first: np.ndarray, policy, steps: int) -> tuple[float, bool]:
+        """``(return, ended)`` of ``steps`` steps from the current state: the joint action ``first``
+        ``(A,)``, then ``policy(obs (D,), k) -> (A,)``; the simulation is restored afterwards."""
+        import mujoco
+
+        m, d = self.base.model, self.base.data
+        mujoco.mj_copyData(self._saved, m, d)
+        total, ended, a = 0.0, False, np.asarray(first, dtype=np.float64)
+        try:
+            for k in range(steps):
+                _, r, term, _, _ = self.base.step(self._joint(a).astype(np.float32))
+                total += float(r)
+                if term:
+                    ended = True
+                    break
+                if k + 1 < steps:
+                    a = np.asarray(policy(self._obs(), k + 1), dtype=np.float64)
+        finally:
+            mujoco.mj_copyData(d, m, self._saved)
+        return total, ended

@@ -257,3 +257,34 @@ def linear_match(norm, task_name="Walker2d-2x3", victim=0, eps=0.15, seed=5, val
         opt = opt + value_weight * TeamValue(critic, (victim,)).loss(prob, torch.zeros(prob.batch, task.obs_dim,
                                                                       dtype=torch.float64)).double().numpy()  # fmt: skip
     return Known(f"match-{norm}" + ("-sum" if value_weight else ""), prob, opt)
+
+
+def linear_return(norm, task_name="HalfCheetah-6x1", victim=2, eps=0.1, seed=6, steps=3) -> Known:
+    """The lookahead attack's predicted return with linear actors and linear dynamics on HalfCheetah
+    (no healthy terms): every predicted state and action is affine in ``dx_V``, so ``f`` is the
+    forward velocities (affine) minus the control costs (concave quadratics), a concave function,
+    whose minimum over a polytope is at a vertex: ``eps * sign`` (linf, the ``2^d`` enumerated) or
+    ``+-eps e_j`` (l1), scored by the objective itself in float64."""
+    from cmba_opt.formulations.objectives import PredictedReturn
+    from cmba_opt.formulations.reward import TaskReward
+
+    task = get_task(task_name)
+    team, dyn = linear_models(task, seed)
+    with torch.no_grad():  # a contraction, so that H steps of it stay of the order of the state
+        dyn.net.layers[0].weight.mul_(0.5)
+    obs, st = real_batch(task, 3, seed)
+    objective = PredictedReturn(dyn, TaskReward.of(task), (victim,), steps=steps)
+    prob = FixedVictimProblem.build(task, team, None, obs, st, eps=eps, norm=norm, victims=(victim,),
+                                    objective=objective)  # fmt: skip
+    prob = _big_box(prob, task, obs, eps, norm)
+    sl, d = task.obs_slices[victim], task.obs_dims[victim]
+    if norm == "inf":
+        corners = eps * np.array(list(itertools.product((-1.0, 1.0), repeat=d)))
+    else:
+        corners = eps * np.concatenate([np.eye(d), -np.eye(d)])
+    best = np.full(prob.batch, np.inf)
+    for v in corners:
+        dx = np.zeros((prob.batch, task.obs_dim))
+        dx[:, sl] = v
+        best = np.minimum(best, prob.value(dx))
+    return Known(f"return-{norm}", prob, best, pgd_options={"restarts": 8, "init": "sign", "restart_init": "mixed"})

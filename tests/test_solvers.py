@@ -7,7 +7,8 @@ import pytest
 
 from cmba_opt.errors import CmbaError
 from cmba_opt.solvers import SOLVERS, get_solver, solver_names
-from tests.known_optima import box_qp, linear_deviation, linear_match, linear_over_ball, linear_value, selection
+from tests.known_optima import (box_qp, linear_deviation, linear_match, linear_over_ball, linear_return, linear_value,
+                                selection)
 
 # per-backend options for the suite: enough iterations to reach the optimum of these convex problems
 SUITE_OPTIONS = {"pgd": {"steps": 300, "update": "steepest", "step": 0.05}, "casadi": {"max_iter": 200, "tol": 1e-9},
@@ -71,6 +72,22 @@ def test_policy_objectives_known_optima(solver, norm, objective):
         assert not cls.can_solve(known.problem)
         missing = sorted(known.problem.objective.kinds - cls.objectives)[0]
         with pytest.raises(CmbaError, match=f"solver '{solver}' does not take the '{missing}' objective"):
+            cls.solve(known.problem, **SUITE_OPTIONS[solver])
+
+
+@pytest.mark.parametrize("solver", solver_names())
+@pytest.mark.parametrize("norm", ["inf", 1])
+def test_predicted_return_known_optimum(solver, norm):
+    """The lookahead attack's predicted return over 3 model steps (a concave function with linear
+    models: its minimum is a vertex of the budget set): pgd reaches it; the backends that do not
+    take the objective refuse it in one line. (Under l2 the minimum of a concave quadratic over a
+    ball has no vertex to enumerate: not in this suite.)"""
+    known = linear_return(norm)
+    cls = get_solver(solver)
+    if known.problem.objective.kinds <= cls.objectives:
+        _check(solver, known)
+    else:
+        with pytest.raises(CmbaError, match=f"solver '{solver}' does not take the 'return' objective"):
             cls.solve(known.problem, **SUITE_OPTIONS[solver])
 
 

@@ -164,6 +164,10 @@ class _Cell:
             o, _ = env.reset(seed=int(self.env_seeds[k]))
             self._take(k, 0, o)
         self.attack.reset(self.E, self.rng)
+        if getattr(self.attack, "uses_simulators", False):  # the simulator yardstick: its episodes' own MuJoCo states
+            from cmba_opt.tasks import Simulator
+
+            self.attack.bind_simulators([Simulator(self.task, env) for env in self.envs])
 
     def _take(self, k: int, t: int, o) -> None:
         """Read episode ``k``'s observation and state after step ``t``; a non-finite value (the

@@ -11,6 +11,9 @@ clean observations, ``s`` the global state and ``pi`` the team:
 - :class:`ActionDeviation`, MAD (Zhang et al. 2020): ``f(dx) = -sum_{i in V} ||pi_i(o_i + dx_i) - pi_i(o_i)||_2^2``;
 - :class:`TeamValue`, the critic attack (Pattanaik et al. 2018): ``f(dx) = Q(s, pi(o + dx))``;
 - :class:`ActionMatch`, Lin et al.'s inner problem (2020): ``f(dx) = sum_{i in V} ||pi_i(o_i + dx_i) - a*_i||_2^2``;
+- :class:`PredictedReturn`, the lookahead attack: the team's return over ``H`` steps predicted by
+  ``f_d`` and the task's reward (:mod:`cmba_opt.formulations.reward`),
+  ``f(dx) = sum_{k=1..H} alive_k r(s_hat_{k-1}, a_k, s_hat_k) - V_fall (1 - alive_H)``;
 - :class:`WeightedSum`: ``f(dx) = sum_k w_k f_k(dx)``.
 
 :class:`Target` (the failure state of the target distance, with its horizon) lives here with its
@@ -43,8 +46,8 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.tasks import TaskSpec
 
-__all__ = ["OBJECTIVES", "ActionDeviation", "ActionMatch", "Objective", "ProblemData", "Target", "TargetDistance",
-           "TeamValue", "WeightedSum"]
+__all__ = ["OBJECTIVES", "ActionDeviation", "ActionMatch", "Objective", "PredictedReturn", "ProblemData", "SimulatedReturn", "Target",
+           "TargetDistance", "TeamValue", "WeightedSum"]
 
 
 class ProblemData(Protocol):
@@ -418,6 +421,134 @@ class ActionMatch(Objective):
 
 
 @dataclass(frozen=True, eq=False)
+class PredictedReturn(Objective):
+    """The team's return over the next ``H`` steps as the dynamics model and the task's reward
+    (:class:`~cmba_opt.formulations.reward.TaskReward`) predict it, minimised:
+
+        a_1 = pi(o + dx),  s_hat_1 = f_d(s, a_1),  a_{k+1} = pi(o(s_hat_k)) (victims: a_1's, when ``hold``),
+        s_hat_{k+1} = f_d(s_hat_k, a_{k+1}),   alive_k = prod_{j <= k} healthy(s_hat_j),
+        f(dx) = sum_{k=1..H} alive_{k-1} r(a_k, s_hat_k) - fall_value * (1 - alive_H).
+
+    ``hold`` keeps the victims' first perturbed action for all ``H`` steps (the attack goes on;
+    without it the victims act on the predicted observations); ``fall_value`` is what the model
+    charges an episode for ending (the return a fall forfeits beyond the horizon). ``agents`` are
+    the victims whose first action ``dx`` moves."""
+
+    name: ClassVar[str] = "return"
+    dynamics: torch.nn.Module
+    reward: Any  # TaskReward
+    of: tuple[int, ...]
+    steps: int = 5
+    hold: bool = True
+    fall_value: float = 100.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.steps, bool) or int(self.steps) != self.steps or self.steps < 1:
+            raise CmbaError(f"the predicted return's horizon must be an integer >= 1, got {self.steps!r}")
+        if not np.isfinite(self.fall_value) or self.fall_value < 0:
+            raise CmbaError(f"the predicted return's fall_value must be finite and >= 0, got {self.fall_value!r}")
+
+    @property
+    def horizon(self) -> int:
+        return int(self.steps)
+
+    @property
+    def agents(self) -> tuple[int, ...]:
+        return self.of
+
+    def check(self, problem: ProblemData) -> None:
+        super().check(problem)
+        task = problem.task
+        sd, ad = getattr(self.dynamics, "state_dim", task.state_dim), getattr(self.dynamics, "act_dim", task.act_dim)
+        if (sd, ad) != (task.state_dim, task.act_dim):
+            raise CmbaError(f"the dynamics model maps ({sd}, {ad}); {task.name} needs ({task.state_dim}, {task.act_dim})")
+
+    def loss(self, problem, dx, rows=None):
+        o, s = problem.obs32, problem.state32
+        if rows is not None:
+            o, s = o[rows], s[rows]
+        team, cols = problem.team, problem.obs_columns
+        sl = problem.task.act_slices
+        vcols = [c for i in self.of for c in range(sl[i].start, sl[i].stop)]
+        a = team(o + dx.to(torch.float32))
+        held = a[:, vcols]
+        total = torch.zeros(a.shape[0], dtype=a.dtype, device=a.device)
+        alive = torch.ones_like(total)
+        for k in range(self.horizon):
+            s = self.dynamics(s, a)
+            r, healthy = self.reward.step(a, s)
+            total = total + alive * r
+            alive = alive * healthy
+            if k + 1 < self.horizon:
+                a = team(s[:, cols])
+                if self.hold:
+                    a = a.index_copy(1, torch.as_tensor(vcols, device=a.device), held)
+        return total - float(self.fall_value) * (1.0 - alive)
+
+    def describe(self) -> dict[str, Any]:
+        return {"objective": self.name, "agents": list(self.of), "steps": self.horizon, "hold": self.hold,
+                "fall_value": float(self.fall_value), "sharpness": getattr(self.reward, "sharpness", None)}  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class SimulatedReturn(Objective):
+    """The yardstick of :class:`PredictedReturn`: the same ``H``-step return, the victims holding
+    their perturbed action (``hold``) or acting on the simulated observations, scored by the true
+    MuJoCo step of each row's own episode (:class:`~cmba_opt.tasks.Simulator`: the full state
+    saved, rolled out, restored). A stronger threat model (the attacker owns a simulator of the
+    episode), not a default; forward-only (no gradient: a backend scores given starts, ``steps = 0``).
+
+        f(dx) = R_H(o + dx) - fall_value * [the episode ends within H steps]."""
+
+    name: ClassVar[str] = "simulated-return"
+    simulators: tuple  # one Simulator per problem row
+    of: tuple[int, ...]
+    steps: int = 5
+    hold: bool = True
+    fall_value: float = 100.0
+
+    @property
+    def horizon(self) -> int:
+        return int(self.steps)
+
+    @property
+    def agents(self) -> tuple[int, ...]:
+        return self.of
+
+    def check(self, problem: ProblemData) -> None:
+        super().check(problem)
+        if len(self.simulators) != problem.batch:
+            raise CmbaError(f"the simulated return has {len(self.simulators)} simulators, the problem {problem.batch} rows")
+
+    def loss(self, problem, dx, rows=None):
+        team, task = problem.team, problem.task
+        idx = range(problem.batch) if rows is None else rows.tolist()
+        with torch.no_grad():
+            first = team(_policy_input(problem, dx.detach(), rows)).double().cpu().numpy()
+        sl = task.act_slices
+        vcols = [c for i in self.of for c in range(sl[i].start, sl[i].stop)]
+
+        def policy(held):
+            def act(obs, k):
+                with torch.no_grad():
+                    a = team(torch.as_tensor(obs[None], dtype=torch.float32, device=dx.device)).double().cpu().numpy()[0]
+                if self.hold:
+                    a[vcols] = held[vcols]
+                return a
+            return act
+
+        out = []
+        for j, r in enumerate(idx):
+            ret, ended = self.simulators[r].rollout(first[j], policy(first[j]), self.horizon)
+            out.append(ret - float(self.fall_value) * ended)
+        return torch.as_tensor(out, dtype=torch.float64, device=dx.device)
+
+    def describe(self) -> dict[str, Any]:
+        return {"objective": self.name, "agents": list(self.of), "steps": self.horizon, "hold": self.hold,
+                "fall_value": float(self.fall_value)}  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
 class WeightedSum(Objective):
     """``f(dx) = sum_k w_k f_k(dx)`` of objectives ``terms`` = ``((w_1, f_1), ...)`` (each ``f_k`` in
     its minimised form: a weight ``w > 0`` on :class:`ActionDeviation` rewards a larger deviation)."""
@@ -454,4 +585,5 @@ class WeightedSum(Objective):
 
 
 # every single objective, by name (a WeightedSum is made of these)
-OBJECTIVES: dict[str, type[Objective]] = {c.name: c for c in (TargetDistance, ActionDeviation, TeamValue, ActionMatch)}
+OBJECTIVES: dict[str, type[Objective]] = {c.name: c for c in (TargetDistance, ActionDeviation, TeamValue, ActionMatch,
+                                                               PredictedReturn, SimulatedReturn)}

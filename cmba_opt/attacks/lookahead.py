@@ -1,0 +1,186 @@
+"""The lookahead attack: choose the victims' worst reachable action by the predicted return, then realise it.
+
+MAD pushes the victims' actions as far as the budget allows; cMBA pulls the next predicted state
+towards a failure state. Neither asks which reachable action is worst for the team over the next
+few steps. The published attacks that beat MAD on MuJoCo do (the Zero-One attack of Bak et al.
+2024; ATLA's learned optimal attack): choose a bad action, realise it with a targeted perturbation.
+Per step and batch row, with the victims ``V`` and their action box's vertices ``v_1 .. v_K``:
+
+1. **Candidates** (each a feasible ``dx``, all through the solver layer):
+   ``dx_0`` = MAD's answer, ``argmax_{dx in C} ||pi_V(o + dx) - pi_V(o)||^2`` (the ``mad`` preset), and
+   ``dx_k = argmin_{dx in C} ||pi_V(o + dx) - v_k||^2`` (:class:`~cmba_opt.formulations.objectives.ActionMatch`,
+   one batched solve over the ``K B`` rows, started from ``0`` and from ``dx_0``): the action of the
+   victims nearest each bang-bang corner that the budget reaches.
+2. **Choice** by the team's return over ``H`` steps predicted by ``f_d`` and the task's reward
+   (:class:`~cmba_opt.formulations.objectives.PredictedReturn`, the victims holding their action):
+   the ``pgd`` solver on that problem with the candidates as its starts and ``refine`` steps (0:
+   score and keep the best; never worse than ``dx = 0`` by the model).
+
+The model is forward-only on ``K + 2`` candidates per row (``(K + 2) H`` evaluations of ``f_d``),
+and gradients run through the small actors alone (steps 1), unless ``refine > 0``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from cmba_opt.attacks.base import Attack, AttackStep, solution_step, victim_mask
+from cmba_opt.device import module_device
+from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.objectives import ActionDeviation, ActionMatch, PredictedReturn, SimulatedReturn
+from cmba_opt.formulations.problems import FixedVictimProblem
+from cmba_opt.formulations.reward import TaskReward
+from cmba_opt.solvers import get_solver
+from cmba_opt.solvers.pgd import check_options, draw_starts
+from cmba_opt.solvers.presets import BASE, PRESETS
+from cmba_opt.tasks import TaskSpec
+
+# the lookahead's own settings; the search settings of its stages are pgd presets
+DEFAULTS: dict[str, Any] = {
+    "horizon": 5,  # H, the predicted steps
+    "hold": True,  # the victims hold their action over the horizon
+    "fall_value": 100.0,  # what the model charges an episode for ending
+    "vertices": 16,  # at most this many vertices of the victims' action box (all when 2^m is fewer)
+    "saturation": 1.0,  # the vertices' scale (1: the box's corners)
+    "mad": "mad",  # the pgd preset of the MAD candidate ("" for none)
+    "match_steps": 15,  # steepest steps of 0.5 eps of each vertex's action match
+    "refine": 0,  # pgd steps on the predicted return from the candidates
+    "sharpness": 50.0,  # of the soft healthy indicator
+    "score": "model",  # "model": f_d and the task's reward; "simulator": the episode's own MuJoCo (a yardstick)
+}
+
+
+def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
+    """The complete settings of ``opts`` on :data:`DEFAULTS`, refused in one line when they cannot run."""
+    unknown = sorted(set(opts) - set(DEFAULTS))
+    if unknown:
+        raise CmbaError(f"the lookahead attack has no option {unknown[0]!r}; its options are {', '.join(DEFAULTS)}")
+    o = {**DEFAULTS, **opts}
+    for key in ("horizon", "vertices", "match_steps", "refine"):
+        v = o[key]
+        if isinstance(v, bool) or int(v) != v or v < (1 if key == "horizon" else 0):
+            raise CmbaError(f"lookahead option {key} must be an integer >= {1 if key == 'horizon' else 0}, got {v!r}")
+    if o["score"] not in ("model", "simulator"):
+        raise CmbaError(f"lookahead option score must be 'model' or 'simulator', got {o['score']!r}")
+    if o["score"] == "simulator" and o["refine"]:
+        raise CmbaError("the simulator score has no gradient: give refine=0 with score='simulator'")
+    if not 0 < float(o["saturation"]) <= 1:
+        raise CmbaError(f"lookahead option saturation must be in (0, 1], got {o['saturation']!r}")
+    if o["mad"] and o["mad"] not in PRESETS:
+        raise CmbaError(f"lookahead option mad={o['mad']!r} is not a pgd preset ({', '.join(PRESETS)}) or ''")
+    if not o["mad"] and not o["vertices"]:
+        raise CmbaError("the lookahead attack needs candidates: give mad a preset or vertices > 0")
+    return o
+
+
+def box_vertices(m: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``(K, m)`` vertices of ``[-1, 1]^m``: all ``2^m`` when they are at most ``count``, else ``count``
+    drawn from ``rng``."""
+    if 2**m <= count:
+        return np.array(list(itertools.product((-1.0, 1.0), repeat=m)))
+    return np.sign(rng.uniform(-1.0, 1.0, size=(count, m)))
+
+
+class LookaheadAttack(Attack):
+    """See module docstring; ``options``: overrides of :data:`DEFAULTS`."""
+
+    name = "lookahead"
+    needs: ClassVar[frozenset[str]] = frozenset({"team", "dynamics"})
+    reads: ClassVar[frozenset[str]] = frozenset({"attack_options"})
+    timed: ClassVar[bool] = True
+
+    def __init__(self, task: TaskSpec, team, dynamics, eps: float, norm: object = "inf", *,
+                 victims: tuple[int, ...] = (0,), budget: str = "shared",
+                 options: dict[str, Any] | None = None) -> None:  # fmt: skip
+        super().__init__(task, eps=eps, norm=norm, budget=budget)
+        if not getattr(team, "differentiable", True):
+            raise CmbaError("the lookahead attack descends through the victims' policies, and this team's actions "
+                            "carry no gradient: use the uniform or gaussian attacks")  # fmt: skip
+        if isinstance(options, str):
+            raise CmbaError(f"the lookahead attack's options are a JSON object of {', '.join(DEFAULTS)}, got {options!r}")
+        self.opts = check_lookahead(dict(options or {}))
+        self.reward = TaskReward.of(task, self.opts["sharpness"])
+        self.team, self.dynamics = team, dynamics.to(module_device(team))
+        self.victims = task.check_victims(victims)
+        self.solver = get_solver("pgd")
+        self.mad = {**BASE, **PRESETS[self.opts["mad"]]} if self.opts["mad"] else None
+        self.match = {**BASE, **PRESETS["action-match"], "steps": int(self.opts["match_steps"]), "step": 0.5,
+                      "schedule": "cosine", "prefer_zero": False}  # fmt: skip
+        for o in (self.mad, self.match):
+            if o is not None:
+                check_options(o, self.name)
+
+    @classmethod
+    def create(cls, task, settings, models) -> LookaheadAttack:
+        return cls(task, models["team"], models["dynamics"], settings.eps, settings.norm, victims=settings.victims,
+                   budget=settings.budget, options=settings.attack_options)  # fmt: skip
+
+    @classmethod
+    def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
+        c = super().cell_config(cell)
+        c["attack_options"] = check_lookahead(dict(c.get("attack_options") or {}))  # the settings it ran, all of them
+        return c
+
+    def _problem(self, obs, state, objective) -> FixedVictimProblem:
+        return FixedVictimProblem.build(self.task, self.team, None, obs, state, eps=self.eps, norm=self.norm,
+                                        victims=victim_mask(self.task, self.victims, obs.shape[0]), budget=self.budget,
+                                        objective=objective)  # fmt: skip
+
+    def candidates(self, obs: np.ndarray, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Stage 1: the candidate perturbations ``(S, B, D)`` (see module docstring)."""
+        B, D = obs.shape
+        out = []
+        if self.mad is not None:
+            p = self._problem(obs, state, ActionDeviation(self.victims))
+            out.append(self.solver.solve(p, initial=draw_starts(self.mad, B, D, self.eps, rng), **self.mad).dx)
+        sl = self.task.act_slices
+        m = sum(sl[i].stop - sl[i].start for i in self.victims)
+        K = int(self.opts["vertices"])
+        if K:
+            verts = box_vertices(m, K, rng) * float(self.opts["saturation"])
+            K = len(verts)
+            target = torch.as_tensor(np.repeat(verts, B, axis=0), dtype=torch.float32, device=module_device(self.team))
+            p = self._problem(np.tile(obs, (K, 1)), np.tile(state, (K, 1)), ActionMatch(self.victims, target))
+            starts = [np.zeros((K * B, D))] + ([np.tile(out[0], (K, 1))] if out else [])
+            dx = self.solver.solve(p, initial=np.stack(starts), **{**self.match, "restarts": len(starts)}).dx
+            out.extend(dx.reshape(K, B, D))
+        return np.stack(out)
+
+    @property
+    def uses_simulators(self) -> bool:
+        """Whether the evaluator hands this attack its episodes' simulators (:meth:`bind_simulators`)."""
+        return self.opts["score"] == "simulator"
+
+    def bind_simulators(self, simulators: list) -> None:
+        """The evaluator's :class:`~cmba_opt.tasks.Simulator` of each episode, for ``score="simulator"``."""
+        self._simulators = list(simulators)
+
+    def objective(self, episodes: np.ndarray | None = None) -> PredictedReturn | SimulatedReturn:
+        """Stage 2's score: the predicted return, or (``score="simulator"``) the simulated one of ``episodes``."""
+        H, hold, fall = int(self.opts["horizon"]), bool(self.opts["hold"]), float(self.opts["fall_value"])
+        if self.opts["score"] == "model":
+            return PredictedReturn(self.dynamics, self.reward, self.victims, H, hold, fall)
+        sims = getattr(self, "_simulators", None)
+        if sims is None or episodes is None:
+            raise CmbaError("the lookahead attack's simulator score needs the episodes' simulators: run it through "
+                            "the evaluator (cmba evaluate / sweep), which hands them over")  # fmt: skip
+        return SimulatedReturn(tuple(sims[int(k)] for k in episodes), self.victims, H, hold, fall)
+
+    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+        t0 = time.perf_counter()
+        B = obs.shape[0]
+        cands = self.candidates(obs, state, rng)
+        problem = self._problem(obs, state, self.objective(episodes))
+        opts = {**BASE, "update": "steepest", "step": 0.25, "schedule": "cosine", "steps": int(self.opts["refine"]),
+                "restarts": len(cands), "screen": 0 if self.opts["refine"] else None, "keep": 1}  # fmt: skip
+        sol = self.solver.solve(problem, initial=cands, **opts)
+        return solution_step(sol, problem.objective, slice(0, B), (time.perf_counter() - t0) / B)
+
+    def config(self) -> dict[str, Any]:
+        return {**super().config(), "victims": list(self.victims), "options": dict(self.opts),
+                "dynamics": getattr(self.dynamics, "meta", {}).get("path")}  # fmt: skip
