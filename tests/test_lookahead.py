@@ -1,0 +1,118 @@
+"""The lookahead attack (issue 28's first candidate) on the shipped teams and models: the task's
+reward model against the environment's own rewards, the simulator yardstick leaves the episode
+bit for bit as it was, the stage-2 choice is the best-scored candidate, the answers are feasible,
+and bad options are refused when the attack is built."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cmba_opt.agents import load_agents
+from cmba_opt.attacks import make_attack
+from cmba_opt.attacks.noise import NoAttack
+from cmba_opt.dynamics import load_dynamics
+from cmba_opt.errors import CmbaError
+from cmba_opt.evaluation import evaluate
+from cmba_opt.experiments.gap import sample_states
+from cmba_opt.formulations.reward import reward_error
+from cmba_opt.tasks import Simulator, get_task
+
+
+@pytest.mark.parametrize("name", ["Walker2d-2x3", "HalfCheetah-2x3", "Ant-4x2"])
+def test_task_reward_predicts_the_environments_rewards(name):
+    """``r(a, s')`` of :mod:`cmba_opt.formulations.reward` on real transitions of the shipped team:
+    R^2 above 0.9 (measured 0.92-0.97; the gap is the end-of-frame velocity against the frame's mean)."""
+    task = get_task(name)
+    team = load_agents("zoo", task)
+    res = evaluate(task, team, None, episodes=2, seed=0, max_steps=150, record=True)
+    s, a, r = res.traces["state"], res.traces["action"], res.traces["reward"]
+    ok = ~np.isnan(r)
+    err = reward_error(task, s[:, :-1][ok], a[ok], s[:, 1:][ok], r[ok])
+    assert err["r2"] > 0.9, err
+
+
+class _LookingNoAttack(NoAttack):
+    """No perturbation, but a simulator rollout of 4 steps from every episode at every step."""
+
+    uses_simulators = True
+
+    def __init__(self, task, team):
+        super().__init__(task)
+        self.team, self.rollouts = team, 0
+
+    def bind_simulators(self, simulators):
+        self.sims = simulators
+
+    def perturb(self, obs, state, rng, *, episodes=None):
+        for j, k in enumerate(episodes):
+            a = self.team.act_numpy(obs[j : j + 1].astype(np.float32))[0]
+            self.sims[k].rollout(np.clip(a + 0.5, -1, 1), lambda o, i: self.team.act_numpy(o[None].astype(np.float32))[0], 4)
+            self.rollouts += 1
+        return super().perturb(obs, state, rng, episodes=episodes)
+
+
+@pytest.mark.parametrize("name", ["Walker2d-2x3", "Ant-4x2"])
+def test_simulator_rollouts_leave_the_episode_bit_identical(name):
+    task = get_task(name)
+    team = load_agents("zoo", task)
+    clean = evaluate(task, team, None, episodes=2, seed=1, max_steps=60, record=True)
+    looking = _LookingNoAttack(task, team)
+    seen = evaluate(task, team, looking, episodes=2, seed=1, max_steps=60, record=True)
+    assert looking.rollouts > 60
+    np.testing.assert_array_equal(seen.returns, clean.returns)
+    np.testing.assert_array_equal(seen.traces["state"], clean.traces["state"])
+
+
+def test_stage_two_keeps_the_best_scored_candidate():
+    """The answer is the candidate (or ``dx = 0``) of the lowest predicted return, scored by the
+    attack's own objective outside the solver; every candidate is feasible."""
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 6, seed=0, episodes=1)
+    attack = make_attack("lookahead", task, team=team, dynamics=load_dynamics("zoo", task), eps=0.1, victims=(1,))
+    rng = np.random.default_rng(0)
+    cands = attack.candidates(obs, st, np.random.default_rng(0))
+    assert cands.shape == (1 + 8, 6, task.obs_dim)  # MAD's answer and the 2^3 vertices of agent 1's box
+    cset = attack.constraint_set(obs, np.tile([False, True], (6, 1)))
+    for c in cands:
+        assert bool(cset.is_feasible(torch.as_tensor(c)).all())
+    step = attack.perturb(obs, st, rng)
+    problem = attack._problem(obs, st, attack.objective())
+    scores = np.stack([problem.value(c) for c in cands] + [problem.clean_value()])
+    np.testing.assert_allclose(step.objective, scores.min(0), rtol=1e-6, atol=1e-6)
+    assert np.all(step.objective <= problem.clean_value() + 1e-9)
+
+
+def test_lookahead_bad_options_are_refused_when_built():
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    dyn = load_dynamics("zoo", task)
+    for opts, msg in [({"horizon": 0}, "horizon must be an integer >= 1"), ({"bogus": 1}, "no option 'bogus'"),
+                      ({"score": "oracle"}, "score must be 'model' or 'simulator'"),
+                      ({"score": "simulator", "refine": 3}, "no gradient"), ({"mad": "", "vertices": 0}, "needs candidates"),
+                      ({"mad": "fast"}, "is not a pgd preset")]:  # fmt: skip
+        with pytest.raises(CmbaError, match=msg):
+            make_attack("lookahead", task, team=team, dynamics=dyn, eps=0.1, attack_options=opts)
+    attack = make_attack("lookahead", task, team=team, dynamics=dyn, eps=0.1, attack_options={"score": "simulator"})
+    obs, st = sample_states(task, team, 2, seed=0, episodes=1)
+    with pytest.raises(CmbaError, match="needs the episodes' simulators"):
+        attack.perturb(obs, st, np.random.default_rng(0))
+
+
+def test_simulator_rollout_is_the_environments_step():
+    """A rollout of 3 steps returns the rewards the environment pays for the same actions."""
+    task = get_task("Walker2d-2x3")
+    env = task.make_env()
+    a = np.linspace(-0.5, 0.5, task.act_dim)
+    try:
+        env.reset(seed=0)
+        ret, ended = Simulator(task, env).rollout(a, lambda o, k: a, 3)
+        true = 0.0
+        for _ in range(3):
+            _, r, *_ = env.step({x: a[sl].astype(np.float32) for x, sl in zip(task.agents, task.act_slices)})
+            true += float(r[task.agents[0]])
+        assert not ended and ret == pytest.approx(true, rel=0, abs=1e-8)  # two paths to the same float32 controls
+    finally:
+        env.close()
