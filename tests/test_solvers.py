@@ -7,8 +7,15 @@ import pytest
 
 from cmba_opt.errors import CmbaError
 from cmba_opt.solvers import SOLVERS, get_solver, solver_names
-from tests.known_optima import (box_qp, linear_deviation, linear_match, linear_over_ball, linear_return, linear_value,
-                                selection)
+from tests.known_optima import (
+    box_qp,
+    linear_deviation,
+    linear_match,
+    linear_over_ball,
+    linear_return,
+    linear_value,
+    selection,
+)
 
 # per-backend options for the suite: enough iterations to reach the optimum of these convex problems
 SUITE_OPTIONS = {"pgd": {"steps": 300, "update": "steepest", "step": 0.05}, "casadi": {"max_iter": 200, "tol": 1e-9},
