@@ -12,7 +12,7 @@ import torch
 from cmba_opt.agents import load_agents
 from cmba_opt.attacks import make_attack
 from cmba_opt.attacks.noise import NoAttack
-from cmba_opt.dynamics import load_dynamics
+from cmba_opt.attacks.registry import load_models
 from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation import evaluate
 from cmba_opt.experiments.gap import sample_states
@@ -71,7 +71,7 @@ def test_stage_two_keeps_the_best_scored_candidate():
     task = get_task("HalfCheetah-2x3")
     team = load_agents("zoo", task)
     obs, st = sample_states(task, team, 6, seed=0, episodes=1)
-    attack = make_attack("lookahead", task, team=team, dynamics=load_dynamics("zoo", task), eps=0.1, victims=(1,))
+    attack = make_attack("lookahead", task, **load_models("lookahead", task, team=team), eps=0.1, victims=(1,))
     rng = np.random.default_rng(0)
     cands = attack.candidates(obs, st, np.random.default_rng(0))
     assert cands.shape == (1 + 8, 6, task.obs_dim)  # MAD's answer and the 2^3 vertices of agent 1's box
@@ -88,14 +88,14 @@ def test_stage_two_keeps_the_best_scored_candidate():
 def test_lookahead_bad_options_are_refused_when_built():
     task = get_task("Walker2d-2x3")
     team = load_agents("zoo", task)
-    dyn = load_dynamics("zoo", task)
+    models = load_models("lookahead", task, team=team)
     for opts, msg in [({"horizon": 0}, "horizon must be an integer >= 1"), ({"bogus": 1}, "no option 'bogus'"),
-                      ({"score": "oracle"}, "score must be 'model' or 'simulator'"),
+                      ({"score": "oracle"}, "score must be 'model', 'critic' or 'simulator'"),
                       ({"score": "simulator", "refine": 3}, "no gradient"), ({"mad": "", "vertices": 0}, "needs candidates"),
                       ({"mad": "fast"}, "is not a pgd preset")]:  # fmt: skip
         with pytest.raises(CmbaError, match=msg):
-            make_attack("lookahead", task, team=team, dynamics=dyn, eps=0.1, attack_options=opts)
-    attack = make_attack("lookahead", task, team=team, dynamics=dyn, eps=0.1, attack_options={"score": "simulator"})
+            make_attack("lookahead", task, **models, eps=0.1, attack_options=opts)
+    attack = make_attack("lookahead", task, **models, eps=0.1, attack_options={"score": "simulator"})
     obs, st = sample_states(task, team, 2, seed=0, episodes=1)
     with pytest.raises(CmbaError, match="needs the episodes' simulators"):
         attack.perturb(obs, st, np.random.default_rng(0))

@@ -32,7 +32,7 @@ import torch
 from cmba_opt.attacks.base import Attack, AttackStep, solution_step, victim_mask
 from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
-from cmba_opt.formulations.objectives import ActionDeviation, ActionMatch, PredictedReturn, SimulatedReturn
+from cmba_opt.formulations.objectives import ActionDeviation, ActionMatch, PredictedReturn, SimulatedReturn, TeamValue
 from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.formulations.reward import TaskReward
 from cmba_opt.solvers import get_solver
@@ -51,7 +51,7 @@ DEFAULTS: dict[str, Any] = {
     "match_steps": 15,  # steepest steps of 0.5 eps of each vertex's action match
     "refine": 0,  # pgd steps on the predicted return from the candidates
     "sharpness": 50.0,  # of the soft healthy indicator
-    "score": "model",  # "model": f_d and the task's reward; "simulator": the episode's own MuJoCo (a yardstick)
+    "score": "model",  # "model": f_d and the task's reward; "critic": Q(s, a); "simulator": the episode's own MuJoCo
 }
 
 
@@ -65,8 +65,8 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
         v = o[key]
         if isinstance(v, bool) or int(v) != v or v < (1 if key == "horizon" else 0):
             raise CmbaError(f"lookahead option {key} must be an integer >= {1 if key == 'horizon' else 0}, got {v!r}")
-    if o["score"] not in ("model", "simulator"):
-        raise CmbaError(f"lookahead option score must be 'model' or 'simulator', got {o['score']!r}")
+    if o["score"] not in ("model", "critic", "simulator"):
+        raise CmbaError(f"lookahead option score must be 'model', 'critic' or 'simulator', got {o['score']!r}")
     if o["score"] == "simulator" and o["refine"]:
         raise CmbaError("the simulator score has no gradient: give refine=0 with score='simulator'")
     if not 0 < float(o["saturation"]) <= 1:
@@ -90,11 +90,11 @@ class LookaheadAttack(Attack):
     """See module docstring; ``options``: overrides of :data:`DEFAULTS`."""
 
     name = "lookahead"
-    needs: ClassVar[frozenset[str]] = frozenset({"team", "dynamics"})
+    needs: ClassVar[frozenset[str]] = frozenset({"team", "dynamics", "critic"})
     reads: ClassVar[frozenset[str]] = frozenset({"attack_options"})
     timed: ClassVar[bool] = True
 
-    def __init__(self, task: TaskSpec, team, dynamics, eps: float, norm: object = "inf", *,
+    def __init__(self, task: TaskSpec, team, dynamics, eps: float, norm: object = "inf", *, critic=None,
                  victims: tuple[int, ...] = (0,), budget: str = "shared",
                  options: dict[str, Any] | None = None) -> None:  # fmt: skip
         super().__init__(task, eps=eps, norm=norm, budget=budget)
@@ -106,6 +106,9 @@ class LookaheadAttack(Attack):
         self.opts = check_lookahead(dict(options or {}))
         self.reward = TaskReward.of(task, self.opts["sharpness"])
         self.team, self.dynamics = team, dynamics.to(module_device(team))
+        if self.opts["score"] == "critic" and critic is None:
+            raise CmbaError("the lookahead attack's critic score needs a critic (cmba fit-critic)")
+        self.critic = critic
         self.victims = task.check_victims(victims)
         self.solver = get_solver("pgd")
         self.mad = {**BASE, **PRESETS[self.opts["mad"]]} if self.opts["mad"] else None
@@ -118,7 +121,7 @@ class LookaheadAttack(Attack):
     @classmethod
     def create(cls, task, settings, models) -> LookaheadAttack:
         return cls(task, models["team"], models["dynamics"], settings.eps, settings.norm, victims=settings.victims,
-                   budget=settings.budget, options=settings.attack_options)  # fmt: skip
+                   budget=settings.budget, options=settings.attack_options, critic=models.get("critic"))  # fmt: skip
 
     @classmethod
     def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
@@ -160,11 +163,13 @@ class LookaheadAttack(Attack):
         """The evaluator's :class:`~cmba_opt.tasks.Simulator` of each episode, for ``score="simulator"``."""
         self._simulators = list(simulators)
 
-    def objective(self, episodes: np.ndarray | None = None) -> PredictedReturn | SimulatedReturn:
+    def objective(self, episodes: np.ndarray | None = None) -> PredictedReturn | SimulatedReturn | TeamValue:
         """Stage 2's score: the predicted return, or (``score="simulator"``) the simulated one of ``episodes``."""
         H, hold, fall = int(self.opts["horizon"]), bool(self.opts["hold"]), float(self.opts["fall_value"])
         if self.opts["score"] == "model":
             return PredictedReturn(self.dynamics, self.reward, self.victims, H, hold, fall)
+        if self.opts["score"] == "critic":
+            return TeamValue(self.critic, self.victims)
         sims = getattr(self, "_simulators", None)
         if sims is None or episodes is None:
             raise CmbaError("the lookahead attack's simulator score needs the episodes' simulators: run it through "
