@@ -2,6 +2,7 @@
 preset against ``paper``, on every paper task, measured in one run.
 
     python benchmarks/step_cost.py [--tasks ...] [--eps 0.1] [--episodes 64] [--short 10] [--long 60]
+                                   [--families mad,lookahead]
 
 For each task: the linf-grid's cMBA cell of victim 0 at ``--eps`` (``--episodes`` reset seeds, the
 grid's batch of 64 rows), evaluated by :func:`run_cells` as the sweep runs it, cut at ``--short``
@@ -9,7 +10,8 @@ and at ``--long`` steps, once with each preset, in this process with one torch t
 (environments, models) cancel in the difference: the cost per episode-step is
 ``(t_long - t_short) / (steps_long - steps_short)`` with the steps the episodes actually ran
 (attacked Walker2d and Ant episodes end early). Prints both presets' ms per episode-step and
-``default / paper``, the ratio the solver issue bounds by 3x.
+``default / paper``, the ratio the solver issue bounds by 3x. ``--families`` times the cells of other
+attack families (their default options) in the same run, each against the default cMBA and MAD.
 """
 
 from __future__ import annotations
@@ -28,9 +30,26 @@ def _timed(cell: dict) -> tuple[float, int]:
     return time.perf_counter() - t0, sum(int(r["length"]) for r in rows)
 
 
-def main() -> None:
+def _cells(task: str, args) -> dict[str, dict[int, dict]]:
+    """The cells to time, by label, each at ``--short`` and ``--long`` steps."""
     from cmba_opt.experiments.sweep import cells, with_model_ids
     from cmba_opt.report.specs import spec
+
+    out: dict[str, dict[int, dict]] = {}
+    for steps in (args.short, args.long):
+        for preset in ("paper", "default"):
+            (cell,) = [with_model_ids(c) for c in cells(spec("linf-grid", episodes=args.episodes, max_steps=steps,
+                                                             tasks=[task], preset=preset))
+                       if c["attack"] == "cmba" and c["eps"] == args.eps and c["victims"] == [0]]  # fmt: skip
+            out.setdefault(f"cMBA {preset}", {})[steps] = cell
+        for fam in filter(None, args.families.split(",")):
+            grid = [{"tasks": [task], "attacks": [fam], "eps": [args.eps], "victims": [[0]]}]
+            (cell,) = cells({"sweep": {"episodes": args.episodes, "max_steps": steps}, "grid": grid})
+            out.setdefault(fam, {})[steps] = with_model_ids(cell)
+    return out
+
+
+def main() -> None:
     from cmba_opt.tasks import PAPER_TASKS
 
     ap = argparse.ArgumentParser()
@@ -39,24 +58,20 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=64)
     ap.add_argument("--short", type=int, default=10)
     ap.add_argument("--long", type=int, default=60)
+    ap.add_argument("--families", default="", help="other attack families to time beside cMBA (e.g. mad,lookahead)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print(f"cMBA, victim 0, linf eps {args.eps}, {args.episodes} episodes, "
-          f"steps {args.short} and {args.long}, 1 thread")  # fmt: skip
-    print(f"{'task':<16} {'paper ms/step':>14} {'default ms/step':>16} {'default / paper':>16}")
+    print(f"victim 0, linf eps {args.eps}, {args.episodes} episodes, steps {args.short} and {args.long}, 1 thread; "
+          "ms per episode-step, and each against the paper preset, the default cMBA and MAD (when timed)")  # fmt: skip
     for task in args.tasks.split(","):
         per_step = {}
-        for preset in ("paper", "default"):
-            t = {}
-            for steps in (args.short, args.long):
-                (cell,) = [with_model_ids(c) for c in cells(spec("linf-grid", episodes=args.episodes, max_steps=steps,
-                                                                 tasks=[task], preset=preset))
-                           if c["attack"] == "cmba" and c["eps"] == args.eps and c["victims"] == [0]]  # fmt: skip
-                t[steps] = _timed(cell)
-            (t_s, n_s), (t_l, n_l) = t[args.short], t[args.long]
-            per_step[preset] = 1e3 * (t_l - t_s) / max(n_l - n_s, 1)
-        print(f"{task:<16} {per_step['paper']:>14.2f} {per_step['default']:>16.2f} "
-              f"{per_step['default'] / per_step['paper']:>15.2f}x", flush=True)  # fmt: skip
+        for label, by_steps in _cells(task, args).items():
+            (t_s, n_s), (t_l, n_l) = (_timed(by_steps[k]) for k in (args.short, args.long))
+            per_step[label] = 1e3 * (t_l - t_s) / max(n_l - n_s, 1)
+        for label, ms in per_step.items():
+            ratios = "  ".join(f"{ms / per_step[b]:.2f}x {b}" for b in ("cMBA paper", "cMBA default", "mad")
+                               if b in per_step and b != label)  # fmt: skip
+            print(f"{task:<16} {label:<14} {ms:>8.2f} ms/step  {ratios}", flush=True)
 
 
 if __name__ == "__main__":

@@ -116,3 +116,27 @@ def test_simulator_rollout_is_the_environments_step():
         assert not ended and ret == pytest.approx(true, rel=0, abs=1e-8)  # two paths to the same float32 controls
     finally:
         env.close()
+
+
+def test_simulated_return_is_scored_not_descended():
+    """pgd scores given starts of the simulated return (steps=0) and refuses to descend it in one line."""
+    from cmba_opt.formulations.objectives import SimulatedReturn
+    from cmba_opt.formulations.problems import FixedVictimProblem
+    from cmba_opt.solvers import get_solver
+
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    env = task.make_env()
+    try:
+        o, _ = env.reset(seed=0)
+        obs = np.concatenate([o[a] for a in task.agents])[None]
+        st = np.asarray(env.state())[None]
+        objective = SimulatedReturn((Simulator(task, env),), (0,), steps=3)
+        problem = FixedVictimProblem.build(task, team, None, obs, st, eps=0.1, victims=(0,), objective=objective)
+        starts = np.stack([np.zeros_like(obs), np.full_like(obs, 0.1) * (np.arange(obs.shape[1]) < task.obs_dims[0])])
+        sol = get_solver("pgd").solve(problem, initial=starts, steps=0, restarts=2)
+        assert sol.objective[0] == pytest.approx(min(problem.value(s)[0] for s in starts), abs=1e-9)
+        with pytest.raises(CmbaError, match="has no gradient: pgd can only score its starts"):
+            get_solver("pgd").solve(problem, initial=starts, steps=3, restarts=2)
+    finally:
+        env.close()

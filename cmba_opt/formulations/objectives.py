@@ -186,6 +186,7 @@ class Objective(ABC):
 
     name: ClassVar[str] = "objective"
     maximise: ClassVar[bool] = False  # the family's own quantity is -f (a maximisation, as MAD's)
+    differentiable: ClassVar[bool] = True  # f carries a gradient to dx (else a backend can only score points)
 
     @property
     def kinds(self) -> frozenset[str]:
@@ -501,6 +502,7 @@ class SimulatedReturn(Objective):
         f(dx) = R_H(o + dx) - fall_value * [the episode ends within H steps]."""
 
     name: ClassVar[str] = "simulated-return"
+    differentiable: ClassVar[bool] = False
     simulators: tuple  # one Simulator per problem row
     of: tuple[int, ...]
     steps: int = 5
@@ -568,6 +570,10 @@ class WeightedSum(Objective):
     @property
     def kinds(self) -> frozenset[str]:
         return frozenset().union(*(f.kinds for _, f in self.terms))
+
+    @property
+    def differentiable(self) -> bool:  # type: ignore[override]
+        return all(f.differentiable for _, f in self.terms)
 
     @property
     def horizon(self) -> int:

@@ -412,6 +412,9 @@ class PGDSolver(Solver):
     def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
         check_options(opts)
         K, restarts, patience = int(opts["steps"]), int(opts["restarts"]), int(opts["patience"])
+        if K and not getattr(problem.objective, "differentiable", True):
+            raise CmbaError(f"the {problem.objective.name} objective has no gradient: pgd can only score its starts "
+                            "(steps=0)")  # fmt: skip
         n_action, action_steps = int(opts["action_starts"]), int(opts["action_steps"])
         gen = torch.Generator().manual_seed(int(opts["seed"]))
         if isinstance(problem, LearnedSelectionProblem):
