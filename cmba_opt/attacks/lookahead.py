@@ -17,7 +17,14 @@ Per step and batch row, with the victims ``V`` and their action box's vertices `
    score and keep the best; never worse than ``dx = 0`` by the model).
 
 The model is forward-only on ``K + 2`` candidates per row (``(K + 2) H`` evaluations of ``f_d``),
-and gradients run through the small actors alone (steps 1), unless ``refine > 0``.
+and gradients run through the small actors alone (steps 1), unless ``refine > 0``. ``score``:
+``model`` (the default), ``critic`` (the fitted ``Q(s, a)`` instead of the rollout) or
+``simulator`` (:class:`~cmba_opt.formulations.objectives.SimulatedReturn`: the episode's own
+MuJoCo, a stronger threat model and the yardstick of the model's score).
+
+Exploratory (``docs/experiments.md``, "The strongest attack"): at ``H = 5`` it is weaker than MAD
+on the cheetahs and Ant, and so is the simulator's own 5-step return; over 20 simulated steps the
+choice comes close to MAD's. Not the engine's strongest attack.
 """
 
 from __future__ import annotations
