@@ -259,10 +259,11 @@ def linear_match(norm, task_name="Walker2d-2x3", victim=0, eps=0.15, seed=5, val
     return Known(f"match-{norm}" + ("-sum" if value_weight else ""), prob, opt)
 
 
-def linear_return(norm, task_name="HalfCheetah-6x1", victim=2, eps=0.1, seed=6, steps=3) -> Known:
+def linear_return(norm, task_name="HalfCheetah-6x1", victim=2, eps=0.1, seed=6, steps=3, terminal=False) -> Known:
     """The lookahead attack's predicted return with linear actors and linear dynamics on HalfCheetah
     (no healthy terms): every predicted state and action is affine in ``dx_V``, so ``f`` is the
-    forward velocities (affine) minus the control costs (concave quadratics), a concave function,
+    forward velocities (affine) minus the control costs (concave quadratics), plus with ``terminal``
+    a linear critic's value of the last state (affine), a concave function,
     whose minimum over a polytope is at a vertex: ``eps * sign`` (linf, the ``2^d`` enumerated) or
     ``+-eps e_j`` (l1), scored by the objective itself in float64."""
     from cmba_opt.formulations.objectives import PredictedReturn
@@ -273,7 +274,8 @@ def linear_return(norm, task_name="HalfCheetah-6x1", victim=2, eps=0.1, seed=6, 
     with torch.no_grad():  # a contraction, so that H steps of it stay of the order of the state
         dyn.net.layers[0].weight.mul_(0.5)
     obs, st = real_batch(task, 3, seed)
-    objective = PredictedReturn(dyn, TaskReward.of(task), (victim,), steps=steps)
+    critic = LinearCritic(task, seed) if terminal else None
+    objective = PredictedReturn(dyn, TaskReward.of(task), (victim,), steps=steps, terminal=critic, gamma=0.9)
     prob = FixedVictimProblem.build(task, team, None, obs, st, eps=eps, norm=norm, victims=(victim,),
                                     objective=objective)  # fmt: skip
     prob = _big_box(prob, task, obs, eps, norm)
@@ -287,4 +289,4 @@ def linear_return(norm, task_name="HalfCheetah-6x1", victim=2, eps=0.1, seed=6, 
         dx = np.zeros((prob.batch, task.obs_dim))
         dx[:, sl] = v
         best = np.minimum(best, prob.value(dx))
-    return Known(f"return-{norm}", prob, best, pgd_options={"restarts": 8, "init": "sign", "restart_init": "mixed"})
+    return Known(f"return-{norm}" + ("-terminal" if terminal else ""), prob, best, pgd_options={"restarts": 8, "init": "sign", "restart_init": "mixed"})

@@ -79,7 +79,7 @@ def test_stage_two_keeps_the_best_scored_candidate():
     for c in cands:
         assert bool(cset.is_feasible(torch.as_tensor(c)).all())
     step = attack.perturb(obs, st, rng)
-    problem = attack._problem(obs, st, attack.objective())
+    problem = attack.problem(obs, st, attack.objective())
     scores = np.stack([problem.value(c) for c in cands] + [problem.clean_value()])
     np.testing.assert_allclose(step.objective, scores.min(0), rtol=1e-6, atol=1e-6)
     assert np.all(step.objective <= problem.clean_value() + 1e-9)
@@ -92,7 +92,8 @@ def test_lookahead_bad_options_are_refused_when_built():
     for opts, msg in [({"horizon": 0}, "horizon must be an integer >= 1"), ({"bogus": 1}, "no option 'bogus'"),
                       ({"score": "oracle"}, "score must be 'model', 'critic' or 'simulator'"),
                       ({"score": "simulator", "refine": 3}, "no gradient"), ({"mad": "", "vertices": 0}, "needs candidates"),
-                      ({"mad": "fast"}, "is not a pgd preset")]:  # fmt: skip
+                      ({"mad": "fast"}, "is not a pgd preset"),
+                      ({"terminal": True, "score": "critic"}, "goes with score='model'")]:  # fmt: skip
         with pytest.raises(CmbaError, match=msg):
             make_attack("lookahead", task, **models, eps=0.1, attack_options=opts)
     attack = make_attack("lookahead", task, **models, eps=0.1, attack_options={"score": "simulator"})

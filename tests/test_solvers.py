@@ -84,12 +84,13 @@ def test_policy_objectives_known_optima(solver, norm, objective):
 
 @pytest.mark.parametrize("solver", solver_names())
 @pytest.mark.parametrize("norm", ["inf", 1])
-def test_predicted_return_known_optimum(solver, norm):
+@pytest.mark.parametrize("terminal", [False, True], ids=["return", "return+critic"])
+def test_predicted_return_known_optimum(solver, norm, terminal):
     """The lookahead attack's predicted return over 3 model steps (a concave function with linear
     models: its minimum is a vertex of the budget set): pgd reaches it; the backends that do not
     take the objective refuse it in one line. (Under l2 the minimum of a concave quadratic over a
     ball has no vertex to enumerate: not in this suite.)"""
-    known = linear_return(norm)
+    known = linear_return(norm, terminal=terminal)
     cls = get_solver(solver)
     if known.problem.objective.kinds <= cls.objectives:
         _check(solver, known)

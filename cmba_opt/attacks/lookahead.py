@@ -59,6 +59,7 @@ DEFAULTS: dict[str, Any] = {
     "refine": 0,  # pgd steps on the predicted return from the candidates
     "sharpness": 50.0,  # of the soft healthy indicator
     "score": "model",  # "model": f_d and the task's reward; "critic": Q(s, a); "simulator": the episode's own MuJoCo
+    "terminal": False,  # the model's score adds the critic's value of the last predicted state (discounted)
 }
 
 
@@ -74,6 +75,8 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
             raise CmbaError(f"lookahead option {key} must be an integer >= {1 if key == 'horizon' else 0}, got {v!r}")
     if o["score"] not in ("model", "critic", "simulator"):
         raise CmbaError(f"lookahead option score must be 'model', 'critic' or 'simulator', got {o['score']!r}")
+    if o["terminal"] and o["score"] != "model":
+        raise CmbaError("lookahead option terminal (the critic beyond the horizon) goes with score='model'")
     if o["score"] == "simulator" and o["refine"]:
         raise CmbaError("the simulator score has no gradient: give refine=0 with score='simulator'")
     if not 0 < float(o["saturation"]) <= 1:
@@ -113,7 +116,7 @@ class LookaheadAttack(Attack):
         self.opts = check_lookahead(dict(options or {}))
         self.reward = TaskReward.of(task, self.opts["sharpness"])
         self.team, self.dynamics = team, dynamics.to(module_device(team))
-        if self.opts["score"] == "critic" and critic is None:
+        if (self.opts["score"] == "critic" or self.opts["terminal"]) and critic is None:
             raise CmbaError("the lookahead attack's critic score needs a critic (cmba fit-critic)")
         self.critic = critic
         self.victims = task.check_victims(victims)
@@ -136,7 +139,8 @@ class LookaheadAttack(Attack):
         c["attack_options"] = check_lookahead(dict(c.get("attack_options") or {}))  # the settings it ran, all of them
         return c
 
-    def _problem(self, obs, state, objective) -> FixedVictimProblem:
+    def problem(self, obs: np.ndarray, state: np.ndarray, objective) -> FixedVictimProblem:
+        """Problem (1) of rows ``obs``, ``state`` on the victims' budget set with ``objective``."""
         return FixedVictimProblem.build(self.task, self.team, None, obs, state, eps=self.eps, norm=self.norm,
                                         victims=victim_mask(self.task, self.victims, obs.shape[0]), budget=self.budget,
                                         objective=objective)  # fmt: skip
@@ -146,7 +150,7 @@ class LookaheadAttack(Attack):
         B, D = obs.shape
         out = []
         if self.mad is not None:
-            p = self._problem(obs, state, ActionDeviation(self.victims))
+            p = self.problem(obs, state, ActionDeviation(self.victims))
             out.append(self.solver.solve(p, initial=draw_starts(self.mad, B, D, self.eps, rng), **self.mad).dx)
         sl = self.task.act_slices
         m = sum(sl[i].stop - sl[i].start for i in self.victims)
@@ -155,7 +159,7 @@ class LookaheadAttack(Attack):
             verts = box_vertices(m, K, rng) * float(self.opts["saturation"])
             K = len(verts)
             target = torch.as_tensor(np.repeat(verts, B, axis=0), dtype=torch.float32, device=module_device(self.team))
-            p = self._problem(np.tile(obs, (K, 1)), np.tile(state, (K, 1)), ActionMatch(self.victims, target))
+            p = self.problem(np.tile(obs, (K, 1)), np.tile(state, (K, 1)), ActionMatch(self.victims, target))
             starts = [np.zeros((K * B, D))] + ([np.tile(out[0], (K, 1))] if out else [])
             dx = self.solver.solve(p, initial=np.stack(starts), **{**self.match, "restarts": len(starts)}).dx
             out.extend(dx.reshape(K, B, D))
@@ -174,6 +178,9 @@ class LookaheadAttack(Attack):
         """Stage 2's score: the predicted return, or (``score="simulator"``) the simulated one of ``episodes``."""
         H, hold, fall = int(self.opts["horizon"]), bool(self.opts["hold"]), float(self.opts["fall_value"])
         if self.opts["score"] == "model":
+            if self.opts["terminal"]:
+                return PredictedReturn(self.dynamics, self.reward, self.victims, H, hold, fall, terminal=self.critic,
+                                       gamma=float(self.critic.meta.get("fit", {}).get("gamma", 0.99)))  # fmt: skip
             return PredictedReturn(self.dynamics, self.reward, self.victims, H, hold, fall)
         if self.opts["score"] == "critic":
             return TeamValue(self.critic, self.victims)
@@ -187,7 +194,7 @@ class LookaheadAttack(Attack):
         t0 = time.perf_counter()
         B = obs.shape[0]
         cands = self.candidates(obs, state, rng)
-        problem = self._problem(obs, state, self.objective(episodes))
+        problem = self.problem(obs, state, self.objective(episodes))
         opts = {**BASE, "update": "steepest", "step": 0.25, "schedule": "cosine", "steps": int(self.opts["refine"]),
                 "restarts": len(cands), "screen": 0 if self.opts["refine"] else None, "keep": 1}  # fmt: skip
         sol = self.solver.solve(problem, initial=cands, **opts)

@@ -428,7 +428,9 @@ class PredictedReturn(Objective):
 
         a_1 = pi(o + dx),  s_hat_1 = f_d(s, a_1),  a_{k+1} = pi(o(s_hat_k)) (victims: a_1's, when ``hold``),
         s_hat_{k+1} = f_d(s_hat_k, a_{k+1}),   alive_k = prod_{j <= k} healthy(s_hat_j),
-        f(dx) = sum_{k=1..H} alive_{k-1} r(a_k, s_hat_k) - fall_value * (1 - alive_H).
+        f(dx) = sum_{k=1..H} alive_{k-1} r(a_k, s_hat_k) - fall_value * (1 - alive_H)
+                [+ with a ``terminal`` critic: the rewards discounted by ``gamma^(k-1)`` and
+                 ``gamma^H alive_H Q(s_hat_H, a_{H+1})``, the return beyond the horizon].
 
     ``hold`` keeps the victims' first perturbed action for all ``H`` steps (the attack goes on;
     without it the victims act on the predicted observations); ``fall_value`` is what the model
@@ -442,10 +444,14 @@ class PredictedReturn(Objective):
     steps: int = 5
     hold: bool = True
     fall_value: float = 100.0
+    terminal: torch.nn.Module | None = None  # a critic Q(s, a): the return beyond the horizon
+    gamma: float = 0.99  # the discount, with a terminal critic (the critic's own)
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or int(self.steps) != self.steps or self.steps < 1:
             raise CmbaError(f"the predicted return's horizon must be an integer >= 1, got {self.steps!r}")
+        if not 0 < float(self.gamma) <= 1:
+            raise CmbaError(f"the predicted return's gamma must be in (0, 1], got {self.gamma!r}")
         if not np.isfinite(self.fall_value) or self.fall_value < 0:
             raise CmbaError(f"the predicted return's fall_value must be finite and >= 0, got {self.fall_value!r}")
 
@@ -475,20 +481,25 @@ class PredictedReturn(Objective):
         held = a[:, vcols]
         total = torch.zeros(a.shape[0], dtype=a.dtype, device=a.device)
         alive = torch.ones_like(total)
+        g = float(self.gamma) if self.terminal is not None else 1.0
         for k in range(self.horizon):
             s = self.dynamics(s, a)
             r, healthy = self.reward.step(a, s)
-            total = total + alive * r
+            total = total + g**k * alive * r
             alive = alive * healthy
-            if k + 1 < self.horizon:
+            if k + 1 < self.horizon or self.terminal is not None:
                 a = team(s[:, cols])
                 if self.hold:
                     a = a.index_copy(1, torch.as_tensor(vcols, device=a.device), held)
+        if self.terminal is not None:
+            total = total + g**self.horizon * alive * self.terminal(s, a)
         return total - float(self.fall_value) * (1.0 - alive)
 
     def describe(self) -> dict[str, Any]:
         return {"objective": self.name, "agents": list(self.of), "steps": self.horizon, "hold": self.hold,
-                "fall_value": float(self.fall_value), "sharpness": getattr(self.reward, "sharpness", None)}  # fmt: skip
+                "fall_value": float(self.fall_value), "sharpness": getattr(self.reward, "sharpness", None),
+                "terminal": None if self.terminal is None else getattr(self.terminal, "path", "critic"),
+                "gamma": float(self.gamma)}  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)
