@@ -85,6 +85,20 @@ def test_stage_two_keeps_the_best_scored_candidate():
     assert np.all(step.objective <= problem.clean_value() + 1e-9)
 
 
+def test_margin_keeps_mads_answer_unless_beaten_by_it():
+    """With a margin larger than any score difference the answer is MAD's (or dx = 0, which is
+    always a candidate); with none it is the best-scored candidate."""
+    task = get_task("HalfCheetah-6x1")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 8, seed=1, episodes=1)
+    models = load_models("lookahead", task, team=team, victims=(3,))
+    wide = make_attack("lookahead", task, **models, eps=0.2, victims=(3,), attack_options={"margin": 1e6})
+    cands = wide.candidates(obs, st, np.random.default_rng(0))
+    step = wide.perturb(obs, st, np.random.default_rng(0))
+    zero = np.all(step.dx == 0, axis=1)
+    np.testing.assert_array_equal(step.dx[~zero], cands[0][~zero])
+
+
 def test_lookahead_bad_options_are_refused_when_built():
     task = get_task("Walker2d-2x3")
     team = load_agents("zoo", task)
@@ -93,7 +107,9 @@ def test_lookahead_bad_options_are_refused_when_built():
                       ({"score": "oracle"}, "score must be 'model', 'critic' or 'simulator'"),
                       ({"score": "simulator", "refine": 3}, "no gradient"), ({"mad": "", "vertices": 0}, "needs candidates"),
                       ({"mad": "fast"}, "is not a pgd preset"),
-                      ({"terminal": True, "score": "critic"}, "goes with score='model'")]:  # fmt: skip
+                      ({"terminal": True, "score": "critic"}, "goes with score='model'"),
+                      ({"margin": -1.0}, "margin must be finite and >= 0"),
+                      ({"margin": 5.0, "mad": ""}, "needs the mad candidate")]:  # fmt: skip
         with pytest.raises(CmbaError, match=msg):
             make_attack("lookahead", task, **models, eps=0.1, attack_options=opts)
     attack = make_attack("lookahead", task, **models, eps=0.1, attack_options={"score": "simulator"})

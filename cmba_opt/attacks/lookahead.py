@@ -60,6 +60,7 @@ DEFAULTS: dict[str, Any] = {
     "sharpness": 50.0,  # of the soft healthy indicator
     "score": "model",  # "model": f_d and the task's reward; "critic": Q(s, a); "simulator": the episode's own MuJoCo
     "terminal": False,  # the model's score adds the critic's value of the last predicted state (discounted)
+    "margin": 0.0,  # keep MAD's answer unless another candidate scores lower by more than this
 }
 
 
@@ -79,6 +80,10 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
         raise CmbaError("lookahead option terminal (the critic beyond the horizon) goes with score='model'")
     if o["score"] == "simulator" and o["refine"]:
         raise CmbaError("the simulator score has no gradient: give refine=0 with score='simulator'")
+    if not np.isfinite(float(o["margin"])) or float(o["margin"]) < 0:
+        raise CmbaError(f"lookahead option margin must be finite and >= 0, got {o['margin']!r}")
+    if float(o["margin"]) and not o["mad"]:
+        raise CmbaError("lookahead option margin keeps MAD's answer: it needs the mad candidate (mad='mad')")
     if not 0 < float(o["saturation"]) <= 1:
         raise CmbaError(f"lookahead option saturation must be in (0, 1], got {o['saturation']!r}")
     if o["mad"] and o["mad"] not in PRESETS:
@@ -198,6 +203,13 @@ class LookaheadAttack(Attack):
         opts = {**BASE, "update": "steepest", "step": 0.25, "schedule": "cosine", "steps": int(self.opts["refine"]),
                 "restarts": len(cands), "screen": 0 if self.opts["refine"] else None, "keep": 1}  # fmt: skip
         sol = self.solver.solve(problem, initial=cands, **opts)
+        margin = float(self.opts["margin"])
+        if margin:  # MAD's answer (candidate 0) stays unless the choice beats it by the margin
+            f_mad = problem.value(cands[0])
+            keep = sol.objective > f_mad - margin
+            if keep.any():
+                dx = np.where(keep[:, None], cands[0], sol.dx)
+                sol = self.solver.solve(problem, initial=dx, **{**opts, "restarts": 1})  # re-checked, re-scored
         return solution_step(sol, problem.objective, slice(0, B), (time.perf_counter() - t0) / B)
 
     def config(self) -> dict[str, Any]:
