@@ -2,7 +2,7 @@
 preset against ``paper``, on every paper task, measured in one run.
 
     python benchmarks/step_cost.py [--tasks ...] [--eps 0.1] [--episodes 64] [--short 10] [--long 60]
-                                   [--families mad,lookahead]
+                                   [--families mad,lookahead] [--options '{"lookahead": {...}}']
 
 For each task: the linf-grid's cMBA cell of victim 0 at ``--eps`` (``--episodes`` reset seeds, the
 grid's batch of 64 rows), evaluated by :func:`run_cells` as the sweep runs it, cut at ``--short``
@@ -17,6 +17,7 @@ attack families (their default options) in the same run, each against the defaul
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import torch
@@ -36,6 +37,7 @@ def _cells(task: str, args) -> dict[str, dict[int, dict]]:
     from cmba_opt.report.specs import spec
 
     out: dict[str, dict[int, dict]] = {}
+    options = json.loads(args.options)
     for steps in (args.short, args.long):
         for preset in ("paper", "default"):
             (cell,) = [with_model_ids(c) for c in cells(spec("linf-grid", episodes=args.episodes, max_steps=steps,
@@ -44,7 +46,10 @@ def _cells(task: str, args) -> dict[str, dict[int, dict]]:
             out.setdefault(f"cMBA {preset}", {})[steps] = cell
         for fam in filter(None, args.families.split(",")):
             grid = [{"tasks": [task], "attacks": [fam], "eps": [args.eps], "victims": [[0]]}]
-            (cell,) = cells({"sweep": {"episodes": args.episodes, "max_steps": steps}, "grid": grid})
+            sweep = {"episodes": args.episodes, "max_steps": steps}
+            if fam in options:
+                sweep["attack_options"] = options[fam]
+            (cell,) = cells({"sweep": sweep, "grid": grid})
             out.setdefault(fam, {})[steps] = with_model_ids(cell)
     return out
 
@@ -59,6 +64,7 @@ def main() -> None:
     ap.add_argument("--short", type=int, default=10)
     ap.add_argument("--long", type=int, default=60)
     ap.add_argument("--families", default="", help="other attack families to time beside cMBA (e.g. mad,lookahead)")
+    ap.add_argument("--options", default="{}", help='JSON {family: attack options}, e.g. {"lookahead": {"terminal": true}}')
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"victim 0, linf eps {args.eps}, {args.episodes} episodes, steps {args.short} and {args.long}, 1 thread; "

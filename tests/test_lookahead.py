@@ -157,3 +157,15 @@ def test_simulated_return_is_scored_not_descended():
             get_solver("pgd").solve(problem, initial=starts, steps=3, restarts=2)
     finally:
         env.close()
+
+
+def test_a_sweep_plans_and_runs_a_lookahead_cell_with_its_options():
+    """The cell records every setting the attack ran (its options completed), and runs from the plan."""
+    from cmba_opt.experiments.sweep import cells, run_cell, settings_of, with_model_ids
+
+    grid = [{"tasks": ["HalfCheetah-6x1"], "attacks": ["lookahead"], "eps": [0.1], "victims": [[2]]}]
+    (cell,) = cells({"sweep": {"episodes": 1, "max_steps": 3, "attack_options": {"horizon": 2}}, "grid": grid})
+    assert cell["attack_options"]["horizon"] == 2 and cell["attack_options"]["vertices"] == 16
+    assert settings_of(cell)["attack_options"] == cell["attack_options"]
+    (row,) = run_cell(with_model_ids(cell))
+    assert row["length"] == 3 and row["max_linf"] <= 0.1 + 1e-9

@@ -66,6 +66,11 @@ class Attack(ABC):
             c["fraction"], c["timing"] = fraction, timing
         return c
 
+    @classmethod
+    def settings_options(cls, cell: dict[str, Any]) -> Any:
+        """The ``attack_options`` a planned cell of this family runs (the inverse of :meth:`cell_config`)."""
+        return cell.get("attack_options")
+
     def __init__(self, task: TaskSpec, eps: float = 0.0, norm: object = "inf", budget: str = "shared") -> None:
         self.task = task
         self.eps = check_eps(eps)
