@@ -7,7 +7,8 @@ few steps. The published attacks that beat MAD on MuJoCo do (the Zero-One attack
 Per step and batch row, with the victims ``V`` and their action box's vertices ``v_1 .. v_K``:
 
 1. **Candidates** (each a feasible ``dx``, all through the solver layer):
-   ``dx_0`` = MAD's answer, ``argmax_{dx in C} ||pi_V(o + dx) - pi_V(o)||^2`` (the ``mad`` preset), and
+   ``dx_0`` = MAD's answer, ``argmax_{dx in C} ||pi_V(o + dx) - pi_V(o)||^2`` (the ``mad`` preset),
+   with ``critic_candidate`` the critic attack's ``argmin_{dx in C} Q(s, pi(o + dx))``, and
    ``dx_k = argmin_{dx in C} ||pi_V(o + dx) - v_k||^2`` (:class:`~cmba_opt.formulations.objectives.ActionMatch`,
    one batched solve over the ``K B`` rows, started from ``0`` and from ``dx_0``): the action of the
    victims nearest each bang-bang corner that the budget reaches.
@@ -61,6 +62,7 @@ DEFAULTS: dict[str, Any] = {
     "score": "model",  # "model": f_d and the task's reward; "critic": Q(s, a); "simulator": the episode's own MuJoCo
     "terminal": False,  # the model's score adds the critic's value of the last predicted state (discounted)
     "margin": 0.0,  # keep MAD's answer unless another candidate scores lower by more than this
+    "critic_candidate": False,  # the critic attack's answer (its preset) is a candidate too
 }
 
 
@@ -121,7 +123,7 @@ class LookaheadAttack(Attack):
         self.opts = check_lookahead(dict(options or {}))
         self.reward = TaskReward.of(task, self.opts["sharpness"])
         self.team, self.dynamics = team, dynamics.to(module_device(team))
-        if (self.opts["score"] == "critic" or self.opts["terminal"]) and critic is None:
+        if (self.opts["score"] == "critic" or self.opts["terminal"] or self.opts["critic_candidate"]) and critic is None:
             raise CmbaError("the lookahead attack's critic score needs a critic (cmba fit-critic)")
         self.critic = critic
         self.victims = task.check_victims(victims)
@@ -157,6 +159,10 @@ class LookaheadAttack(Attack):
         if self.mad is not None:
             p = self.problem(obs, state, ActionDeviation(self.victims))
             out.append(self.solver.solve(p, initial=draw_starts(self.mad, B, D, self.eps, rng), **self.mad).dx)
+        if self.opts["critic_candidate"]:
+            p = self.problem(obs, state, TeamValue(self.critic, self.victims))
+            copts = {**BASE, **PRESETS["critic"]}
+            out.append(self.solver.solve(p, initial=draw_starts(copts, B, D, self.eps, rng), **copts).dx)
         sl = self.task.act_slices
         m = sum(sl[i].stop - sl[i].start for i in self.victims)
         K = int(self.opts["vertices"])
