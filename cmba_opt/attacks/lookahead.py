@@ -40,7 +40,15 @@ import torch
 from cmba_opt.attacks.base import Attack, AttackStep, solution_step, victim_mask
 from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
-from cmba_opt.formulations.objectives import ActionDeviation, ActionMatch, PredictedReturn, SimulatedReturn, TeamValue
+from cmba_opt.formulations.objectives import (
+    ActionDeviation,
+    ActionMatch,
+    PredictedReturn,
+    SimulatedReturn,
+    Target,
+    TargetDistance,
+    TeamValue,
+)
 from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.formulations.reward import TaskReward
 from cmba_opt.solvers import get_solver
@@ -63,6 +71,7 @@ DEFAULTS: dict[str, Any] = {
     "terminal": False,  # the model's score adds the critic's value of the last predicted state (discounted)
     "margin": 0.0,  # keep MAD's answer unless another candidate scores lower by more than this
     "critic_candidate": False,  # the critic attack's answer (its preset) is a candidate too
+    "target_candidate": "",  # a pgd preset: cMBA's answer on problem (1) (the paper's target) under it is a candidate too
 }
 
 
@@ -82,6 +91,8 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
         raise CmbaError("lookahead option terminal (the critic beyond the horizon) goes with score='model'")
     if o["score"] == "simulator" and o["refine"]:
         raise CmbaError("the simulator score has no gradient: give refine=0 with score='simulator'")
+    if o["target_candidate"] and o["target_candidate"] not in PRESETS:
+        raise CmbaError(f"lookahead option target_candidate={o['target_candidate']!r} is not a pgd preset or ''")
     if not np.isfinite(float(o["margin"])) or float(o["margin"]) < 0:
         raise CmbaError(f"lookahead option margin must be finite and >= 0, got {o['margin']!r}")
     if float(o["margin"]) and not o["mad"]:
@@ -163,6 +174,13 @@ class LookaheadAttack(Attack):
             p = self.problem(obs, state, TeamValue(self.critic, self.victims))
             copts = {**BASE, **PRESETS["critic"]}
             out.append(self.solver.solve(p, initial=draw_starts(copts, B, D, self.eps, rng), **copts).dx)
+        if self.opts["target_candidate"]:
+            from cmba_opt.solvers.presets import pgd_options, resolve_preset
+
+            p = self.problem(obs, state, TargetDistance.resolve(self.task, self.team, self.dynamics, obs, state,
+                                                                Target.paper(self.task)))  # fmt: skip
+            topts = pgd_options(resolve_preset(self.opts["target_candidate"], self.norm, self.task.name))
+            out.append(self.solver.solve(p, initial=draw_starts(topts, B, D, self.eps, rng, zero_draws=False), **topts).dx)
         sl = self.task.act_slices
         m = sum(sl[i].stop - sl[i].start for i in self.victims)
         K = int(self.opts["vertices"])
