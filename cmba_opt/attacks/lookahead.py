@@ -23,9 +23,11 @@ and gradients run through the small actors alone (steps 1), unless ``refine > 0`
 ``simulator`` (:class:`~cmba_opt.formulations.objectives.SimulatedReturn`: the episode's own
 MuJoCo, a stronger threat model and the yardstick of the model's score).
 
-Exploratory (``docs/experiments.md``, "The strongest attack"): at ``H = 5`` it is weaker than MAD
-on the cheetahs and Ant, and so is the simulator's own 5-step return; over 20 simulated steps the
-choice comes close to MAD's. Not the engine's strongest attack.
+Exploratory (``docs/experiments.md``, "The strongest attack"): with the model's 5-step return
+alone it is weaker than MAD on the cheetahs and Ant, and so is the simulator's own 5-step return.
+With the critic's value beyond the horizon (``terminal``) and MAD's answer kept unless beaten by
+``margin = 10`` it is best or tied with MAD, the critic attack and cMBA in 13 of 14 deciding cells
+at 16 episodes (3 significantly below MAD), at about 4x MAD's cost. Not yet run on the whole suite.
 """
 
 from __future__ import annotations
