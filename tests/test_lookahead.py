@@ -169,3 +169,14 @@ def test_a_sweep_plans_and_runs_a_lookahead_cell_with_its_options():
     assert settings_of(cell)["attack_options"] == cell["attack_options"]
     (row,) = run_cell(with_model_ids(cell))
     assert row["length"] == 3 and row["max_linf"] <= 0.1 + 1e-9
+
+
+def test_the_timed_lookahead_hands_the_simulators_to_its_base():
+    """``--fraction`` on the simulator-scored lookahead: the evaluator's simulators reach the base."""
+    task = get_task("HalfCheetah-6x1")
+    team = load_agents("zoo", task)
+    models = load_models("lookahead", task, team=team, victims=(2,))
+    attack = make_attack("lookahead", task, **models, eps=0.1, victims=(2,), fraction=0.5,
+                         attack_options={"score": "simulator", "horizon": 2})  # fmt: skip
+    res = evaluate(task, team, attack, episodes=1, seed=0, max_steps=4)
+    assert res.lengths[0] == 4 and np.nanmax(res.norms["linf"]) <= 0.1 + 1e-9

@@ -84,6 +84,14 @@ class TimedAttack(Attack):
                                                          "predicted_decrease": crit})  # fmt: skip
 
     @property
+    def uses_simulators(self) -> bool:
+        """Whether the base attack scores by the episodes' simulators (the evaluator hands them over)."""
+        return bool(getattr(self.base, "uses_simulators", False))
+
+    def bind_simulators(self, simulators: list) -> None:
+        self.base.bind_simulators(simulators)
+
+    @property
     def preset(self) -> str | None:
         """The solver preset of the base attack (its solves are this attack's)."""
         return getattr(self.base, "preset", None)
