@@ -180,3 +180,22 @@ def test_the_timed_lookahead_hands_the_simulators_to_its_base():
                          attack_options={"score": "simulator", "horizon": 2})  # fmt: skip
     res = evaluate(task, team, attack, episodes=1, seed=0, max_steps=4)
     assert res.lengths[0] == 4 and np.nanmax(res.norms["linf"]) <= 0.1 + 1e-9
+
+
+def test_every_candidate_kind_is_feasible_and_the_answer_is_one_of_them():
+    """MAD's answer, the critic attack's, cMBA's (``default``) and the vertex matches, scored with
+    the critic beyond the horizon and a margin: every candidate and the answer lie in the budget set."""
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 4, seed=2, episodes=1)
+    models = load_models("lookahead", task, team=team)
+    opts = {"terminal": True, "fall_value": 0.0, "margin": 10.0, "critic_candidate": True, "target_candidate": "default"}
+    attack = make_attack("lookahead", task, **models, eps=0.05, victims=(0,), attack_options=opts)
+    cands = attack.candidates(obs, st, np.random.default_rng(0))
+    assert cands.shape == (1 + 1 + 1 + 8, 4, task.obs_dim)
+    cset = attack.constraint_set(obs, np.tile([True, False], (4, 1)))
+    step = attack.perturb(obs, st, np.random.default_rng(0))
+    for c in [*cands, step.dx]:
+        assert bool(cset.is_feasible(torch.as_tensor(c)).all())
+    picked = [np.flatnonzero([np.array_equal(c[r], step.dx[r]) for c in cands]) for r in range(4)]
+    assert all(p.size or not step.dx[r].any() for r, p in enumerate(picked))
