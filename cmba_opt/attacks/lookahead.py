@@ -138,7 +138,7 @@ class LookaheadAttack(Attack):
         self.team, self.dynamics = team, dynamics.to(module_device(team))
         if (self.opts["score"] == "critic" or self.opts["terminal"] or self.opts["critic_candidate"]) and critic is None:
             raise CmbaError("the lookahead attack's critic score needs a critic (cmba fit-critic)")
-        self.critic = critic
+        self.critic = None if critic is None else critic.to(module_device(team))
         self.victims = task.check_victims(victims)
         self.solver = get_solver("pgd")
         self.mad = {**BASE, **PRESETS[self.opts["mad"]]} if self.opts["mad"] else None

@@ -227,6 +227,28 @@ class Objective(ABC):
         return {"objective": self.name}
 
 
+def _check_dynamics(dynamics: torch.nn.Module, task: TaskSpec) -> None:
+    """Refuse a dynamics model whose ``(state, joint action)`` widths are not the task's."""
+    sd, ad = getattr(dynamics, "state_dim", task.state_dim), getattr(dynamics, "act_dim", task.act_dim)
+    if (sd, ad) != (task.state_dim, task.act_dim):
+        raise CmbaError(f"the dynamics model maps ({sd}, {ad}); {task.name} needs ({task.state_dim}, {task.act_dim})")
+
+
+class _VictimsReturn:
+    """What the predicted and the simulated return share: ``steps`` ahead, the victims ``of``."""
+
+    steps: int
+    of: tuple[int, ...]
+
+    @property
+    def horizon(self) -> int:
+        return int(self.steps)
+
+    @property
+    def agents(self) -> tuple[int, ...]:
+        return self.of
+
+
 def _policy_input(problem: ProblemData, dx: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
     """``float32(o + dx)`` of the rows ``rows``: exactly what the evaluator feeds the agents."""
     o = problem.obs64 if rows is None else problem.obs64[rows]
@@ -278,9 +300,7 @@ class TargetDistance(Objective):
 
     def check(self, problem: ProblemData) -> None:
         task = problem.task
-        sd, ad = getattr(self.dynamics, "state_dim", task.state_dim), getattr(self.dynamics, "act_dim", task.act_dim)
-        if (sd, ad) != (task.state_dim, task.act_dim):
-            raise CmbaError(f"the dynamics model maps ({sd}, {ad}); {task.name} needs ({task.state_dim}, {task.act_dim})")
+        _check_dynamics(self.dynamics, task)
         if self.target_value.shape[0] != problem.batch:
             raise CmbaError(f"the target has {self.target_value.shape[0]} rows, the problem {problem.batch}")
 
@@ -422,7 +442,7 @@ class ActionMatch(Objective):
 
 
 @dataclass(frozen=True, eq=False)
-class PredictedReturn(Objective):
+class PredictedReturn(_VictimsReturn, Objective):
     """The team's return over the next ``H`` steps as the dynamics model and the task's reward
     (:class:`~cmba_opt.formulations.reward.TaskReward`) predict it, minimised:
 
@@ -455,20 +475,10 @@ class PredictedReturn(Objective):
         if not np.isfinite(self.fall_value) or self.fall_value < 0:
             raise CmbaError(f"the predicted return's fall_value must be finite and >= 0, got {self.fall_value!r}")
 
-    @property
-    def horizon(self) -> int:
-        return int(self.steps)
-
-    @property
-    def agents(self) -> tuple[int, ...]:
-        return self.of
-
     def check(self, problem: ProblemData) -> None:
         super().check(problem)
         task = problem.task
-        sd, ad = getattr(self.dynamics, "state_dim", task.state_dim), getattr(self.dynamics, "act_dim", task.act_dim)
-        if (sd, ad) != (task.state_dim, task.act_dim):
-            raise CmbaError(f"the dynamics model maps ({sd}, {ad}); {task.name} needs ({task.state_dim}, {task.act_dim})")
+        _check_dynamics(self.dynamics, task)
 
     def loss(self, problem, dx, rows=None):
         o, s = problem.obs32, problem.state32
@@ -503,7 +513,7 @@ class PredictedReturn(Objective):
 
 
 @dataclass(frozen=True, eq=False)
-class SimulatedReturn(Objective):
+class SimulatedReturn(_VictimsReturn, Objective):
     """The yardstick of :class:`PredictedReturn`: the same ``H``-step return, the victims holding
     their perturbed action (``hold``) or acting on the simulated observations, scored by the true
     MuJoCo step of each row's own episode (:class:`~cmba_opt.tasks.Simulator`: the full state
@@ -519,14 +529,6 @@ class SimulatedReturn(Objective):
     steps: int = 5
     hold: bool = True
     fall_value: float = 100.0
-
-    @property
-    def horizon(self) -> int:
-        return int(self.steps)
-
-    @property
-    def agents(self) -> tuple[int, ...]:
-        return self.of
 
     def check(self, problem: ProblemData) -> None:
         super().check(problem)
