@@ -51,7 +51,7 @@ CLI_CASES = [
                                             "value", "--backends", "pgd,miqp"],
      "solver 'miqp' does not take the 'value' objective (it takes: target)"),
     ("attack options on a noise attack", [*EVAL, "--attack", "uniform", "--attack-options", "mad"],
-     "attack_options is one of the options of the adversarial-policy, mad, critic, lookahead attack, not of 'uniform'"),
+     "attack_options is one of the options of the adversarial-policy, mad, critic, lookahead, strongest attack, not of 'uniform'"),
     ("unknown attack option", [*EVAL, "--attack", "mad", "--attack-options", '{"stepz": 1}'], "mad has no option 'stepz'"),
     ("gap: action match on a chosen victim", ["gap", "--task", "HalfCheetah-2x3", "--states", "2", "--objective",
                                               "action-match", "--victims", "choose:1"],

@@ -199,3 +199,107 @@ def test_every_candidate_kind_is_feasible_and_the_answer_is_one_of_them():
         assert bool(cset.is_feasible(torch.as_tensor(c)).all())
     picked = [np.flatnonzero([np.array_equal(c[r], step.dx[r]) for c in cands]) for r in range(4)]
     assert all(p.size or not step.dx[r].any() for r, p in enumerate(picked))
+
+
+@pytest.mark.parametrize("margin", [0.0, 5.0, 1e6])
+def test_the_incumbent_margin_chooses_by_the_penalised_scores(margin):
+    """pgd's ``incumbent_margin``: the answer is start 0 unless another start (or ``dx = 0``) scores
+    lower by more than the margin, by the problem's own values outside the solver."""
+    from cmba_opt.solvers import get_solver
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 8, seed=3, episodes=1)
+    attack = make_attack("lookahead", task, **load_models("lookahead", task, team=team), eps=0.2, victims=(1,))
+    cands = attack.candidates(obs, st, np.random.default_rng(0))
+    problem = attack.problem(obs, st, attack.objective())
+    sol = get_solver("pgd").solve(problem, initial=cands, steps=0, restarts=len(cands), incumbent_margin=margin)
+    f = np.stack([problem.value(c) for c in cands] + [problem.clean_value()])  # (S + 1, B), dx = 0 last
+    penalised = f + margin * (np.arange(len(f)) != 0)[:, None]
+    for b in range(8):  # the answer is a start (or dx = 0) of the lowest penalised score (ties: saturated actions)
+        same = [j for j in range(len(cands)) if np.array_equal(sol.dx[b], cands[j, b])]
+        same += [len(cands)] if not sol.dx[b].any() else []
+        assert same and penalised[same, b].min() <= penalised[:, b].min() + 1e-4, (b, same, penalised[:, b])
+    np.testing.assert_allclose(sol.extra["start_objective"], np.minimum(f[:-1], f[-1]).T, rtol=1e-6, atol=1e-4)
+    if margin == 1e6:
+        np.testing.assert_array_equal(sol.dx, cands[0])
+    with pytest.raises(CmbaError, match="incumbent_margin must be finite and >= 0"):
+        get_solver("pgd").solve(problem, initial=cands, steps=0, restarts=len(cands), incumbent_margin=-1.0)
+
+
+def test_vertex_screen_matches_the_vertices_the_critic_values_lowest():
+    """``screen_vertices = k``: per row, the action match runs only for the ``k`` vertices of the
+    lowest ``Q(s, a)`` (the clean joint action with the victims' actions replaced by the vertex)."""
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 6, seed=4, episodes=1)
+    models = load_models("lookahead", task, team=team)
+    attack = make_attack("lookahead", task, **models, eps=0.1, victims=(0,), attack_options={"screen_vertices": 2})
+    verts = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+    q = attack.vertex_values(obs, st, verts)
+    with torch.no_grad():  # the same values from the critic directly, one vertex at a time
+        a = team(torch.as_tensor(obs, dtype=torch.float32))
+        for k in (0, 5):
+            ak = a.clone()
+            ak[:, :3] = torch.as_tensor(verts[k], dtype=torch.float32)
+            want = models["critic"](torch.as_tensor(st, dtype=torch.float32), ak).double().numpy()
+            np.testing.assert_allclose(q[k], want, rtol=1e-5, atol=1e-4)
+    cands = attack.candidates(obs, st, np.random.default_rng(0))
+    assert cands.shape == (1 + 2, 6, task.obs_dim)
+    full = make_attack("lookahead", task, **models, eps=0.1, victims=(0,), attack_options={"screen_vertices": 8})
+    assert full.candidates(obs, st, np.random.default_rng(0)).shape == (1 + 8, 6, task.obs_dim)
+    for opts, msg in [({"screen_vertices": -1}, "screen_vertices must be an integer >= 0"),
+                      ({"screen_vertices": 2, "vertices": 0}, "screens the vertices"),
+                      ({"critic_candidate": "quick"}, "critic_candidate must be true, false or a pgd preset")]:  # fmt: skip
+        with pytest.raises(CmbaError, match=msg):
+            make_attack("lookahead", task, **models, eps=0.1, attack_options=opts)
+
+
+def test_strongest_is_the_lookahead_with_its_frozen_preset():
+    """``--attack strongest`` runs the lookahead with the options of ``STRONGEST`` for the task; the
+    caller's options override them; a planned cell records every option it runs."""
+    from cmba_opt.attacks.lookahead import check_lookahead
+    from cmba_opt.experiments.sweep import cells
+    from cmba_opt.solvers.presets import strongest_options
+
+    task = get_task("HalfCheetah-6x1")
+    team = load_agents("zoo", task)
+    models = load_models("strongest", task, team=team, victims=(3,))
+    frozen = check_lookahead(strongest_options(task.name))
+    assert make_attack("strongest", task, **models, eps=0.1, victims=(3,)).opts == frozen
+    over = make_attack("strongest", task, **models, eps=0.1, victims=(3,), attack_options={"horizon": 3}).opts
+    assert over == {**frozen, "horizon": 3}
+    grid = [{"tasks": [task.name], "attacks": ["strongest", "lookahead"], "eps": [0.1], "victims": [[3]]}]
+    strongest, lookahead = cells({"sweep": {"episodes": 1, "max_steps": 3}, "grid": grid})
+    assert strongest["attack_options"] == frozen and lookahead["attack_options"] == check_lookahead({})
+    with pytest.raises(CmbaError, match="critic_candidate must be true, false or a pgd preset"):
+        make_attack("strongest", task, **models, eps=0.1, victims=(3,), attack_options={"critic_candidate": "fast"})
+
+
+def test_mads_local_maxima_screened_by_the_critic():
+    """``mad_starts`` with ``screen = k``: the candidates are MAD's answer and, per row, the ``k`` of
+    MAD's restarts' answers (its other local maxima) that the critic values lowest."""
+    from cmba_opt.formulations.objectives import ActionDeviation
+    from cmba_opt.solvers.pgd import draw_starts
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 6, seed=5, episodes=1)
+    models = load_models("lookahead", task, team=team)
+    opts = {"vertices": 0, "mad_starts": True, "screen": 2}
+    attack = make_attack("lookahead", task, **models, eps=0.1, victims=(1,), attack_options=opts)
+    cands = attack.candidates(obs, st, np.random.default_rng(0))
+    assert cands.shape == (1 + 2, 6, task.obs_dim)
+    rng = np.random.default_rng(0)  # MAD's own solve, from the same draws
+    p = attack.problem(obs, st, ActionDeviation((1,)))
+    sol = attack.solver.solve(p, initial=draw_starts(attack.mad, 6, task.obs_dim, 0.1, rng), **attack.mad)
+    np.testing.assert_array_equal(cands[0], sol.dx)
+    starts = sol.extra["start_dx"]  # (8, B, D)
+    q = attack.candidate_values(obs, st, np.concatenate([sol.dx[None], starts]))[1:]
+    q[np.all(starts == sol.dx, axis=-1)] = np.inf  # MAD's answer is candidate 0, not again
+    for b in range(6):
+        want = np.sort(q[:, b])[:2]
+        got = [q[np.flatnonzero([np.array_equal(cands[j, b], s[b]) for s in starts])[0], b] for j in (1, 2)]
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+    with pytest.raises(CmbaError, match="build on MAD's answer"):
+        make_attack("lookahead", task, **models, eps=0.1, attack_options={"mad": "", "screen": 2})

@@ -81,7 +81,7 @@ def test_bad_fraction_and_base(walker):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=1.5)
     with pytest.raises(CmbaError, match="timing"):
         make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn, fraction=0.5, timing="often")
-    with pytest.raises(CmbaError, match="an option of cmba, adversarial-policy, mad, critic, lookahead, not of .uniform."):
+    with pytest.raises(CmbaError, match="an option of cmba, adversarial-policy, mad, critic, lookahead, strongest, not of .uniform."):
         make_attack("uniform", task, eps=0.1, fraction=0.5)
 
 

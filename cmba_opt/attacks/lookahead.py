@@ -39,6 +39,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from cmba_opt.agents.team import actions_of
 from cmba_opt.attacks.base import Attack, AttackStep, solution_step, victim_mask
 from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
@@ -55,7 +56,7 @@ from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.formulations.reward import TaskReward
 from cmba_opt.solvers import get_solver
 from cmba_opt.solvers.pgd import check_options, draw_starts
-from cmba_opt.solvers.presets import BASE, PRESETS
+from cmba_opt.solvers.presets import BASE, PRESETS, strongest_options
 from cmba_opt.tasks import TaskSpec
 
 # the lookahead's own settings; the search settings of its stages are pgd presets
@@ -72,7 +73,10 @@ DEFAULTS: dict[str, Any] = {
     "score": "model",  # "model": f_d and the task's reward; "critic": Q(s, a); "simulator": the episode's own MuJoCo
     "terminal": False,  # the model's score adds the critic's value of the last predicted state (discounted)
     "margin": 0.0,  # keep MAD's answer unless another candidate scores lower by more than this
-    "critic_candidate": False,  # the critic attack's answer (its preset) is a candidate too
+    "critic_candidate": False,  # the critic attack's answer is a candidate too (True: the critic preset; or a preset name)
+    "screen_vertices": 0,  # match only this many vertices per row, those of the lowest Q(s, a) (0: every vertex)
+    "mad_starts": False,  # the other local maxima of MAD's search (its restarts' answers) are candidates too
+    "screen": 0,  # score only MAD's answer and this many other candidates per row, those of the lowest Q(s, pi(o + dx)) (0: all)
     "target_candidate": "",  # a pgd preset: cMBA's answer on problem (1) (the paper's target) under it is a candidate too
 }
 
@@ -83,7 +87,7 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
     if unknown:
         raise CmbaError(f"the lookahead attack has no option {unknown[0]!r}; its options are {', '.join(DEFAULTS)}")
     o = {**DEFAULTS, **opts}
-    for key in ("horizon", "vertices", "match_steps", "refine"):
+    for key in ("horizon", "vertices", "match_steps", "refine", "screen_vertices", "screen"):
         v = o[key]
         if isinstance(v, bool) or int(v) != v or v < (1 if key == "horizon" else 0):
             raise CmbaError(f"lookahead option {key} must be an integer >= {1 if key == 'horizon' else 0}, got {v!r}")
@@ -93,6 +97,13 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
         raise CmbaError("lookahead option terminal (the critic beyond the horizon) goes with score='model'")
     if o["score"] == "simulator" and o["refine"]:
         raise CmbaError("the simulator score has no gradient: give refine=0 with score='simulator'")
+    c = o["critic_candidate"]
+    if not isinstance(c, bool) and c not in PRESETS:
+        raise CmbaError(f"lookahead option critic_candidate must be true, false or a pgd preset, got {c!r}")
+    if (o["mad_starts"] or o["screen"]) and not o["mad"]:
+        raise CmbaError("lookahead options mad_starts and screen build on MAD's answer: give mad a preset")
+    if o["screen_vertices"] and not o["vertices"]:
+        raise CmbaError("lookahead option screen_vertices screens the vertices: give vertices > 0")
     if o["target_candidate"] and o["target_candidate"] not in PRESETS:
         raise CmbaError(f"lookahead option target_candidate={o['target_candidate']!r} is not a pgd preset or ''")
     if not np.isfinite(float(o["margin"])) or float(o["margin"]) < 0:
@@ -131,12 +142,11 @@ class LookaheadAttack(Attack):
         if not getattr(team, "differentiable", True):
             raise CmbaError("the lookahead attack descends through the victims' policies, and this team's actions "
                             "carry no gradient: use the uniform or gaussian attacks")  # fmt: skip
-        if isinstance(options, str):
-            raise CmbaError(f"the lookahead attack's options are a JSON object of {', '.join(DEFAULTS)}, got {options!r}")
-        self.opts = check_lookahead(dict(options or {}))
+        self.opts = self.options_of(task.name, options)
         self.reward = TaskReward.of(task, self.opts["sharpness"])
         self.team, self.dynamics = team, dynamics.to(module_device(team))
-        if (self.opts["score"] == "critic" or self.opts["terminal"] or self.opts["critic_candidate"]) and critic is None:
+        wants_critic = self.opts["critic_candidate"] or self.opts["screen_vertices"] or self.opts["screen"]
+        if (self.opts["score"] == "critic" or self.opts["terminal"] or wants_critic) and critic is None:
             raise CmbaError("the lookahead attack's critic score needs a critic (cmba fit-critic)")
         self.critic = None if critic is None else critic.to(module_device(team))
         self.victims = task.check_victims(victims)
@@ -144,19 +154,35 @@ class LookaheadAttack(Attack):
         self.mad = {**BASE, **PRESETS[self.opts["mad"]]} if self.opts["mad"] else None
         self.match = {**BASE, **PRESETS["action-match"], "steps": int(self.opts["match_steps"]), "step": 0.5,
                       "schedule": "cosine", "prefer_zero": False}  # fmt: skip
-        for o in (self.mad, self.match):
+        c = self.opts["critic_candidate"]
+        self.critic_opts = {**BASE, **PRESETS["critic" if c is True else c]} if c else None
+        for o in (self.mad, self.match, self.critic_opts):
             if o is not None:
                 check_options(o, self.name)
 
     @classmethod
+    def preset_options(cls, task: str) -> dict[str, Any]:
+        """The options this family starts from on the task named ``task`` before the caller's (none:
+        :data:`DEFAULTS`; the strongest attack's are its preset)."""
+        return {}
+
+    @classmethod
+    def options_of(cls, task: str, options: Any) -> dict[str, Any]:
+        """The complete options on task ``task``: :data:`DEFAULTS`, the family's preset, ``options``."""
+        if options is not None and not isinstance(options, dict):
+            raise CmbaError(f"the {cls.name} attack's options are a JSON object of {', '.join(DEFAULTS)}, got {options!r}")
+        return check_lookahead({**cls.preset_options(task), **(options or {})})
+
+    @classmethod
     def create(cls, task, settings, models) -> LookaheadAttack:
         return cls(task, models["team"], models["dynamics"], settings.eps, settings.norm, victims=settings.victims,
-                   budget=settings.budget, options=settings.attack_options, critic=models.get("critic"))  # fmt: skip
+                   budget=settings.budget, options=cls.options_of(task.name, settings.attack_options),
+                   critic=models.get("critic"))  # fmt: skip
 
     @classmethod
     def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
         c = super().cell_config(cell)
-        c["attack_options"] = check_lookahead(dict(c.get("attack_options") or {}))  # the settings it ran, all of them
+        c["attack_options"] = cls.options_of(cell["task"], c.get("attack_options"))  # the settings it ran, all of them
         return c
 
     def problem(self, obs: np.ndarray, state: np.ndarray, objective) -> FixedVictimProblem:
@@ -169,12 +195,16 @@ class LookaheadAttack(Attack):
         """Stage 1: the candidate perturbations ``(S, B, D)`` (see module docstring)."""
         B, D = obs.shape
         out = []
+        more = []
         if self.mad is not None:
             p = self.problem(obs, state, ActionDeviation(self.victims))
-            out.append(self.solver.solve(p, initial=draw_starts(self.mad, B, D, self.eps, rng), **self.mad).dx)
-        if self.opts["critic_candidate"]:
+            sol = self.solver.solve(p, initial=draw_starts(self.mad, B, D, self.eps, rng), **self.mad)
+            out.append(sol.dx)
+            if self.opts["mad_starts"]:  # MAD's other local maxima (each restart's best point)
+                more = list(sol.extra["start_dx"])
+        if self.critic_opts is not None:
             p = self.problem(obs, state, TeamValue(self.critic, self.victims))
-            copts = {**BASE, **PRESETS["critic"]}
+            copts = self.critic_opts
             out.append(self.solver.solve(p, initial=draw_starts(copts, B, D, self.eps, rng), **copts).dx)
         if self.opts["target_candidate"]:
             from cmba_opt.solvers.presets import pgd_options, resolve_preset
@@ -188,13 +218,46 @@ class LookaheadAttack(Attack):
         K = int(self.opts["vertices"])
         if K:
             verts = box_vertices(m, K, rng) * float(self.opts["saturation"])
-            K = len(verts)
-            target = torch.as_tensor(np.repeat(verts, B, axis=0), dtype=torch.float32, device=module_device(self.team))
+            targets = np.repeat(verts[:, None], B, axis=1)  # (K, B, m)
+            k = int(self.opts["screen_vertices"])
+            if 0 < k < len(verts):  # per row, the k vertices the critic values lowest
+                order = np.argsort(self.vertex_values(obs, state, verts), axis=0, kind="stable")[:k]
+                targets = verts[order]
+            K = len(targets)
+            target = torch.as_tensor(targets.reshape(K * B, m), dtype=torch.float32, device=module_device(self.team))
             p = self.problem(np.tile(obs, (K, 1)), np.tile(state, (K, 1)), ActionMatch(self.victims, target))
             starts = [np.zeros((K * B, D))] + ([np.tile(out[0], (K, 1))] if out else [])
             dx = self.solver.solve(p, initial=np.stack(starts), **{**self.match, "restarts": len(starts)}).dx
             out.extend(dx.reshape(K, B, D))
-        return np.stack(out)
+        cands = np.stack(out + more)
+        k = int(self.opts["screen"])
+        if 0 < k < len(cands) - 1:  # MAD's answer and, per row, the k others the critic values lowest
+            q = self.candidate_values(obs, state, cands[1:])
+            q[np.all(cands[1:] == cands[0], axis=-1)] = np.inf  # MAD's answer itself is scored anyway
+            pick = np.argsort(q, axis=0, kind="stable")[:k] + 1  # (k, B)
+            cands = np.concatenate([cands[:1], cands[pick, np.arange(B)]])
+        return cands
+
+    @torch.no_grad()
+    def candidate_values(self, obs: np.ndarray, state: np.ndarray, cands: np.ndarray) -> np.ndarray:
+        """``(S, B)``: the critic's ``Q(s, pi(o + dx))`` of each candidate (the critic attack's objective)."""
+        S, B, D = cands.shape
+        p = self.problem(np.tile(obs, (S, 1)), np.tile(state, (S, 1)), TeamValue(self.critic, self.victims))
+        return p.value(cands.reshape(S * B, D)).reshape(S, B)
+
+    @torch.no_grad()
+    def vertex_values(self, obs: np.ndarray, state: np.ndarray, verts: np.ndarray) -> np.ndarray:
+        """``(K, B)``: the critic's ``Q(s, a)`` of each row's clean joint action with the victims'
+        actions replaced by each vertex ``v_k`` (what the match would reach if the budget allowed)."""
+        dev = module_device(self.team)
+        o = torch.as_tensor(obs, dtype=torch.float32, device=dev)
+        a = torch.cat([actions_of(self.team, o, [i]) for i in range(self.task.n_agents)], dim=-1)
+        cols = np.concatenate([np.arange(self.task.act_slices[i].start, self.task.act_slices[i].stop) for i in self.victims])
+        K, B = len(verts), obs.shape[0]
+        a = a.repeat(K, 1)
+        a[:, cols] = torch.as_tensor(np.repeat(verts, B, axis=0), dtype=a.dtype, device=dev)
+        s = torch.as_tensor(state, dtype=torch.float32, device=dev).repeat(K, 1)
+        return self.critic(s, a).double().cpu().numpy().reshape(K, B)
 
     @property
     def uses_simulators(self) -> bool:
@@ -226,18 +289,25 @@ class LookaheadAttack(Attack):
         B = obs.shape[0]
         cands = self.candidates(obs, state, rng)
         problem = self.problem(obs, state, self.objective(episodes))
+        # MAD's answer (candidate 0) is the incumbent: another is chosen only when it scores lower by the margin
         opts = {**BASE, "update": "steepest", "step": 0.25, "schedule": "cosine", "steps": int(self.opts["refine"]),
-                "restarts": len(cands), "screen": 0 if self.opts["refine"] else None, "keep": 1}  # fmt: skip
+                "restarts": len(cands), "screen": 0 if self.opts["refine"] else None, "keep": 1,
+                "incumbent_margin": float(self.opts["margin"])}  # fmt: skip
         sol = self.solver.solve(problem, initial=cands, **opts)
-        margin = float(self.opts["margin"])
-        if margin:  # MAD's answer (candidate 0) stays unless the choice beats it by the margin
-            f_mad = problem.value(cands[0])
-            keep = sol.objective > f_mad - margin
-            if keep.any():
-                dx = np.where(keep[:, None], cands[0], sol.dx)
-                sol = self.solver.solve(problem, initial=dx, **{**opts, "restarts": 1})  # re-checked, re-scored
         return solution_step(sol, problem.objective, slice(0, B), (time.perf_counter() - t0) / B)
 
     def config(self) -> dict[str, Any]:
         return {**super().config(), "victims": list(self.victims), "options": dict(self.opts),
                 "dynamics": getattr(self.dynamics, "meta", {}).get("path")}  # fmt: skip
+
+
+class StrongestAttack(LookaheadAttack):
+    """``--attack strongest``: the engine's strongest attack by measurement, the lookahead with the
+    options of :data:`cmba_opt.solvers.presets.STRONGEST` for the task (the caller's
+    ``attack_options`` override them, and a cell records the options it ran, all of them)."""
+
+    name = "strongest"
+
+    @classmethod
+    def preset_options(cls, task: str) -> dict[str, Any]:
+        return strongest_options(task)

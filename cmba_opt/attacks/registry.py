@@ -27,7 +27,7 @@ from cmba_opt.attacks.adversarial_policy import AdversarialPolicyAttack
 from cmba_opt.attacks.base import Attack
 from cmba_opt.attacks.cmba import CMBAAttack
 from cmba_opt.attacks.critic import CriticAttack
-from cmba_opt.attacks.lookahead import LookaheadAttack
+from cmba_opt.attacks.lookahead import LookaheadAttack, StrongestAttack
 from cmba_opt.attacks.mad import MADAttack
 from cmba_opt.attacks.noise import GaussianNoise, GaussianNoiseRaw, NoAttack, UniformNoise, UniformNoiseRaw
 from cmba_opt.attacks.timed import TIMINGS, TimedAttack
@@ -45,6 +45,7 @@ REGISTRY: dict[str, type[Attack]] = {
     "mad": MADAttack,
     "critic": CriticAttack,
     "lookahead": LookaheadAttack,
+    "strongest": StrongestAttack,
 }
 ATTACKS: tuple[str, ...] = tuple(REGISTRY)
 # the families that solve a problem each step and so report the decrease the timed attack needs

@@ -152,8 +152,13 @@ class AttackProblem:
         return self.loss(x).double().cpu().numpy()
 
     def clean_value(self) -> np.ndarray:
-        """The objective at ``dx = 0`` (the ``f_0`` of the optimality gap)."""
-        return self.value(np.zeros_like(self.obs))
+        """The objective at ``dx = 0`` (the ``f_0`` of the optimality gap), computed once per problem
+        (every objective is a deterministic function of ``dx``; the solver and its re-check share it)."""
+        return self._clean_value.copy()
+
+    @cached_property
+    def _clean_value(self) -> np.ndarray:
+        return self.value(np.zeros(self.obs.shape, dtype=np.float64))
 
 
 def _cset(task, o, eps, norm, mask, budget, team) -> ConstraintSet:

@@ -33,7 +33,9 @@ Every iterate is feasible (the exact projection of :class:`ConstraintSet` after 
 every iterate's objective is measured, and the best iterate is returned, not the last; ``dx = 0``
 is always a candidate, so the answer is never worse than no attack (``prefer_zero``: ``dx = 0`` is
 the incumbent every start must beat strictly, so a tie keeps no perturbation; otherwise it replaces
-the best iterate only when strictly lower). Starts may be drawn by the caller from its own
+the best iterate only when strictly lower). ``incumbent_margin = m > 0`` makes the first start the
+incumbent: another start (or ``dx = 0``) is chosen only when its value is lower by more than ``m``
+(an attack that trusts one candidate over the others' scores). Starts may be drawn by the caller from its own
 generator (:func:`draw_starts`) and passed as ``initial``. PGD only evaluates the objective and
 its gradient in torch, so it takes every objective of :mod:`cmba_opt.formulations.objectives`.
 
@@ -217,6 +219,8 @@ def check_options(opts: dict[str, Any], who: str = "pgd") -> None:
         raise CmbaError(f"{who} option keep must be >= 1, got {opts['keep']}")
     if not 0 < float(opts["sparse_share"]) <= 1:
         raise CmbaError(f"{who} option sparse_share must be in (0, 1], got {opts['sparse_share']!r}")
+    if not math.isfinite(float(opts["incumbent_margin"])) or float(opts["incumbent_margin"]) < 0:
+        raise CmbaError(f"{who} option incumbent_margin must be finite and >= 0, got {opts['incumbent_margin']!r}")
     if opts["step_abs"] is not None and not float(opts["step_abs"]) > 0:
         raise CmbaError(f"{who} option step_abs must be > 0, got {opts['step_abs']!r}")
 
@@ -467,20 +471,29 @@ class PGDSolver(Solver):
         screen, keep = opts["screen"], int(opts["keep"])
         halving = (int(screen), keep, B) if screen is not None and int(screen) < K and keep < C * restarts else None
         # dx = 0 is always feasible: never return a point worse than no attack (random or sign starts can be)
-        with torch.no_grad():
-            f_zero = problem.loss(torch.zeros(B, problem.task.obs_dim, dtype=torch.float64, device=dev)).double()[rows]
+        f_zero = torch.as_tensor(problem.clean_value(), dtype=torch.float64, device=dev)[rows]
         seed = {"best": torch.zeros_like(y0), "best_f": f_zero.clone()} if opts["prefer_zero"] else {}
         best, best_f = descend(lambda y, idx: problem.loss(y, rows if idx is None else rows[idx]),
                                cset, y0, K, self._alpha(opts, cset), direction, schedule=opts["schedule"],
                                patience=patience, iterations=steps_done, halving=halving, **seed)  # fmt: skip
+        margin = float(opts["incumbent_margin"])
+        if margin:  # start 0 is kept unless another start (or dx = 0) is lower by more than the margin
+            g = (best_f + margin).reshape(C, restarts, B)
+            g[:, 0] -= margin
+            g = g.reshape(C * restarts, B)
+            margin_pick, zero_wins = g.argmin(0), f_zero[:B] + margin < g.amin(0)
+            kept = best.reshape(C * restarts, B, -1)[margin_pick, torch.arange(B, device=dev)]
+            kept = torch.where(zero_wins[:, None], torch.zeros_like(kept), kept)
         worse = f_zero < best_f
         best[worse], best_f[worse] = 0.0, f_zero[worse]
         # choose, per batch row, the best over subsets and restarts
         f = best_f.reshape(C * restarts, B)
-        pick = f.argmin(0)
-        dx = best.reshape(C * restarts, B, -1)[pick, torch.arange(B, device=dev)]
+        pick = margin_pick if margin else f.argmin(0)
+        dx = kept if margin else best.reshape(C * restarts, B, -1)[pick, torch.arange(B, device=dev)]
         victims = mask.reshape(C * restarts, B, n)[pick.cpu().numpy(), np.arange(B)]
-        extra = {"gradient_steps": steps_done.reshape(C * restarts, B).sum(0).cpu().numpy()}  # over all starts
+        extra = {"gradient_steps": steps_done.reshape(C * restarts, B).sum(0).cpu().numpy(),  # over all starts
+                 "start_objective": f.T.cpu().numpy(),  # (B, C * restarts): each start's best, dx = 0 included
+                 "start_dx": best.reshape(C * restarts, B, -1).cpu().numpy()}  # (C * restarts, B, D): those points  # fmt: skip
         if C > 1:
             extra["subset_objective"] = f.reshape(C, restarts, B).amin(1).T.cpu().numpy()  # (B, C)
             extra["subsets"] = subsets

@@ -84,6 +84,7 @@ BASE: dict[str, Any] = {
     "action_steps": 0,
     "prefer_zero": False,
     "sparse_share": 0.1,
+    "incumbent_margin": 0.0,
 }
 
 # The exact key set of the paper's settings as cells recorded them before presets existed: the
@@ -128,6 +129,8 @@ DEFAULT_ACTION: dict[str, Any] = {**DEFAULT, "init": "zero", "restarts": 1, "act
 MAD: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.2, "schedule": "cosine", "restarts": 8,
                        "init": "sign", "restart_init": "alternate", "prefer_zero": True}  # fmt: skip
 CRITIC: dict[str, Any] = {**MAD, "init": "zero"}
+# the critic attack's answer as one candidate of the lookahead: 2 starts (dx = 0, a vertex), 15 steps of 0.2 eps
+CRITIC_2X15: dict[str, Any] = {**CRITIC, "restarts": 2, "steps": 15}
 ACTION_MATCH: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.2, "init": "zero", "prefer_zero": True}
 # the policy objectives' frontier (benchmarks/solvers.py --frontier --objective ...; docs/solvers.md):
 # 32 starts (vertices and uniform points), 30 cosine-decayed steepest steps of 0.5 eps, ties keep dx = 0
@@ -144,11 +147,28 @@ DEFAULT_ACTION_L1: dict[str, Any] = {**DEFAULT_ACTION, "update": "sparse", "step
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
                                       "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
-                                      "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30,
+                                      "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30, "critic-2x15": CRITIC_2X15,
                                       "default-action-l1": DEFAULT_ACTION_L1,
                                       # the settings the families' stored cells ran, by names that keep them
                                       # when ``mad``, ``critic``, ``action-match`` move to other settings
                                       "mad-8x30": MAD, "critic-8x30": CRITIC, "action-match-30": ACTION_MATCH}  # fmt: skip
+
+# The strongest attack (``--attack strongest``, issue 28): the lookahead's options
+# (:data:`cmba_opt.attacks.lookahead.DEFAULTS`) per task, frozen from the 16-episode cells that decide
+# (docs/experiments.md, "The strongest attack"); every other task and outside config takes ``"*"``.
+# MAD's answer is the incumbent; the critic attack's answer (2 x 15 steps) and the action matches of
+# the 2 vertices of the victims' action box the critic values lowest are the other candidates, each
+# scored by the model's 5-step return with the critic's value beyond it.
+STRONGEST: dict[str, dict[str, Any]] = {
+    "*": {"terminal": True, "fall_value": 0.0, "margin": 10.0, "critic_candidate": "critic-2x15",
+          "screen_vertices": 2, "match_steps": 10},
+}  # fmt: skip
+
+
+def strongest_options(task: str) -> dict[str, Any]:
+    """The lookahead options of the strongest attack on the task named ``task`` (:data:`STRONGEST`)."""
+    return dict(STRONGEST.get(task, STRONGEST["*"]))
+
 
 # The linf default per task where the frontier measured another preset better than ``default``
 # (every other task, and every outside config, keeps ``default``).
