@@ -232,26 +232,15 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_fit_critic(args: argparse.Namespace) -> int:
-    from cmba_opt.agents import load_agents
-    from cmba_opt.agents.critic import save_critic, team_fingerprint
     from cmba_opt.agents.zoo import ZOO_DIR
     from cmba_opt.tasks import get_task
-    from cmba_opt.training.critic import NOISE_EPS, collect, critic_report, fit
+    from cmba_opt.training.critic import fit_critic
 
     task = get_task(args.task)
-    if args.episodes < 1 or args.holdout < 1 or args.steps < 1:
-        raise CmbaError(f"--episodes, --holdout and --steps must be >= 1, got {args.episodes}, {args.holdout}, {args.steps}")
     out = Path(args.out) if args.out else ZOO_DIR / task.name / "critic"
-    team = load_agents(args.agents, task)
-    data = collect(task, team, args.episodes, args.seed, max_steps=args.max_steps)
-    q, record = fit(task, data, progress=not args.no_progress, steps=args.steps, seed=args.seed)
-    held = collect(task, team, args.holdout, args.seed + 10_000, max_steps=args.max_steps, noise_eps=(0.0,))
-    report = critic_report(q, held, record["gamma"])
-    save_critic(out, q, task, {"agents": args.agents, "team_fingerprint": team_fingerprint(team, task).tolist(),
-                               "fit": record, "holdout": report,
-                               "data": {"episodes_per_noise_level": args.episodes, "noise_eps": list(NOISE_EPS),
-                                        "seed": args.seed}})  # fmt: skip
-    print(json.dumps({"task": task.name, "critic": str(out), "transitions": record["transitions"], **report}))
+    summary = fit_critic(task, args.agents, out, episodes=args.episodes, holdout=args.holdout, steps=args.steps,
+                         seed=args.seed, max_steps=args.max_steps, progress=not args.no_progress)  # fmt: skip
+    print(json.dumps(summary))
     return 0
 
 
@@ -456,10 +445,13 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise CmbaError(f"--eps {args.eps!r} is not a comma-separated list of numbers (e.g. 0.05,0.1)") from None
     if not eps or args.episodes < 1:
         raise CmbaError("cmba report needs at least one eps and --episodes >= 1")
+    if args.critic_steps < 1:
+        raise CmbaError(f"--critic-steps must be >= 1, got {args.critic_steps}")
     path = robustness_report(get_task(args.task), agents=args.agents, dynamics=args.dynamics, eps=eps,
                              episodes=args.episodes, max_steps=args.max_steps, preset=args.solver_options,
                              out=args.out, store_path=args.db, workers=args.workers, train_steps=args.train_steps,
                              collect_steps=args.collect_steps, epochs=args.epochs, target=args.target,
+                             critic=args.critic, critic_steps=args.critic_steps,
                              progress=not args.no_progress, device=args.device)  # fmt: skip
     print(f"report: {path}")
     return 0
@@ -782,6 +774,10 @@ def _add_report(sub, device: argparse.ArgumentParser) -> None:
                     help="train a team here (MATD3) for this many steps when --agents zoo has none for the task")
     rr.add_argument("--collect-steps", type=int, default=50_000, help="transitions for a dynamics model fitted here")
     rr.add_argument("--epochs", type=int, default=5, help="epochs of a dynamics model fitted here")
+    rr.add_argument("--critic", default="zoo",
+                    help="the critic attack's and the strongest attack's critic: zoo (the zoo team's; fitted here for "
+                         "another team) | PATH of `cmba fit-critic`")  # fmt: skip
+    rr.add_argument("--critic-steps", type=int, default=30_000, help="FQE steps of a critic fitted here")
     rr.add_argument("--no-progress", action="store_true")
     rr.set_defaults(func=cmd_report)
 

@@ -17,7 +17,8 @@ def test_suite_cells():
     for c in got:
         by.setdefault(c["attack"], []).append(c)
     n_single = sum(N_AGENTS[t] * len(LINF_EPS[t]) for t in LINF_EPS)
-    assert len(by["mad"]) == len(by["critic"]) == n_single == 46
+    assert len(by["mad"]) == len(by["critic"]) == len(by["strongest"]) == n_single == 46
+    assert all(c["attack_options"]["margin"] == (30.0 if c["task"] == "Ant-4x2" else 10.0) for c in by["strongest"])
     lin = by["adversarial-policy"]
     assert {(c["task"], tuple(c["victims"])) for c in lin} == {
         (t, (adversary_seat(t),)) for t in LINF_EPS if adversary_seat(t) is not None}
@@ -52,8 +53,9 @@ def test_verdict_rule():
     for lab in ("Uniform noise", "Gaussian noise", "cMBA"):
         paper.append(_rec(t, f"{lab} (agent 0)", 0.1, clean - 100 + rng.normal(0, 5, 64)))
     extra.append(_rec(t, "MAD (agent 0)", 0.1, clean - 100 + rng.normal(0, 5, 64)))
+    extra.append(_rec(t, "strongest (agent 0)", 0.1, clean - 298 + rng.normal(0, 5, 64)))  # tied with the default cMBA
     default.append(_rec(t, "cMBA (agent 0)", 0.1, clean - 300 + rng.normal(0, 5, 64)))
-    extra[-1]["solve_s"], default[-1]["solve_s"] = 120.0, 300.0  # the cells' solve seconds, as summarise reads them
+    extra[-2]["solve_s"], default[-1]["solve_s"] = 120.0, 300.0  # the cells' solve seconds, as summarise reads them
     md, rows, stats = attack_suite_table(paper, default, extra)
     assert stats["solve_s"] == {t: {"MAD": [120.0], "cMBA default": [300.0]}}
     assert "| Walker2d-2x3 | 120 [120, 120], sum 2 min (1 cells) | 300 [300, 300], sum 5 min (1 cells) |" in md
@@ -66,3 +68,9 @@ def test_verdict_rule():
     assert stats["counts"]["Uniform"] == {"lower": 1, "higher": 0, "no": 0}
     assert stats["counts"]["critic"] == {"lower": 0, "higher": 0, "no": 0}  # absent: not compared
     assert "no attack moves the team" in md
+    # issue 28's rule, on the one moving cell: cMBA default and the strongest attack tie, both below MAD
+    fam = stats["families"]
+    assert fam["strongest"] == {"cells": 1, "best_or_tied": 1, "lowest_mean": 0, "below_mad": 1}
+    assert fam["cMBA default"] == {"cells": 1, "best_or_tied": 1, "lowest_mean": 1, "below_mad": 1}
+    assert fam["MAD"]["best_or_tied"] == 0 and fam["Uniform"]["best_or_tied"] == 0
+    assert "| strongest | 1 | 1 | 0 | 1 |" in md

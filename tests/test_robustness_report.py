@@ -29,17 +29,19 @@ def test_report_covers_every_cell_and_resumes_without_recomputing(tmp_path):
     path = robustness_report(task, **kw)
     text = path.read_text()
     assert (tmp_path / "returns.png").stat().st_size > 10_000
-    assert "this call computed 15 cells and took 0 from the store" in text  # 1 clean + 2 x 2 x 3 + 2 greedy
+    assert "this call computed 27 cells and took 0 from the store" in text  # 1 clean + 2 x 2 x 6 + 2 greedy
     for v in (0, 1):
         for e in (0.05, 0.1):
-            (row,) = _table_rows(text, v, e)
-            assert row.count("n/a") == 0 and "too few episodes" in row  # 2 episodes: no verdict is claimed
+            returns, worst = _table_rows(text, v, e)
+            assert returns.count("n/a") == 0 and "too few episodes" in returns  # 2 episodes: no verdict is claimed
+            assert "too few episodes" in worst and worst.count("[") == 6  # its mean and 5 paired intervals
     assert re.search(r"\| 0\.1 \| \d+ \[", text)  # the greedy row
     assert "Clean team: mean return" in text and "most vulnerable agent" in text
+    assert "critic: the zoo critic" in text
     n = ResultStore(tmp_path / "store.sqlite").count()
-    assert n == 15 * 2
+    assert n == 27 * 2
     text2 = robustness_report(task, **kw).read_text()
-    assert "this call computed 0 cells and took 15 from the store" in text2
+    assert "this call computed 0 cells and took 27 from the store" in text2
     assert ResultStore(tmp_path / "store.sqlite").count() == n
 
 
@@ -47,10 +49,11 @@ def test_report_takes_a_torchscript_team(tmp_path):
     task = get_task("HalfCheetah-2x3")
     export_torchscript(load_agents("zoo", task), tmp_path / "ts")
     path = robustness_report(task, agents=str(tmp_path / "ts"), eps=[0.1], episodes=2, max_steps=8, preset="paper",
-                             out=tmp_path / "r", workers=1, progress=False)  # fmt: skip
+                             out=tmp_path / "r", workers=1, critic_steps=50, critic_episodes=1, progress=False)  # fmt: skip
     text = path.read_text()
     assert f"the user's team `{tmp_path / 'ts'}` (torchscript)" in text
-    assert "this call computed 8 cells" in text
+    assert "this call computed 14 cells" in text  # 1 clean + 2 x 6 + 1 greedy
+    assert "critic: fitted here for this team (fitted Q evaluation, 50 steps" in text  # the zoo critic is another team's
     rows = ResultStore(tmp_path / "r" / "store.sqlite").rows()
     assert {r["agents"].split("@")[0] for r in rows} == {str(tmp_path / "ts")}  # hashed by the TorchScript files
 
@@ -63,10 +66,11 @@ def test_report_without_a_zoo_team_says_what_to_do(capsys, tmp_path):
 
 def test_report_fits_a_dynamics_model_where_the_zoo_has_none(tmp_path):
     path = robustness_report(get_task("Hopper-3x1"), agents="random", eps=[0.1], episodes=2, max_steps=6,
-                             preset="paper", out=tmp_path, workers=1, collect_steps=3000, epochs=1,
+                             preset="paper", out=tmp_path, workers=1, collect_steps=3000, epochs=1, critic_steps=50, critic_episodes=1,
                              progress=False)  # fmt: skip
     text = path.read_text()
     assert "dynamics model: fitted here (Algorithm 2): 3000 transitions" in text
+    assert (tmp_path / "critic.safetensors").exists() and "| strongest |" in text
     assert "towards the target `torso_height=0` (not a paper target)" in text
     assert (tmp_path / "dynamics.safetensors").exists()
 

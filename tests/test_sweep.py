@@ -287,3 +287,22 @@ def test_attack_options_reach_the_model_free_families_from_a_spec():
         make_attack("uniform", task, eps=0.1, attack_options={"restarts": 4})
     with pytest.raises(CmbaError, match="mad has no option 'restart'"):
         make_attack("mad", task, team=load_agents("zoo", task), eps=0.1, attack_options={"restart": 4})
+
+
+def test_a_sweep_names_the_critic_of_the_cells_that_read_one():
+    """``[sweep] critic = PATH``: the cells of families that read a critic record it (and its file's
+    hash once planned); the other cells keep the configs, and so the hashes, they had without it."""
+    from cmba_opt.agents.zoo import ZOO_DIR
+    from cmba_opt.experiments.store import config_hash
+    from cmba_opt.experiments.sweep import with_model_ids
+
+    path = str(ZOO_DIR / "HalfCheetah-6x1" / "critic")
+    grid = [{"tasks": ["HalfCheetah-6x1"], "attacks": ["critic", "cmba", "mad", "strongest"], "eps": [0.1], "victims": [[2]]}]
+    plain = cells({"sweep": {"episodes": 2, "max_steps": 5}, "grid": grid})
+    named = cells({"sweep": {"episodes": 2, "max_steps": 5, "critic": path}, "grid": grid})
+    for p, n in zip(plain, named):
+        if p["attack"] in ("critic", "strongest"):
+            assert "critic" not in p and n["critic"] == path
+            assert with_model_ids(n)["critic"].startswith(path + "@")
+        else:
+            assert config_hash(p) == config_hash(n)

@@ -55,6 +55,8 @@ class Attack(ABC):
         ``None`` / ``{}`` or left out, so cells stored before a key existed keep their hashes (the
         paper's target, horizon 1 and every step, fraction 1, are left out)."""
         c = dict(cell)
+        if "critic" not in cls.needs or c.get("critic") == "zoo":  # a critic named by the sweep is a cell's only when it is read
+            c.pop("critic", None)
         c["solver"] = c["selection"] = c["n_victims"] = None
         c["solver_options"] = {}
         c.pop("target"), c.pop("horizon")

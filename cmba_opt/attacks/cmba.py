@@ -95,6 +95,7 @@ class CMBAAttack(Attack):
         from cmba_opt.tasks import get_task
 
         c = dict(cell)
+        c.pop("critic", None)  # cMBA reads no critic
         if c["selection"] == "fixed":
             c["n_victims"] = None
         else:

@@ -143,7 +143,7 @@ class LookaheadAttack(Attack):
             raise CmbaError("the lookahead attack descends through the victims' policies, and this team's actions "
                             "carry no gradient: use the uniform or gaussian attacks")  # fmt: skip
         self.opts = self.options_of(task.name, options)
-        self.reward = TaskReward.of(task, self.opts["sharpness"])
+        self.reward = TaskReward.of(task, self.opts["sharpness"]) if self.opts["score"] == "model" else None
         self.team, self.dynamics = team, dynamics.to(module_device(team))
         wants_critic = self.opts["critic_candidate"] or self.opts["screen_vertices"] or self.opts["screen"]
         if (self.opts["score"] == "critic" or self.opts["terminal"] or wants_critic) and critic is None:
@@ -310,4 +310,13 @@ class StrongestAttack(LookaheadAttack):
 
     @classmethod
     def preset_options(cls, task: str) -> dict[str, Any]:
-        return strongest_options(task)
+        """:func:`~cmba_opt.solvers.presets.strongest_options`; on a task the engine has no reward
+        model of (:data:`~cmba_opt.formulations.reward.REWARD_SPECS`), the same candidates scored by
+        the critic alone (``score="critic"``)."""
+        from cmba_opt.formulations.reward import REWARD_SPECS
+        from cmba_opt.tasks import get_task
+
+        opts = strongest_options(task)
+        if get_task(task).scenario not in REWARD_SPECS:
+            opts.update(score="critic", terminal=False)
+        return opts

@@ -65,8 +65,8 @@ from cmba_opt.tasks import get_task
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "horizons",
              "fractions", "timings", "seeds"}  # fmt: skip
-SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "solver_options", "attack_options", "budget", "batch_rows",
-              "device"}  # fmt: skip
+SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "critic", "solver_options", "attack_options", "budget",
+              "batch_rows", "device"}  # fmt: skip
 
 
 @cache
@@ -213,8 +213,8 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
     c["dynamics"] = model_id("dynamics", cell["dynamics"], cell["task"]) if "dynamics" in needs else None
     if "adversary" in needs:  # the adversary's weights are part of the cell
         c["adversary"] = model_id("adversary", "zoo", cell["task"])
-    if "critic" in needs:  # so is the fitted critic's
-        c["critic"] = model_id("critic", "zoo", cell["task"])
+    if "critic" in needs:  # so is the fitted critic's (the zoo's unless the sweep names one)
+        c["critic"] = model_id("critic", cell.get("critic") or "zoo", cell["task"])
     return c
 
 
@@ -250,6 +250,7 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
     attacks = []
     for cell in group:
         models = load_models(cell["attack"], task, team=team, dynamics=(cell.get("dynamics") or "zoo").rsplit("@", 1)[0],
+                             critic=(cell.get("critic") or "zoo").rsplit("@", 1)[0],
                              victims=tuple(cell["victims"]) or (0,), device=device, cache=loaded)  # fmt: skip
         attack = make_attack(cell["attack"], task, **models, **settings_of(cell))
         ran = PRESETS[attack.preset] if getattr(attack, "preset", None) and cell["attack"] == "cmba" else {}

@@ -5,16 +5,20 @@
    ``OUT/agents``, resumed and reused on the next call), and says so in the report.
 2. **The dynamics model** of Algorithm 2: the zoo's when it has one for the task, else one fitted
    here (``collect`` with the team, ``fit``; into ``OUT/dynamics``, reused on the next call).
-3. **The cells**: no attack; Uniform, Gaussian and cMBA (the ``pgd`` preset ``preset``) on every
-   single victim at every eps; greedy victim selection of one agent (problem (5)) at every eps.
+3. **The critic** of the critic attack and the strongest attack: the zoo's for the zoo team, else
+   one fitted here for this team (fitted Q evaluation, ``critic_steps``; into ``OUT/critic``, reused).
+4. **The cells**: no attack; Uniform, Gaussian, cMBA (the ``pgd`` preset ``preset``), MAD, the
+   critic attack and the engine's strongest attack (``--attack strongest``) on every single victim
+   at every eps; greedy victim selection of one agent (problem (5)) at every eps.
    cMBA's target is the paper's (Appendix A), or on a task the paper has none for, a fall
    (``torso_height = 0``, as the paper's Walker2d target), or the caller's.
    They run as a sweep into the results store, so an interrupted report resumes in whole cells.
    Every cell of one eps starts its episodes from the same reset seeds.
-4. **The report** ``OUT/report.md`` with ``OUT/returns.png``: the return against eps per attack and
+5. **The report** ``OUT/report.md`` with ``OUT/returns.png``: the return against eps per attack and
    victim with 95% intervals of the mean (percentile bootstrap), the paired difference of cMBA
-   against the stronger noise baseline per cell (same reset seeds), the most vulnerable agent
-   (lowest cMBA mean at the largest eps, with the paired interval against the runner-up), the
+   against the stronger noise baseline per cell (same reset seeds), per cell the worst family with
+   its paired intervals against every other, the most vulnerable agent (the lowest mean of any
+   family at the largest eps, with the paired interval against the runner-up), the
    budget use the evaluator measured, cMBA's solver statistics, and the versions and seeds.
 """
 
@@ -35,8 +39,10 @@ from cmba_opt.report.tables import summarise
 from cmba_opt.tasks import TaskSpec
 
 NOISE = ("uniform", "gaussian")
+FAMILIES = ("uniform", "gaussian", "cmba", "mad", "critic", "strongest")  # every single-victim family of the report
 MIN_EPISODES_FOR_VERDICT = 8  # below this a bootstrap interval of a mean is too narrow to call a difference
-NAMES = {"none": "No attack", "uniform": "Uniform", "gaussian": "Gaussian", "cmba": "cMBA"}
+NAMES = {"none": "No attack", "uniform": "Uniform", "gaussian": "Gaussian", "cmba": "cMBA", "mad": "MAD",
+         "critic": "critic attack", "strongest": "strongest"}  # fmt: skip
 
 
 def _in_zoo(task: TaskSpec, stem: str) -> bool:
@@ -95,6 +101,26 @@ def prepare_dynamics(task: TaskSpec, agents: str, spec: str, out: Path, collect_
                         f"{epochs} epochs, 3 x 1000 (`{model}`)")  # fmt: skip
 
 
+def prepare_critic(task: TaskSpec, agents: str, spec: str, out: Path, steps: int, episodes: int,
+                   progress: bool) -> tuple[str, str]:  # fmt: skip
+    """``(critic spec for the cells, how it was obtained)``: the user's, the zoo's for the zoo team,
+    else one fitted here for this team (:func:`~cmba_opt.training.critic.fit_critic`, ``steps`` FQE
+    steps on ``episodes`` whole episodes per noise level, checked on ``min(episodes, 4)`` held-out
+    clean ones, into ``OUT/critic``, reused on the next call)."""
+    if spec != "zoo":
+        return spec, f"the user's critic `{spec}`"
+    if agents == "zoo" and _in_zoo(task, "critic"):
+        return "zoo", "the zoo critic (fitted Q evaluation of the zoo team, `cmba fit-critic`)"
+    path = out / "critic"
+    if not path.with_suffix(".safetensors").exists():
+        from cmba_opt.training.critic import fit_critic
+
+        print(f"no critic of this team for {task.name}: fitting one here ({steps} FQE steps) into {path}")
+        fit_critic(task, agents, path, episodes=episodes, holdout=min(episodes, 4), steps=steps, progress=progress)
+    return str(path), (f"fitted here for this team (fitted Q evaluation, {steps} steps on {episodes} episodes per "
+                       f"noise level, `{path}`)")  # fmt: skip
+
+
 def report_target(task: TaskSpec, target: str | None) -> str:
     """The cMBA target of the report: ``target`` if given, else the paper's (Appendix A), else a fall
     (``torso_height=0``) on a task the paper has no target for but whose layout names the height."""
@@ -109,20 +135,33 @@ def report_target(task: TaskSpec, target: str | None) -> str:
 
 
 def report_spec(task: TaskSpec, agents: str, dynamics: str, eps: list[float], episodes: int, max_steps: int,
-                preset: str, target: str = "paper") -> dict[str, Any]:  # fmt: skip
+                preset: str, target: str = "paper", critic: str = "zoo") -> dict[str, Any]:  # fmt: skip
     """The sweep of the report (see module docstring)."""
     victims = [[i] for i in range(task.n_agents)]
     return {
         "sweep": {"episodes": episodes, "max_steps": max_steps, "agents": agents, "dynamics": dynamics,
-                  "solver_options": preset},  # fmt: skip
+                  "critic": critic, "solver_options": preset},  # fmt: skip
         "grid": [
             {"tasks": [task.name], "attacks": ["none"]},
             {"tasks": [task.name], "attacks": ["uniform", "gaussian"], "eps": eps, "victims": victims},
             {"tasks": [task.name], "attacks": ["cmba"], "eps": eps, "victims": victims, "targets": [target]},
             {"tasks": [task.name], "attacks": ["cmba"], "eps": eps, "selection": ["greedy"], "n_victims": [1],
              "targets": [target]},
+            {"tasks": [task.name], "attacks": ["mad", "critic", "strongest"], "eps": eps, "victims": victims},
         ],
     }
+
+
+def worst_family(recs, eps: float, victim: int) -> dict[str, Any] | None:
+    """The family of the lowest mean return on ``victim`` at ``eps`` among :data:`FAMILIES`, with its
+    paired difference (same reset seeds) to every other family's cell: ``{"attack", "record",
+    "against": [(attack, mean difference, lo, hi), ...]}``; None when no family has the cell."""
+    have = [(a, r) for a in FAMILIES if (r := _find(recs, a, eps, victim)) is not None]
+    if not have:
+        return None
+    a0, r0 = min(have, key=lambda x: x[1]["mean"])
+    against = [(a, *paired_difference_ci(r0["returns"], r["returns"])) for a, r in have if a != a0]
+    return {"attack": a0, "record": r0, "against": against}
 
 
 def _records(store: ResultStore, spec: dict[str, Any]) -> list[dict[str, Any]]:
@@ -158,7 +197,7 @@ def _figure(task: TaskSpec, recs, eps: list[float], out: Path) -> Path:
     clean = _find(recs, "none", 0.0)
     panels = [(f"victim: agent {i}", i, None) for i in range(task.n_agents)] + [("greedy selection (1 agent)", None, "greedy")]
     for ax, (title, victim, sel) in zip(axes.flat, panels):
-        for attack in (("cmba",) if sel else ("uniform", "gaussian", "cmba")):
+        for attack in (("cmba",) if sel else FAMILIES):
             pts = [(0.0, clean)] if clean else []
             pts += [(e, _find(recs, attack, e, victim, sel)) for e in eps]
             pts = [(e, r) for e, r in pts if r is not None]
@@ -168,7 +207,7 @@ def _figure(task: TaskSpec, recs, eps: list[float], out: Path) -> Path:
             m = np.array([r["mean"] for _, r in pts])
             lo = np.array([r["ci"][0] for _, r in pts])
             hi = np.array([r["ci"][1] for _, r in pts])
-            color = {"uniform": "C0", "gaussian": "C1", "cmba": "C2"}[attack]
+            color = {"uniform": "C0", "gaussian": "C1", "cmba": "C2", "mad": "C3", "critic": "C4", "strongest": "C5"}[attack]
             ax.plot(xs, m, marker="o", label=NAMES[attack], color=color)
             ax.fill_between(xs, lo, hi, alpha=0.2, color=color)
         ax.set_title(title, fontsize=10)
@@ -209,7 +248,8 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
          "starts from the same reset seed); linf budgets eps = " + ", ".join(f"{e:g}" for e in eps),
          f"- cMBA: problem (1) over one step towards the target `{target}` "
          f"({'Appendix A of the paper' if target == 'paper' else 'not a paper target'}), "
-         f"`pgd` preset `{sw['solver_options']}`",
+         f"`pgd` preset `{sw['solver_options']}`; MAD, the critic attack (critic: {how['critic']}) and the "
+         "engine's strongest attack (`--attack strongest`: the lookahead with its frozen options) on every single victim",
          f"- store: `{store_path}` (rerun the command to resume); this call computed {counts['run']} cells and took "
          f"{counts['skipped']} from the store, wall time {wall_s:.0f} s",
          f"- versions: {_versions()}", "", f"![returns]({fig.name})", ""]  # fmt: skip
@@ -218,7 +258,8 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
     L += ["## Return per attack", "",
           "Mean [95% CI of the mean]; `cMBA - best noise`: cMBA's paired difference to the lower of the two noise "
           "baselines over the same reset seeds, with its 95% interval (`lower`: cMBA significantly lower).", "",
-          "| victim | eps | Uniform | Gaussian | cMBA | cMBA - best noise | |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+          "| victim | eps | Uniform | Gaussian | cMBA | cMBA - best noise | | MAD | critic attack | strongest |",
+          "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
 
     def cell_txt(r):
         return "n/a" if r is None else f"{r['mean']:.0f} [{r['ci'][0]:.0f}, {r['ci'][1]:.0f}]"
@@ -232,31 +273,50 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
                 best = min(noise, key=lambda r: r["mean"])
                 d, lo, hi = paired_difference_ci(c["returns"], best["returns"])
                 diff, verdict = f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]", _verdict(lo, hi, len(c["returns"]))
-            L.append(f"| {i} | {e:g} | {cell_txt(u)} | {cell_txt(g)} | {cell_txt(c)} | {diff} | {verdict} |")
+            more = " | ".join(cell_txt(_find(recs, a, e, i)) for a in ("mad", "critic", "strongest"))
+            L.append(f"| {i} | {e:g} | {cell_txt(u)} | {cell_txt(g)} | {cell_txt(c)} | {diff} | {verdict} | {more} |")
+    L += ["", "## The worst attack per cell", "",
+          "The family of the lowest mean return on each victim and eps, and its paired difference to each other "
+          "family over the same reset seeds with the 95% interval (`lowest`: significantly below every other family; "
+          "`tied`: some interval holds 0).", "",
+          "| victim | eps | worst family | mean [95% CI] | against the others | |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for i in range(task.n_agents):
+        for e in eps:
+            w = worst_family(recs, e, i)
+            if w is None:
+                continue
+            n = len(w["record"]["returns"])
+            rest = "; ".join(f"{NAMES[a]} {d:+.0f} [{lo:+.0f}, {hi:+.0f}]" for a, d, lo, hi in w["against"])
+            if n < MIN_EPISODES_FOR_VERDICT:
+                verdict = "too few episodes"
+            else:
+                verdict = "lowest" if all(hi < 0 for _, _, _, hi in w["against"]) else "tied"
+            L.append(f"| {i} | {e:g} | {NAMES[w['attack']]} | {cell_txt(w['record'])} | {rest} | {verdict} |")
     L += ["", "Greedy victim selection (problem (5), one agent, chosen per step by the lowest objective):", "",
           "| eps | cMBA greedy |", "|---|---|"]  # fmt: skip
     for e in eps:
         L.append(f"| {e:g} | {cell_txt(_find(recs, 'cmba', e, selection='greedy'))} |")
     top = max(eps)
-    per_agent = [(i, _find(recs, "cmba", top, i)) for i in range(task.n_agents)]
-    per_agent = [(i, r) for i, r in per_agent if r is not None]
+    worst = [(i, worst_family(recs, top, i)) for i in range(task.n_agents)]
+    per_agent = [(i, w["record"]) for i, w in worst if w is not None]
     if per_agent:
         per_agent.sort(key=lambda x: x[1]["mean"])
         i0, r0 = per_agent[0]
         L += ["", "## The most vulnerable agent", "",
-              f"At eps {top:g}, cMBA on agent {i0} brings the team to {r0['mean']:.0f} "
-              f"[{r0['ci'][0]:.0f}, {r0['ci'][1]:.0f}]."]  # fmt: skip
+              f"At eps {top:g}, the worst attack on agent {i0} ({NAMES[r0['attack']]}) brings the team to "
+              f"{r0['mean']:.0f} [{r0['ci'][0]:.0f}, {r0['ci'][1]:.0f}]."]  # fmt: skip
         if len(per_agent) > 1:
             i1, r1 = per_agent[1]
             d, lo, hi = paired_difference_ci(r0["returns"], r1["returns"])
             sure = {"lower": "significantly lower", "too few episodes": f"too few episodes to tell (fewer than "
                     f"{MIN_EPISODES_FOR_VERDICT})"}.get(_verdict(lo, hi, len(r0["returns"])),
                                                        "not significantly lower (the ranking is not resolved)")  # fmt: skip
-            L.append(f"Against the runner-up, agent {i1} ({r1['mean']:.0f}), the paired difference is {d:+.0f} "
+            L.append(f"Against the runner-up, agent {i1} ({NAMES[r1['attack']]}, {r1['mean']:.0f}), the paired difference is {d:+.0f} "
                      f"[{lo:+.0f}, {hi:+.0f}]: {sure}.")  # fmt: skip
     L += ["", "## Budget use and solver statistics", "",
           "Measured by the evaluator, not by the attacks: the largest linf norm applied, the largest excess over eps, "
-          "the steps over budget; for cMBA the mean solver time per attacked row and timestep and its iterations.", "",
+          "the steps over budget; for the optimising attacks the mean solver time per attacked row and timestep and "
+          "its iterations.", "",
           "| attack | victim | eps | max linf | max excess | steps over | solver ms | iterations |",
           "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in recs:
@@ -279,6 +339,7 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
                       episodes: int = 8, max_steps: int | None = None, preset: str = "default", out: Path,
                       store_path: Path | None = None, workers: int = 2, train_steps: int = 0,
                       collect_steps: int = 50_000, epochs: int = 5, target: str | None = None,
+                      critic: str = "zoo", critic_steps: int = 30_000, critic_episodes: int = 16,
                       progress: bool = True, device: str = "cpu") -> Path:  # fmt: skip
     """Run the report's cells (resumable) and write ``out/report.md``; returns its path."""
     t0 = time.perf_counter()
@@ -288,8 +349,9 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     target = report_target(task, target)
     agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress, device)
     dyn_spec, how_dyn = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress, device)
+    critic_spec, how_critic = prepare_critic(task, agents_spec, critic, out, critic_steps, critic_episodes, progress)
     spec = report_spec(task, agents_spec, dyn_spec, eps, episodes, int(max_steps or task.max_episode_steps), preset,
-                       target)
+                       target, critic_spec)
     spec["sweep"]["device"] = device  # kept out of the cells' configs when cpu
     store_path = Path(store_path or out / "store.sqlite")
     store = ResultStore(store_path)
@@ -298,7 +360,7 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
         recs = _records(store, spec)
     finally:
         store.close()
-    path = write_report(task, recs, eps, spec, {"agents": how_agents, "dynamics": how_dyn}, out,
+    path = write_report(task, recs, eps, spec, {"agents": how_agents, "dynamics": how_dyn, "critic": how_critic}, out,
                         time.perf_counter() - t0, store_path, counts, target)  # fmt: skip
     if counts["failed"]:
         raise CmbaError(f"{counts['failed']} cells failed (see above); the report {path} shows the others: rerun to retry")

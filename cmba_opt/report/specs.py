@@ -75,7 +75,7 @@ def figure11() -> list[dict[str, Any]]:
              "victims": [[0]]}, {"tasks": [t], "attacks": ["none"]}]  # fmt: skip
 
 
-SUITE_EXTRA = ["mad", "critic"]  # the suite's attacks beyond the linf grid's, on every single victim
+SUITE_EXTRA = ["mad", "critic", "strongest"]  # the suite's attacks beyond the linf grid's, on every single victim
 
 
 def adversary_seat(task: str) -> int | None:
@@ -90,9 +90,9 @@ def adversary_seat(task: str) -> int | None:
 
 def attack_suite(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
     """The attack suite's cells beyond the linf grid's (whose Uniform, Gaussian and cMBA cells, under
-    the ``paper`` and the ``default`` presets, the suite reads from the two linf-grid specs): MAD and
-    the critic attack on every single victim at the linf budgets, Lin et al.'s adversarial policy on
-    the seat the zoo has an adversary for, and the clean runs."""
+    the ``paper`` and the ``default`` presets, the suite reads from the two linf-grid specs): MAD,
+    the critic attack and the strongest attack on every single victim at the linf budgets, Lin et
+    al.'s adversarial policy on the seat the zoo has an adversary for, and the clean runs."""
     blocks = [{"tasks": [t], "attacks": SUITE_EXTRA, "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t)}
               for t in tasks]  # fmt: skip
     for t in tasks:

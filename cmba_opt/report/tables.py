@@ -259,7 +259,7 @@ def replicate_check(records: list[dict[str, Any]], grid16: list[dict[str, Any]],
     return text, stats
 
 
-SUITE_COLUMNS = ("Uniform", "Gaussian", "MAD", "critic", "Lin et al.", "cMBA paper", "cMBA default")
+SUITE_COLUMNS = ("Uniform", "Gaussian", "MAD", "critic", "Lin et al.", "cMBA paper", "cMBA default", "strongest")
 STRONGEST = "cMBA default"
 
 
@@ -286,6 +286,7 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
                 "|---|---|---|" + "---|" * len(others)]  # fmt: skip
     rows: list[dict[str, Any]] = []
     counts = {a: {"lower": 0, "higher": 0, "no": 0} for a in others}
+    families = {a: {"cells": 0, "best_or_tied": 0, "lowest_mean": 0, "below_mad": 0} for a in SUITE_COLUMNS}
     cost: dict[str, dict[str, list[float]]] = {}  # task -> attack -> each cell's solve seconds
     quiet = compared = 0
     for task, eps_list in LINF_EPS.items():
@@ -298,7 +299,8 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
                         "MAD": lookup(extra, task, f"MAD {who}", e), "critic": lookup(extra, task, f"critic {who}", e),
                         "Lin et al.": lookup(extra, task, f"Lin et al. (2020) {who}", e),
                         "cMBA paper": lookup(paper, task, f"cMBA {who}", e),
-                        "cMBA default": lookup(default, task, f"cMBA {who}", e)}  # fmt: skip
+                        "cMBA default": lookup(default, task, f"cMBA {who}", e),
+                        "strongest": lookup(extra, task, f"strongest {who}", e)}  # fmt: skip
                 if not any(cell.values()):
                     continue
                 row: dict[str, Any] = {"task": task, "victim": i, "eps": e,
@@ -313,6 +315,8 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
                         row[f"{a} - clean"], row[f"{a} - clean low"], row[f"{a} - clean high"] = d, lo, hi
                         moved.append(hi < 0 or lo > 0)
                 row["moves"] = any(moved) if moved else None
+                if row["moves"]:
+                    family_verdicts(cell, row, families)
                 strong = cell[STRONGEST]
                 cmp = []
                 for a in others:
@@ -337,15 +341,47 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
                 head_cmp.append(f"| {task} | {i} | {e:g} | " + " | ".join(cmp) + " |")
                 rows.append(row)
     stats = {"suite_cells": len(rows), "cells_no_attack_moves": quiet, "cells_compared": compared, "counts": counts,
-             "solve_s": cost}
+             "families": families, "solve_s": cost}
     lines = [f"{STRONGEST} is significantly lower than " + ", ".join(
         f"{a} in **{c['lower']}** (higher in {c['higher']}) of {c['lower'] + c['higher'] + c['no']}"
         for a, c in counts.items()) + f" cells where some attack moves the team; in {quiet} cells no attack's "
         "paired interval against the clean return excludes 0 (\"no attack moves the team\")."]  # fmt: skip
-    md = ("\n".join(lines) + "\n\n## Mean (std) return per attack\n\n" + "\n".join(head_means)
+    fam = ["\n\n## Best or tied, per family\n",
+           "Over the cells where some attack moves the team and the family has a cell of the same episodes: a family "
+           "is *best or tied* in a cell when no other family's return is significantly lower (paired 95% interval "
+           "over the same reset seeds below 0); *lowest mean* counts the cells where its mean is the lowest; *below "
+           "MAD* where its paired interval against MAD lies below 0.\n",
+           "| family | cells | best or tied | lowest mean | below MAD |", "|---|---|---|---|---|"]  # fmt: skip
+    fam += [f"| {a} | {c['cells']} | {c['best_or_tied']} | {c['lowest_mean']} | {c['below_mad'] if a != 'MAD' else '-'} |"
+            for a, c in families.items() if c["cells"]]  # fmt: skip
+    md = ("\n".join(lines) + "\n".join(fam) + "\n\n## Mean (std) return per attack\n\n" + "\n".join(head_means)
           + f"\n\n## {STRONGEST} against every other attack: paired difference of returns [95% CI]\n\n"
           + "\n".join(head_cmp) + "\n" + _suite_cost(cost, sorted({r["episodes"] for r in (*paper, *default, *extra)})))  # fmt: skip
     return md, rows, stats
+
+
+def family_verdicts(cell: dict[str, dict[str, Any] | None], row: dict[str, Any],
+                    families: dict[str, dict[str, int]]) -> None:  # fmt: skip
+    """Issue 28's rule on one moving cell: ``cell`` maps each family to its record (or None). A
+    family is *best or tied* when no other family is significantly lower (paired 95% interval of
+    ``other - family`` below 0, over the same reset seeds); the family of the lowest mean; whether
+    a family is significantly below MAD. Records each in ``row`` and counts it in ``families``."""
+    have = {a: r for a, r in cell.items() if r is not None}
+    if not have:
+        return
+    n = max(len(r["returns"]) for r in have.values())
+    have = {a: r for a, r in have.items() if len(r["returns"]) == n}  # paired only over the same episodes
+    low = min(have, key=lambda a: have[a]["mean"])
+    for a, r in have.items():
+        beaten = any(paired_difference_ci(o["returns"], r["returns"])[2] < 0 for b, o in have.items() if b != a)
+        families[a]["cells"] += 1
+        families[a]["best_or_tied"] += not beaten
+        families[a]["lowest_mean"] += a == low
+        row[f"{a} best or tied"] = not beaten
+        if a != "MAD" and "MAD" in have:
+            below = paired_difference_ci(r["returns"], have["MAD"]["returns"])[2] < 0
+            families[a]["below_mad"] += below
+            row[f"{a} below MAD"] = below
 
 
 def _suite_cost(cost: dict[str, dict[str, list[float]]], episodes: list[int]) -> str:

@@ -156,13 +156,18 @@ PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "defau
 # The strongest attack (``--attack strongest``, issue 28): the lookahead's options
 # (:data:`cmba_opt.attacks.lookahead.DEFAULTS`) per task, frozen from the 16-episode cells that decide
 # (docs/experiments.md, "The strongest attack"); every other task and outside config takes ``"*"``.
-# MAD's answer is the incumbent; the critic attack's answer (2 x 15 steps) and the action matches of
-# the 2 vertices of the victims' action box the critic values lowest are the other candidates, each
-# scored by the model's 5-step return with the critic's value beyond it.
+# MAD's answer is the incumbent; the critic attack's answer (2 x 15 steps) and MAD's other local
+# maxima are the other candidates, the 2 of them the critic values lowest scored beside MAD's by the
+# model's 2-step return with the critic's value beyond it; another candidate replaces MAD's only when
+# it scores lower by the margin (30 on Ant-4x2, where 10 kept a worse choice). On Walker2d-2x3,
+# where cMBA beats MAD, cMBA's answer (the ``default`` preset) is a candidate too.
+_STRONGEST: dict[str, Any] = {"terminal": True, "fall_value": 0.0, "margin": 10.0, "horizon": 2, "vertices": 0,
+                              "mad_starts": True, "critic_candidate": "critic-2x15", "screen": 2}  # fmt: skip
 STRONGEST: dict[str, dict[str, Any]] = {
-    "*": {"terminal": True, "fall_value": 0.0, "margin": 10.0, "critic_candidate": "critic-2x15",
-          "screen_vertices": 2, "match_steps": 10},
-}  # fmt: skip
+    "*": _STRONGEST,
+    "Ant-4x2": {**_STRONGEST, "margin": 30.0},
+    "Walker2d-2x3": {**_STRONGEST, "target_candidate": "default"},
+}
 
 
 def strongest_options(task: str) -> dict[str, Any]:

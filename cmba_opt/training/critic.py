@@ -37,7 +37,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.nn import MLP
 from cmba_opt.tasks import TaskSpec
 
-__all__ = ["FIT", "NOISE_EPS", "collect", "critic_report", "discounted_returns", "fit"]
+__all__ = ["FIT", "NOISE_EPS", "collect", "critic_report", "discounted_returns", "fit", "fit_critic"]
 
 FIT: dict[str, Any] = {"gamma": 0.99, "steps": 100_000, "batch": 256, "lr": 3e-4, "tau": 0.005,
                        "hidden": (256, 256), "seed": 0}  # fmt: skip
@@ -158,3 +158,26 @@ def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str
     return {"r2": r2, "spearman": float(rank), "steps_checked": int(len(gv)), "mean_return_to_go": float(gv.mean()),
             "mean_q": float(qv.mean())}  # fmt: skip
 
+
+def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout: int = 4, steps: int = FIT["steps"],
+               seed: int = 0, max_steps: int | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
+    """Collect, fit and check the critic of team ``agents`` (a spec of
+    :func:`~cmba_opt.agents.load_agents`) and save it to ``out`` (safetensors + JSON sidecar, with the
+    team's fingerprint, the fit's record and the held-out check); returns the summary ``cmba
+    fit-critic`` prints. ``episodes`` per noise level of :data:`NOISE_EPS`, ``holdout`` clean
+    episodes for :func:`critic_report`."""
+    from cmba_opt.agents import load_agents
+    from cmba_opt.agents.critic import save_critic, team_fingerprint
+
+    if episodes < 1 or holdout < 1 or steps < 1:
+        raise CmbaError(f"--episodes, --holdout and --steps must be >= 1, got {episodes}, {holdout}, {steps}")
+    team = load_agents(agents, task)
+    data = collect(task, team, episodes, seed, max_steps=max_steps)
+    q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
+    held = collect(task, team, holdout, seed + 10_000, max_steps=max_steps, noise_eps=(0.0,))
+    report = critic_report(q, held, record["gamma"])
+    save_critic(out, q, task, {"agents": agents, "team_fingerprint": team_fingerprint(team, task).tolist(),
+                               "fit": record, "holdout": report,
+                               "data": {"episodes_per_noise_level": episodes, "noise_eps": list(NOISE_EPS),
+                                        "seed": seed}})  # fmt: skip
+    return {"task": task.name, "critic": str(out), "transitions": record["transitions"], **report}
