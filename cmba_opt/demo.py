@@ -1,8 +1,10 @@
 """``make demo``: the main job, ``cmba report``, on the shipped defaults.
 
-HalfCheetah-2x3 with the zoo team and dynamics model: no attack, Uniform and Gaussian noise, and
-cMBA (the engine's ``default`` pgd preset) on each agent and with greedy victim selection, at linf
-eps 0.05 and 0.1, 4 episodes per cell, seed 0. Writes ``out/report/report.md`` and
+HalfCheetah-2x3 with the zoo team, dynamics model and critic: no attack; Uniform and Gaussian
+noise, cMBA (the engine's ``default`` pgd preset), MAD, the critic attack and the strongest attack
+on each agent; cMBA with greedy victim selection; at linf eps 0.1, 4 episodes of 500 steps per
+cell, seed 0 (one eps and half-length episodes keep it well under 10 minutes on 2 cores: the same
+cells over 1000 steps took 9 min 49 s here). Writes ``out/report/report.md`` and
 ``out/report/returns.png`` (:mod:`cmba_opt.report.robustness`); a second run reuses the store.
 """
 
@@ -12,7 +14,7 @@ import sys
 
 from cmba_opt.cli import main as cli_main
 
-DEMO = ["report", "--task", "HalfCheetah-2x3", "--episodes", "4", "--eps", "0.05,0.1", "--out", "out/report"]
+DEMO = ["report", "--task", "HalfCheetah-2x3", "--episodes", "4", "--eps", "0.1", "--max-steps", "500", "--out", "out/report"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -131,6 +131,19 @@ def test_jobs_hold_whole_cells_of_one_task_and_feed_every_worker(tmp_path):
         per_task = {t: sum(1 for j in jobs if j[0]["task"] == t) for t in ("HalfCheetah-2x3", "Walker2d-2x3")}
         assert min(per_task.values()) >= min(workers, 9)
     assert cells(spec) == cells(load_spec_text(tmp_path, text.replace("[sweep]\n", "[sweep]\nbatch_rows = 8\n")))
+    # the report's cells on two workers: the two jobs' planned costs differ by at most one cell's
+    from cmba_opt.experiments.sweep import step_cost
+    from cmba_opt.report.robustness import report_spec
+    from cmba_opt.tasks import get_task
+
+    report = [with_model_ids(c) for c in cells(report_spec(get_task("HalfCheetah-2x3"), "zoo", "zoo", [0.1], 4, 500,
+                                                           "default"))]  # fmt: skip
+    jobs = plan_jobs(report, 2, 1024)
+    assert sum(map(len, jobs)) == len(report) == 14
+    model = [j for j in jobs if j[0]["dynamics"]]  # cMBA and the strongest attack (those that load f_d)
+    assert len(model) == 2 and all(any(c["attack"] == "cmba" for c in j) for j in model)
+    a, b = (sum(map(step_cost, j)) for j in model)
+    assert abs(a - b) <= max(step_cost(c) for j in model for c in j)
     with pytest.raises(CmbaError, match="batch_rows must be >= 1"):
         plan_jobs(todo, 1, 0)
 

@@ -17,17 +17,25 @@ Per step and batch row, with the victims ``V`` and their action box's vertices `
    the ``pgd`` solver on that problem with the candidates as its starts and ``refine`` steps (0:
    score and keep the best; never worse than ``dx = 0`` by the model).
 
-The model is forward-only on ``K + 2`` candidates per row (``(K + 2) H`` evaluations of ``f_d``),
-and gradients run through the small actors alone (steps 1), unless ``refine > 0``. ``score``:
-``model`` (the default), ``critic`` (the fitted ``Q(s, a)`` instead of the rollout) or
-``simulator`` (:class:`~cmba_opt.formulations.objectives.SimulatedReturn`: the episode's own
-MuJoCo, a stronger threat model and the yardstick of the model's score).
+Cheaper candidates (the strongest attack's): ``mad_starts`` adds MAD's other local maxima (the
+best point of each of its restarts, free: the search ran them); ``screen_vertices = k`` matches only
+the ``k`` vertices of the lowest ``Q(s, a)`` per row; ``screen = k`` scores only MAD's answer and
+the ``k`` other candidates of the lowest ``Q(s, pi(o + dx))`` (one forward pass of the critic each).
 
-Exploratory (``docs/experiments.md``, "The strongest attack"): with the model's 5-step return
-alone it is weaker than MAD on the cheetahs and Ant, and so is the simulator's own 5-step return.
-With the critic's value beyond the horizon (``terminal``) and MAD's answer kept unless beaten by
-``margin = 10`` it is best or tied with MAD, the critic attack and cMBA in 13 of 14 deciding cells
-at 16 episodes (3 significantly below MAD), at about 4x MAD's cost. Not yet run on the whole suite.
+The model is forward-only on the scored candidates (``(S + 2) H`` evaluations of ``f_d`` per row,
+with the clean point and the re-check), and gradients run through the small actors alone, unless
+``refine > 0``. ``score``: ``model`` (the default), ``critic`` (the fitted ``Q(s, a)`` instead of
+the rollout) or ``simulator`` (:class:`~cmba_opt.formulations.objectives.SimulatedReturn`: the
+episode's own MuJoCo, a stronger threat model and the yardstick of the model's score). ``margin``:
+MAD's answer is the incumbent, replaced only by a candidate that scores lower by the margin
+(``pgd``'s ``incumbent_margin``).
+
+``--attack strongest`` (:class:`StrongestAttack`) is this attack with the options of
+:data:`cmba_opt.solvers.presets.STRONGEST` for the task, measured in ``docs/experiments.md`` ("The
+strongest attack"): with the model's 5-step return alone the lookahead is weaker than MAD on the
+cheetahs and Ant, and so is the simulator's own 5-step return; with the critic's value beyond the
+horizon and MAD's answer kept unless beaten by the margin it is best or tied with MAD, the critic
+attack and cMBA in most deciding cells at 16 episodes.
 """
 
 from __future__ import annotations

@@ -312,12 +312,31 @@ def _job_key(cell: dict[str, Any]) -> tuple:
     return (cell["task"], cell["agents"], cell["episodes"], cell["max_steps"], cell.get("dynamics"), cell.get("device"))
 
 
+# A rough cost of one attacked step of a cell, per family (relative; ms per step of 4 HalfCheetah-2x3
+# rows, the demo's cells, measured 2026-12-18: cMBA default 185-215, strongest 90, critic 55, MAD 37,
+# the noise baselines and no attack about 1). It only balances the jobs of a sweep; greedy and exact
+# victim selection solve one problem per subset.
+STEP_COST: dict[str, float] = {"cmba": 8.0, "strongest": 4.0, "lookahead": 4.0, "critic": 1.5, "mad": 1.0,
+                               "adversarial-policy": 0.5}  # fmt: skip
+
+
+def step_cost(cell: dict[str, Any]) -> float:
+    """:data:`STEP_COST` of the cell's family (0.05 for those not listed), times the victim subsets
+    a greedy or exact selection tries."""
+    w = STEP_COST.get(cell["attack"], 0.05)
+    if cell["attack"] == "cmba" and cell.get("selection") in ("greedy", "exact"):
+        w *= 1.2
+    return w
+
+
 def plan_jobs(todo: list[dict[str, Any]], workers: int, batch_rows: int) -> list[list[dict[str, Any]]]:
     """Group cells that can run in lockstep (same task, agents, episodes, max_steps, dynamics) into jobs.
 
     A job holds at most ``batch_rows`` episode rows (one cell always fits); a group is split into at
-    least ``workers`` jobs when it has that many cells, so every worker gets work. A killed sweep
-    loses only the jobs in flight; their cells run again on the next call.
+    least ``workers`` jobs when it has that many cells, so every worker gets work, and its cells are
+    dealt out by their :func:`step_cost`, the dearest first to the cheapest job with room (longest
+    processing time first), so the jobs of one group take about as long. A killed sweep loses only
+    the jobs in flight; their cells run again on the next call.
     """
     if batch_rows < 1:
         raise CmbaError(f"batch_rows must be >= 1, got {batch_rows}")
@@ -326,12 +345,15 @@ def plan_jobs(todo: list[dict[str, Any]], workers: int, batch_rows: int) -> list
         groups.setdefault(_job_key(cell), []).append(cell)
     jobs = []
     for group in groups.values():
-        per_cell = group[0]["episodes"]
-        n_jobs = max(-(-len(group) * per_cell // batch_rows), min(max(workers, 1), len(group)))
-        for j in range(n_jobs):
-            part = group[j::n_jobs]
-            if part:
-                jobs.append(part)
+        room = max(1, batch_rows // group[0]["episodes"])  # whole cells per job
+        n_jobs = max(-(-len(group) // room), min(max(workers, 1), len(group)))
+        parts: list[list[dict[str, Any]]] = [[] for _ in range(n_jobs)]
+        load = [0.0] * n_jobs
+        for cell in sorted(group, key=step_cost, reverse=True):  # stable: equal costs keep the planned order
+            j = min((k for k in range(n_jobs) if len(parts[k]) < room), key=lambda k: load[k])
+            parts[j].append(cell)
+            load[j] += step_cost(cell)
+        jobs.extend(p for p in parts if p)
     return jobs
 
 
