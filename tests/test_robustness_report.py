@@ -76,7 +76,9 @@ def test_report_fits_a_dynamics_model_where_the_zoo_has_none(tmp_path):
 
 
 @pytest.mark.parametrize("bad,match", [(["--eps", "a,b"], "not a comma-separated list"),
-                                       (["--episodes", "0"], "--episodes >= 1")])  # fmt: skip
+                                       (["--episodes", "0"], "--episodes >= 1"),
+                                       (["--critic-steps", "0"], "--critic-steps must be >= 1"),
+                                       (["--critic", "no/such/critic"], "no/such/critic.safetensors does not exist")])  # fmt: skip
 def test_report_bad_input(capsys, tmp_path, bad, match):
     rc = main(["report", "--task", "HalfCheetah-2x3", "--out", str(tmp_path), *bad])
     err = capsys.readouterr().err.strip().splitlines()

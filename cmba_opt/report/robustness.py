@@ -347,6 +347,9 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     out.mkdir(parents=True, exist_ok=True)
     eps = sorted(float(e) for e in (eps or [0.05, 0.1, 0.2]))
     target = report_target(task, target)
+    if critic != "zoo" and not Path(critic).with_suffix(".safetensors").exists():  # before any team or model is made
+        raise CmbaError(f"--critic {critic!r}: {Path(critic).with_suffix('.safetensors')} does not exist (give zoo, or "
+                        "the --out PATH of `cmba fit-critic`)")  # fmt: skip
     agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress, device)
     dyn_spec, how_dyn = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress, device)
     critic_spec, how_critic = prepare_critic(task, agents_spec, critic, out, critic_steps, critic_episodes, progress)
