@@ -379,9 +379,10 @@ def family_verdicts(cell: dict[str, dict[str, Any] | None], row: dict[str, Any],
         families[a]["lowest_mean"] += a == low
         row[f"{a} best or tied"] = not beaten
         if a != "MAD" and "MAD" in have:
-            below = paired_difference_ci(r["returns"], have["MAD"]["returns"])[2] < 0
-            families[a]["below_mad"] += below
-            row[f"{a} below MAD"] = below
+            d, lo, hi = paired_difference_ci(r["returns"], have["MAD"]["returns"])
+            families[a]["below_mad"] += hi < 0
+            row[f"{a} below MAD"] = hi < 0
+            row[f"{a} - MAD"], row[f"{a} - MAD low"], row[f"{a} - MAD high"] = d, lo, hi
 
 
 def _suite_cost(cost: dict[str, dict[str, list[float]]], episodes: list[int]) -> str:
