@@ -89,11 +89,7 @@ def test_the_shipped_store_holds_every_cell_of_the_reports_under_todays_hashes(n
     finally:
         store.close()
     want = spec(name, **kw)
-    # cells still being computed, over sessions (docs/experiments.md lists those stored): the ones
-    # stored are checked below like every other; the count waits for the last of them
-    in_progress = {"attack-suite": {"strongest"}}.get(name, set())
-    planned = [c for c in cells(want) if c["attack"] not in in_progress]
-    assert len([r for r in got if r["attack"] not in in_progress]) == len(planned)
+    assert len(got) == len(cells(want))
     assert all(len(r["returns"]) == want["sweep"]["episodes"] for r in got)
     # every figure the docs quote comes from cells of the current code (a family's version is bumped by
     # any change that moves its numbers: then this fails until the quoted cells are recomputed)
