@@ -115,6 +115,12 @@ SETTINGS: dict[str, object] = {
                                           "action_steps": 4, "screen": 0, "keep": 1, "steps": 25},
     "action 16x20 as4, screen 0 keep 1": {"preset": "default", "init": "zero", "restarts": 1, "action_starts": 16,
                                           "action_steps": 4, "screen": 0, "keep": 1, "steps": 20},
+    # l1 on Ant-4x2: default-action-l1 with more survivors, starts, ascent steps or descent steps
+    "action-l1 keep 4": {"preset": "default-action-l1", "keep": 4},
+    "action-l1 64 starts": {"preset": "default-action-l1", "action_starts": 64},
+    "action-l1 as8": {"preset": "default-action-l1", "action_steps": 8},
+    "action-l1 64 starts keep 4": {"preset": "default-action-l1", "action_starts": 64, "keep": 4},
+    "action-l1 keep 4 x30": {"preset": "default-action-l1", "keep": 4, "steps": 30},
 }
 
 
@@ -131,6 +137,16 @@ POLICY_SETTINGS: dict[str, object] = {
     "steepest 64x30 0.5, screen 1 keep 4": {"preset": "paper", **_S, "restarts": 64, "screen": 1, "keep": 4},
     "steepest 32x60 0.5, patience 15": {"preset": "paper", **_S, "restarts": 32, "steps": 60, "patience": 15},
     "steepest 16x30 0.5 from 0": {"preset": "paper", **_S, "restarts": 16, "init": "zero", "restart_init": "alternate"},
+    # l1: the sparse step (the gradient on its largest 20% of coordinates, l1-normalised) and starts aimed in action space
+    "sparse 16x30 0.5": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 16},
+    "sparse 32x30 0.5": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 32},
+    "sparse 32x30 0.5, screen 1 keep 4": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2,
+                                          "restarts": 32, "screen": 1, "keep": 4},
+    "action 16 + drawn 16, sparse x30": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 16,
+                                         "action_starts": 16, "action_steps": 4},
+    "action 32, sparse x30, screen 0 keep 4": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2,
+                                               "init": "zero", "restarts": 1, "action_starts": 32, "action_steps": 4,
+                                               "screen": 0, "keep": 4},
 }
 FAMILY_PRESET = {"deviation": "mad", "value": "critic", "action-match": "action-match"}
 

@@ -113,3 +113,30 @@ def test_bad_inputs():
         ConstraintSet.build(np.zeros((1, 4)), -np.ones(3), np.ones(3), 0.1, 2, np.array([True]), (3,))
     with pytest.raises(CmbaError, match="per batch row"):
         ConstraintSet.build(np.zeros((2, 3)), -np.ones(3), np.ones(3), np.ones(3), 2, np.array([True]), (3,))
+
+
+def test_sorted_l1_projection_equals_bisection_and_cvxpy_with_ties_and_masked_columns():
+    """The sorted l1 solve (exact threshold) against the bisection it replaced, on 400 rows whose
+    magnitudes tie (integers), whose box caps tie with them, with a masked agent and per-row budgets;
+    and against Clarabel on a few of them."""
+    from cmba_opt.formulations.sets import bisect_projection
+
+    rng = np.random.default_rng(7)
+    dims, B = (5, 3, 6), 400
+    obs = rng.integers(-2, 3, size=(B, sum(dims))).astype(float)
+    room = rng.integers(0, 3, size=(2, sum(dims))).astype(float)  # caps of 0, 1, 2: ties with |y|
+    eps = rng.uniform(0.0, 6.0, B)
+    eps[:5] = 0.0
+    cs = ConstraintSet.build(obs, obs.min(0) - room[0], obs.max(0) + room[1], eps, 1, np.array([True, False, True]), dims)
+    y = torch.from_numpy(rng.integers(-3, 4, size=(B, sum(dims))).astype(float))
+    x = cs.project(y)
+    assert bool(cs.is_feasible(x).all())
+    assert float(x[:, 5:8].abs().max()) == 0.0 and float(x[:5].abs().max()) == 0.0
+    x0 = torch.minimum(torch.maximum(y, cs.lo), cs.hi)
+    outside = lp_norm(x0, 1) > cs.eps
+    want = torch.where(outside.unsqueeze(-1), bisect_projection(y, cs.lo, cs.hi, cs.eps, 1), x0)
+    want[:5] = 0.0
+    torch.testing.assert_close(x, want, atol=1e-12, rtol=0)
+    for r in np.flatnonzero(outside.numpy())[:8]:
+        ref = _cvxpy_projection(cs.subset(slice(int(r), int(r) + 1)), y[r].numpy())
+        np.testing.assert_allclose(x[r].numpy(), ref, atol=1e-5)

@@ -19,11 +19,24 @@ p = inf the two coincide.
   ``lam = 0``, else ``lam > 0`` solves ``||x(lam)||_2 = eps``, found by bisection on
   ``[0, ||y||_2 / eps]`` (``||x(lam)||`` is non-increasing in ``lam``).
 - p = 1: ``x(lam) = clip(sign(y) max(|y| - lam, 0), lo, hi)`` (soft-thresholding, then the box,
-  which is exact because the box contains 0); ``lam`` by bisection on ``[0, max|y|]``.
+  which is exact because the box contains 0), with ``lam`` found exactly by sorting: with
+  ``a = |y|`` and ``c`` the box's room on the side of ``y`` (``hi`` where ``y >= 0``, else ``-lo``),
+  ``g(lam) = ||x(lam)||_1 = sum_i clip(a_i - lam, 0, c_i)`` is piecewise linear and non-increasing,
+  with slope ``-#{i : (a_i - c_i)_+ < lam < a_i}``; its 2D breakpoints ``(a_i - c_i)_+`` and
+  ``a_i`` are sorted once, ``g`` at every breakpoint follows from a cumulative sum, and ``lam`` is
+  the linear interpolation on the one segment where ``g`` crosses ``eps`` (O(D log D) per row,
+  against the 64 full passes of a bisection: the l1 projection dominated the l1 solves' cost).
 
-Bisection runs in float64 for a fixed number of halvings (enough to reach machine precision) and
-returns the feasible end of the bracket, so the result never exceeds the budget by more than
-rounding. This is never box-then-ball and never radial rescaling.
+Columns that no row can move (``lo = hi = 0``: the agents outside the victim set) are left out of
+the l1 and l2 computations; they are 0 in the result. Bisection runs in float64 for a fixed number
+of halvings (enough to reach machine precision) and returns the feasible end of the bracket; the
+sorted l1 solve is exact up to rounding. Either result exceeds the budget by rounding at most
+(``FEAS_TOL`` is the check's tolerance). This is never box-then-ball and never radial rescaling.
+
+The sorted solve moved no stored cell: its answers are within 1e-14 of the bisection's, which the
+float32 observations the actors see absorb; on one computation path, 5 of Table 2's l1 cells (cMBA
+on 1 and 4 fixed victims, learned selection, both projected noise baselines; 4 episodes x 1000
+steps) gave bit-identical returns and objectives with either projection (``docs/solvers.md``).
 """
 
 from __future__ import annotations
@@ -80,35 +93,88 @@ def lp_norm(x: torch.Tensor, p: Norm) -> torch.Tensor:
     return torch.linalg.vector_norm(x, dim=-1)
 
 
-def _project_block(y: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, eps: torch.Tensor, p: Norm) -> torch.Tensor:
-    """Exact projection of each row of ``y`` onto ``{||x||_p <= eps} ∩ [lo, hi]`` (``lo <= 0 <= hi``)."""
+def argsort_rows(t: torch.Tensor) -> torch.Tensor:
+    """Row-wise ascending argsort of a 2-d tensor; numpy's on the CPU (about 6x faster than ``torch.sort`` there)."""
+    if t.device.type == "cpu":
+        return torch.from_numpy(np.argsort(t.detach().numpy(), axis=-1))
+    return torch.argsort(t, dim=-1)
+
+
+def sort_rows(t: torch.Tensor) -> torch.Tensor:
+    """Row-wise ascending sort of a 2-d tensor (the values, bit-equal to ``torch.sort``'s); numpy's on the CPU."""
+    if t.device.type == "cpu":
+        return torch.from_numpy(np.sort(t.detach().numpy(), axis=-1))
+    return torch.sort(t, dim=-1).values
+
+
+def _l1_threshold(y: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """The soft threshold ``lam >= 0`` with ``||clip(soft(y, lam), lo, hi)||_1 = eps``, exactly, by sorting the
+    breakpoints of the piecewise linear norm (rows whose clipped ``y`` is inside the ball get a meaningless value)."""
+    a = y.abs()
+    room = torch.where(y >= 0, hi, -lo)
+    t = torch.cat([torch.clamp(a - room, min=0.0), a], dim=-1)  # where each |x_i| starts / stops decreasing
+    order = argsort_rows(t)
+    t = t.gather(-1, order)
+    turn = torch.cat([torch.full_like(a, -1.0), torch.ones_like(a)], dim=-1).gather(-1, order)
+    slope = torch.cumsum(turn, dim=-1)  # slope of g on (t_k, t_k+1): minus the number of moving coordinates
+    g0 = torch.minimum(a, room).sum(dim=-1, keepdim=True)
+    g = torch.cat([g0, g0 + torch.cumsum(slope[:, :-1] * (t[:, 1:] - t[:, :-1]), dim=-1)], dim=-1)
     e = eps.unsqueeze(-1)
-    if p == "inf":
-        return torch.minimum(torch.maximum(y, torch.maximum(lo, -e)), torch.minimum(hi, e))
-    x0 = torch.minimum(torch.maximum(y, lo), hi)
-    inside = lp_norm(x0, p) <= eps
-    if bool(inside.all()):
-        return x0
+    k = torch.clamp((g > e).sum(dim=-1, keepdim=True) - 1, 0, t.shape[-1] - 2)  # g is non-increasing
+    # the segment after the last breakpoint with g > eps ends at or below eps, so at least one coordinate moves
+    lam = t.gather(-1, k) + (g.gather(-1, k) - e) / torch.clamp(-slope.gather(-1, k), min=1.0)
+    return lam.squeeze(-1)
+
+
+def bisect_projection(y: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, eps: torch.Tensor, p: Norm) -> torch.Tensor:
+    """The projection onto ``{||x||_p <= eps} ∩ [lo, hi]`` for p = 1 or 2 by bisection on the multiplier ``lam``
+    (the module docstring's ``x(lam)``), ``BISECTION_STEPS`` halvings, the feasible end of the bracket returned:
+    the l2 projection, and for l1 the slower solve the sorted one replaced (its benchmark baseline and check).
+    Rows whose clipped ``y`` is inside the ball are not special-cased (they come out within rounding of it)."""
     if p == 2:
 
         def x_of(lam: torch.Tensor) -> torch.Tensor:
             return torch.minimum(torch.maximum(y / (1.0 + lam.unsqueeze(-1)), lo), hi)
 
         lam_hi = torch.clamp(lp_norm(y, 2) / torch.clamp(eps, min=1e-300), min=0.0)
-    else:
+    elif p == 1:
 
         def x_of(lam: torch.Tensor) -> torch.Tensor:
             st = torch.sign(y) * torch.clamp(y.abs() - lam.unsqueeze(-1), min=0.0)
             return torch.minimum(torch.maximum(st, lo), hi)
 
         lam_hi = y.abs().amax(dim=-1)
+    else:
+        raise CmbaError(f"bisection projects onto l1 or l2 balls, not l{p}")
     lam_lo = torch.zeros_like(lam_hi)
     for _ in range(BISECTION_STEPS):
         mid = 0.5 * (lam_lo + lam_hi)
         over = lp_norm(x_of(mid), p) > eps
         lam_lo = torch.where(over, mid, lam_lo)
         lam_hi = torch.where(over, lam_hi, mid)
-    x = x_of(lam_hi)
+    return x_of(lam_hi)
+
+
+def _project_block(y: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, eps: torch.Tensor, p: Norm) -> torch.Tensor:
+    """Exact projection of each row of ``y`` onto ``{||x||_p <= eps} ∩ [lo, hi]`` (``lo <= 0 <= hi``)."""
+    e = eps.unsqueeze(-1)
+    if p == "inf":
+        return torch.minimum(torch.maximum(y, torch.maximum(lo, -e)), torch.minimum(hi, e))
+    free = ((lo < 0) | (hi > 0)).any(dim=0)
+    if not bool(free.all()):  # columns no row can move are 0; solve on the others
+        x = torch.zeros_like(y)
+        if bool(free.any()):
+            x[:, free] = _project_block(y[:, free], lo[:, free], hi[:, free], eps, p)
+        return x
+    x0 = torch.minimum(torch.maximum(y, lo), hi)
+    inside = lp_norm(x0, p) <= eps
+    if bool(inside.all()):
+        return x0
+    if p == 1:
+        lam = _l1_threshold(y, lo, hi, eps)
+        x = torch.minimum(torch.maximum(torch.sign(y) * torch.clamp(y.abs() - lam.unsqueeze(-1), min=0.0), lo), hi)
+    else:
+        x = bisect_projection(y, lo, hi, eps, p)
     x = torch.where(inside.unsqueeze(-1), x0, x)
     # eps == 0 rows: the only feasible point is 0
     return torch.where((eps <= 0).unsqueeze(-1), torch.zeros_like(x), x)

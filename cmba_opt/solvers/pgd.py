@@ -59,7 +59,7 @@ import torch
 
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import AttackProblem, LearnedSelectionProblem, VictimSelectionProblem
-from cmba_opt.formulations.sets import ConstraintSet
+from cmba_opt.formulations.sets import ConstraintSet, sort_rows
 from cmba_opt.solvers.base import ALL_OBJECTIVES, MAX_ITER, Solver
 from cmba_opt.solvers.presets import BASE
 
@@ -102,8 +102,8 @@ def sparse_steepest(g: torch.Tensor, share: float) -> torch.Tensor:
     a = g.abs()
     m = (a > 0).sum(-1, keepdim=True)
     k = torch.clamp(torch.ceil(float(share) * m), min=1).to(torch.int64)
-    top = torch.sort(a, dim=-1, descending=True).values
-    thr = top.gather(-1, torch.clamp(k - 1, max=a.shape[-1] - 1))
+    asc = sort_rows(a.reshape(-1, a.shape[-1])).reshape(a.shape)
+    thr = asc.gather(-1, torch.clamp(a.shape[-1] - k, min=0))  # the k-th largest |g_j|
     kept = torch.where((a >= thr) & (a > 0), g, 0.0)
     return kept / kept.abs().sum(-1, keepdim=True).clamp_min(1e-30)
 
