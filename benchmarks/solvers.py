@@ -121,13 +121,21 @@ SETTINGS: dict[str, object] = {
     "action-l1 as8": {"preset": "default-action-l1", "action_steps": 8},
     "action-l1 64 starts keep 4": {"preset": "default-action-l1", "action_starts": 64, "keep": 4},
     "action-l1 keep 4 x30": {"preset": "default-action-l1", "keep": 4, "steps": 30},
+    "action-l1 share 0.1": {"preset": "default-action-l1", "sparse_share": 0.1},
+    "action-l1 share 0.4": {"preset": "default-action-l1", "sparse_share": 0.4},
+    "action-l1 step 0.25": {"preset": "default-action-l1", "step": 0.25},
+    "action-l1 step 1": {"preset": "default-action-l1", "step": 1.0},
+    "action-l1 keep 4 as8": {"preset": "default-action-l1", "keep": 4, "action_steps": 8},
+    "action-l1 + drawn 16": {"preset": "default-action-l1", "init": "sign", "restarts": 16, "restart_init": "mixed"},
 }
 
 
 # the policy objectives' frontier (``--objective deviation|value|action-match``): steepest (sign for
 # linf) steps, cosine-decayed, ties keep dx = 0; the families' presets first
+# (``step_abs = None``: the step is ``step * eps``; until 2026-12-21 these rows inherited the paper preset's
+# absolute ``step_abs = 0.5``, so the tables of docs/solvers.md measured before then ran absolute steps of 0.5)
 _S = {"update": "steepest", "schedule": "cosine", "prefer_zero": True, "init": "sign", "restart_init": "mixed",
-      "step": 0.5, "steps": 30, "screen": None, "keep": 1, "patience": 0}  # fmt: skip
+      "step": 0.5, "step_abs": None, "steps": 30, "screen": None, "keep": 1, "patience": 0}  # fmt: skip
 POLICY_SETTINGS: dict[str, object] = {
     "family preset": None,  # mad, critic or action-match
     "search-32x30 (preset)": "search-32x30",
@@ -136,6 +144,10 @@ POLICY_SETTINGS: dict[str, object] = {
     "steepest 32x30 0.5, screen 1 keep 4": {"preset": "paper", **_S, "restarts": 32, "screen": 1, "keep": 4},
     "steepest 64x30 0.5, screen 1 keep 4": {"preset": "paper", **_S, "restarts": 64, "screen": 1, "keep": 4},
     "steepest 32x60 0.5, patience 15": {"preset": "paper", **_S, "restarts": 32, "steps": 60, "patience": 15},
+    "steepest 64x30 0.5": {"preset": "paper", **_S, "restarts": 64},
+    "steepest 96x20 0.5": {"preset": "paper", **_S, "restarts": 96, "steps": 20},
+    "steepest 128x15 0.5": {"preset": "paper", **_S, "restarts": 128, "steps": 15},
+    "steepest 64x15 0.5": {"preset": "paper", **_S, "restarts": 64, "steps": 15},
     "steepest 16x30 0.5 from 0": {"preset": "paper", **_S, "restarts": 16, "init": "zero", "restart_init": "alternate"},
     # l1: the sparse step (the gradient on its largest 20% of coordinates, l1-normalised) and starts aimed in action space
     "sparse 16x30 0.5": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 16},
@@ -144,6 +156,22 @@ POLICY_SETTINGS: dict[str, object] = {
                                           "restarts": 32, "screen": 1, "keep": 4},
     "action 16 + drawn 16, sparse x30": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 16,
                                          "action_starts": 16, "action_steps": 4},
+    "action 16 + drawn 16, sparse x20": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 16,
+                                         "action_starts": 16, "action_steps": 4, "steps": 20},
+    "action 8 + drawn 16, sparse x30": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 16,
+                                        "action_starts": 8, "action_steps": 4},
+    "action 16 + drawn 8, sparse x30": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 8,
+                                        "action_starts": 16, "action_steps": 4},
+    "action 8 + drawn 8, sparse x30": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 8,
+                                       "action_starts": 8, "action_steps": 4},
+    "action 8 + drawn 16, sparse x20": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2, "restarts": 16,
+                                        "action_starts": 8, "action_steps": 4, "steps": 20},
+    "action 8 + drawn 8, sparse x30, 1/3 eps": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2,
+                                                "restarts": 8, "action_starts": 8, "action_steps": 4,
+                                                "step_abs": None, "step": 1 / 3},
+    "action 8 + drawn 16, sparse x30, 1/3 eps": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2,
+                                                 "restarts": 16, "action_starts": 8, "action_steps": 4,
+                                                 "step_abs": None, "step": 1 / 3},
     "action 32, sparse x30, screen 0 keep 4": {"preset": "paper", **_S, "update": "sparse", "sparse_share": 0.2,
                                                "init": "zero", "restarts": 1, "action_starts": 32, "action_steps": 4,
                                                "screen": 0, "keep": 4},

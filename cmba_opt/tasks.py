@@ -369,23 +369,29 @@ class Simulator:
         o = self.raw._get_obs()
         return np.concatenate([np.asarray(o[x], dtype=np.float64) for x in self.task.agents])
 
-    def rollout(self, first: np.ndarray, policy, steps: int) -> tuple[float, bool]:
+    def rollout(self, first: np.ndarray, policy, steps: int, *, gamma: float = 1.0,
+                tail: bool = False) -> tuple[float, bool] | tuple[float, bool, np.ndarray | None, np.ndarray]:  # fmt: skip
         """``(return, ended)`` of ``steps`` steps from the current state: the joint action ``first``
-        ``(A,)``, then ``policy(obs (D,), k) -> (A,)``; the simulation is restored afterwards."""
+        ``(A,)``, then ``policy(obs (D,), k) -> (A,)``, the ``k``-th reward discounted by ``gamma^k``;
+        the simulation is restored afterwards. With ``tail`` also the global state after the last
+        step (``None`` if the episode ended) and the policy's next joint action there, for a value
+        of what lies beyond."""
         import mujoco
 
         m, d = self.base.model, self.base.data
         mujoco.mj_copyData(self._saved, m, d)
-        total, ended, a = 0.0, False, np.asarray(first, dtype=np.float64)
+        total, ended, a, last = 0.0, False, np.asarray(first, dtype=np.float64), None
         try:
             for k in range(steps):
                 _, r, term, _, _ = self.base.step(self._joint(a).astype(np.float32))
-                total += float(r)
+                total += float(gamma) ** k * float(r)
                 if term:
                     ended = True
                     break
-                if k + 1 < steps:
+                if k + 1 < steps or tail:
                     a = np.asarray(policy(self._obs(), k + 1), dtype=np.float64)
+            if tail and not ended:
+                last = np.asarray(self.env.state(), dtype=np.float64)
         finally:
             mujoco.mj_copyData(d, m, self._saved)
-        return total, ended
+        return (total, ended, last, a) if tail else (total, ended)

@@ -48,7 +48,8 @@ class _LookingNoAttack(NoAttack):
     def perturb(self, obs, state, rng, *, episodes=None):
         for j, k in enumerate(episodes):
             a = self.team.act_numpy(obs[j : j + 1].astype(np.float32))[0]
-            self.sims[k].rollout(np.clip(a + 0.5, -1, 1), lambda o, i: self.team.act_numpy(o[None].astype(np.float32))[0], 4)
+            self.sims[k].rollout(np.clip(a + 0.5, -1, 1), lambda o, i: self.team.act_numpy(o[None].astype(np.float32))[0], 4,
+                                 gamma=0.9, tail=bool(self.rollouts % 2))  # fmt: skip
             self.rollouts += 1
         return super().perturb(obs, state, rng, episodes=episodes)
 
@@ -63,6 +64,37 @@ def test_simulator_rollouts_leave_the_episode_bit_identical(name):
     assert looking.rollouts > 60
     np.testing.assert_array_equal(seen.returns, clean.returns)
     np.testing.assert_array_equal(seen.traces["state"], clean.traces["state"])
+
+
+def test_a_simulator_rollout_is_what_the_episode_then_does():
+    """The rollout's discounted return, final global state and next action (``tail``: what a terminal
+    critic is evaluated at) are those of really stepping the environment with the same policy."""
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    env = task.make_env()
+    obs, _ = env.reset(seed=3)
+    sim = Simulator(task, env)
+
+    def policy(o, k):
+        return team.act_numpy(o[None].astype(np.float32))[0].astype(np.float64)
+
+    def stacked(o):
+        return np.concatenate([np.asarray(o[x], dtype=np.float64) for x in task.agents])
+
+    first = np.clip(policy(stacked(obs), 0) + 0.3, -1, 1)
+    ret, ended, last, nxt = sim.rollout(first, policy, 3, gamma=0.9, tail=True)
+    assert sim.rollout(first, policy, 3, gamma=0.9) == (ret, ended)
+    a, total = first, 0.0
+    for k in range(3):
+        obs, r, term, _, _ = env.step({x: a[sl].astype(np.float32) for x, sl in zip(task.agents, task.act_slices)})
+        total += 0.9**k * float(r[task.agents[0]])
+        assert not any(term.values())
+        a = policy(stacked(obs), k + 1)
+    assert not ended
+    np.testing.assert_allclose(ret, total, rtol=1e-6)  # the multi-agent wrapper hands out float32 rewards
+    np.testing.assert_array_equal(last, np.asarray(env.state(), dtype=np.float64))
+    np.testing.assert_array_equal(nxt, a)
+    env.close()
 
 
 def test_stage_two_keeps_the_best_scored_candidate():

@@ -112,6 +112,40 @@ def test_l1_budgets_get_the_l1_default_and_it_beats_adam_there():
     assert gain["default-action-l1"] > 1.1 * gain["default-l1"], gain  # 1.23x on these 32 states
 
 
+def test_the_model_free_families_get_their_l1_presets_and_they_find_more_there():
+    """Under an l1 budget MAD, the critic attack and Lin et al.'s attack run ``mad-l1``, ``critic-l1`` and
+    ``action-match-l1`` (the attack, its sweep cell, ``cmba gap``'s resolution); linf keeps the stored
+    cells' searches. On 32 real Ant-4x2 states at Table 2's eps 2, each finds clearly more of its own
+    objective than the linf search it replaces (measured over seeds 0-2: MAD 1.10-1.17x, the critic
+    1.03-1.13x; Lin et al.'s 1.56-1.98x over seeds 0-1)."""
+    from cmba_opt.agents.adversary import load_adversary
+    from cmba_opt.agents.critic import load_critic
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.experiments.gap import sample_states
+    from cmba_opt.experiments.sweep import cells
+    from cmba_opt.solvers.presets import MAD_L1
+
+    task = get_task("Ant-4x2")
+    team = load_agents("zoo", task)
+    models = {"mad": {}, "critic": {"critic": load_critic("zoo", task)},
+              "adversarial-policy": {"adversary": load_adversary("zoo", task, agent=0)}}
+    legacy = {"mad": "mad-8x30", "critic": "critic-8x30", "adversarial-policy": "action-match-30"}
+    want = {"mad": ("mad-l1", "mad", 1.05), "critic": ("critic-l1", "critic", 1.05),
+            "adversarial-policy": ("action-match-l1", "action-match", 1.3)}  # fmt: skip
+    spec = {"grid": [{"tasks": ["Ant-4x2"], "attacks": ["mad"], "norms": [1, "inf"], "eps": [2.0]}]}
+    assert {c["norm"]: c.get("attack_defaults") for c in cells(spec)} == {"1": MAD_L1, "inf": None}
+    assert resolve_preset("critic", 1, "Ant-4x2") == "critic-l1" and resolve_preset("mad-8x30", 1) == "mad-8x30"
+    obs, st = sample_states(task, team, 32, seed=0, episodes=2)
+    for fam, (l1, linf, ratio) in want.items():
+        assert make_attack(fam, task, eps=0.1, team=team, **models[fam]).preset == linf
+        gain = {}
+        for opts in (None, legacy[fam]):
+            att = make_attack(fam, task, eps=2.0, norm=1, team=team, attack_options=opts, **models[fam])
+            prob = att.problem(obs, st)
+            gain[att.preset] = float((prob.clean_value() - get_solver("pgd").solve(prob, **att.options).objective).sum())
+        assert gain[l1] > ratio * gain[legacy[fam]] > 0, (fam, gain)
+
+
 @pytest.mark.parametrize("victims", [None, (0, 2)])
 def test_action_starts_are_feasible_and_push_the_victims_action_along_their_direction(fixture, victims):
     """The starts of ``action_starts`` (Ant-4x2's default) lie in the set, and each moves the joint

@@ -10,7 +10,8 @@ actions step (2) is, per batch row,
     min_{dx in C}  d(dx) = || pi_i(o_i + dx_i) - a* ||_2^2        (C = C_t^p: Lp ball ∩ box ∩ victim mask)
 
 problem (1)/(2) with the objective :class:`~cmba_opt.formulations.objectives.ActionMatch`, solved
-by the ``pgd`` backend under the ``action-match`` preset (:mod:`cmba_opt.solvers.presets`):
+by the ``pgd`` backend under the ``action-match`` preset
+(``action-match-l1`` under an l1 budget; :mod:`cmba_opt.solvers.presets`):
 
     y_0 = 0,     y_{k+1} = proj_C(y_k - 0.2 eps * D(grad d(y_k))),     k < 30,
 

@@ -8,7 +8,8 @@ with a critic ``Q(s, a)`` of the joint action (here the fitted Q-function of the
     min_{dx in C}  Q(s, pi(o + dx))          (C = C_t^p of the victims; the others act on o)
 
 This is problem (1)/(2) with the objective :class:`~cmba_opt.formulations.objectives.TeamValue`,
-solved by the ``pgd`` backend under the ``critic`` preset (:mod:`cmba_opt.solvers.presets`): 8
+solved by the ``pgd`` backend under the ``critic`` preset
+(``critic-l1`` under an l1 budget; :mod:`cmba_opt.solvers.presets`): 8
 starts (``dx = 0``, then uniform points and vertices alternating, drawn from the cell's generator) x
 30 projected steepest steps (``sign`` for linf, as their gradient attack), ``alpha = 0.2 eps``
 decayed by a cosine, the best iterate kept and never worse than ``dx = 0``. Unlike cMBA it needs no

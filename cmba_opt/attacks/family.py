@@ -55,7 +55,7 @@ class ObjectiveAttack(Attack):
         self.solver.check_objective(self.objectives, f" (the {self.name} attack's objective)")
         self.solver_name = solver
         if solver == "pgd":
-            self.preset, self.options = family_options(options, self.default_preset, self.name)
+            self.preset, self.options = family_options(options, self.default_preset, self.name, self.norm, task.name)
             check_options(self.options, self.name)
         else:
             if options:
@@ -72,8 +72,9 @@ class ObjectiveAttack(Attack):
 
         c = super().cell_config(cell)
         opts = c.pop("attack_options", None)
-        check_options(family_options(opts, cls.default_preset, cls.name)[1], cls.name)  # refused when planned
-        name, rest = family_preset(opts, cls.default_preset)
+        norm, task = c.get("norm", "inf"), c.get("task")
+        check_options(family_options(opts, cls.default_preset, cls.name, norm, task)[1], cls.name)  # refused when planned
+        name, rest = family_preset(opts, cls.default_preset, norm, task)
         if PRESETS[name] != PRESETS[cls.legacy_preset]:
             c["attack_defaults"] = PRESETS[name]
         if rest:

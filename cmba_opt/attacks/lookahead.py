@@ -64,7 +64,7 @@ from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.formulations.reward import TaskReward
 from cmba_opt.solvers import get_solver
 from cmba_opt.solvers.pgd import check_options, draw_starts
-from cmba_opt.solvers.presets import BASE, PRESETS, strongest_options
+from cmba_opt.solvers.presets import BASE, PRESETS, resolve_preset, strongest_options
 from cmba_opt.tasks import TaskSpec
 
 # the lookahead's own settings; the search settings of its stages are pgd presets
@@ -79,7 +79,7 @@ DEFAULTS: dict[str, Any] = {
     "refine": 0,  # pgd steps on the predicted return from the candidates
     "sharpness": 50.0,  # of the soft healthy indicator
     "score": "model",  # "model": f_d and the task's reward; "critic": Q(s, a); "simulator": the episode's own MuJoCo
-    "terminal": False,  # the model's score adds the critic's value of the last predicted state (discounted)
+    "terminal": False,  # the model's (or simulator's) score adds the critic's value of the last state (discounted)
     "margin": 0.0,  # keep MAD's answer unless another candidate scores lower by more than this
     "critic_candidate": False,  # the critic attack's answer is a candidate too (True: the critic preset; or a preset name)
     "screen_vertices": 0,  # match only this many vertices per row, those of the lowest Q(s, a) (0: every vertex)
@@ -101,8 +101,8 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
             raise CmbaError(f"lookahead option {key} must be an integer >= {1 if key == 'horizon' else 0}, got {v!r}")
     if o["score"] not in ("model", "critic", "simulator"):
         raise CmbaError(f"lookahead option score must be 'model', 'critic' or 'simulator', got {o['score']!r}")
-    if o["terminal"] and o["score"] != "model":
-        raise CmbaError("lookahead option terminal (the critic beyond the horizon) goes with score='model'")
+    if o["terminal"] and o["score"] == "critic":
+        raise CmbaError("lookahead option terminal (the critic beyond the horizon) goes with score='model' or 'simulator'")
     if o["score"] == "simulator" and o["refine"]:
         raise CmbaError("the simulator score has no gradient: give refine=0 with score='simulator'")
     c = o["critic_candidate"]
@@ -159,11 +159,15 @@ class LookaheadAttack(Attack):
         self.critic = None if critic is None else critic.to(module_device(team))
         self.victims = task.check_victims(victims)
         self.solver = get_solver("pgd")
-        self.mad = {**BASE, **PRESETS[self.opts["mad"]]} if self.opts["mad"] else None
+
+        def preset(name: str) -> dict[str, Any]:  # a family's default means its l1 preset under l1 (mad -> mad-l1)
+            return {**BASE, **PRESETS[resolve_preset(name, self.norm, task.name)]}
+
+        self.mad = preset(self.opts["mad"]) if self.opts["mad"] else None
         self.match = {**BASE, **PRESETS["action-match"], "steps": int(self.opts["match_steps"]), "step": 0.5,
                       "schedule": "cosine", "prefer_zero": False}  # fmt: skip
         c = self.opts["critic_candidate"]
-        self.critic_opts = {**BASE, **PRESETS["critic" if c is True else c]} if c else None
+        self.critic_opts = preset("critic" if c is True else c) if c else None
         for o in (self.mad, self.match, self.critic_opts):
             if o is not None:
                 check_options(o, self.name)
@@ -215,7 +219,7 @@ class LookaheadAttack(Attack):
             copts = self.critic_opts
             out.append(self.solver.solve(p, initial=draw_starts(copts, B, D, self.eps, rng), **copts).dx)
         if self.opts["target_candidate"]:
-            from cmba_opt.solvers.presets import pgd_options, resolve_preset
+            from cmba_opt.solvers.presets import pgd_options
 
             p = self.problem(obs, state, TargetDistance.resolve(self.task, self.team, self.dynamics, obs, state,
                                                                 Target.paper(self.task)))  # fmt: skip
@@ -290,6 +294,9 @@ class LookaheadAttack(Attack):
         if sims is None or episodes is None:
             raise CmbaError("the lookahead attack's simulator score needs the episodes' simulators: run it through "
                             "the evaluator (cmba evaluate / sweep), which hands them over")  # fmt: skip
+        if self.opts["terminal"]:
+            return SimulatedReturn(tuple(sims[int(k)] for k in episodes), self.victims, H, hold, fall, terminal=self.critic,
+                                   gamma=float(self.critic.meta.get("fit", {}).get("gamma", 0.99)))  # fmt: skip
         return SimulatedReturn(tuple(sims[int(k)] for k in episodes), self.victims, H, hold, fall)
 
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:

@@ -9,7 +9,8 @@ distance of the actions, summed over the victims ``V``:
     max_{dx in C}  D(dx) = sum_{i in V} || pi_i(o_i + dx_i) - pi_i(o_i) ||_2^2        (C = C_t^p)
 
 This is problem (1)/(2) with the objective :class:`~cmba_opt.formulations.objectives.ActionDeviation`
-(``f = -D``), solved by the ``pgd`` backend under the ``mad`` preset (:mod:`cmba_opt.solvers.presets`).
+(``f = -D``), solved by the ``pgd`` backend under the ``mad`` preset
+(``mad-l1`` under an l1 budget; :mod:`cmba_opt.solvers.presets`).
 ``D`` has its minimum, and a zero gradient, at ``dx = 0``, so the ascent starts from random points
 (their SGLD starts from noise too): 8 starts per row drawn from the cell's generator, vertices
 ``eps * sign(u)`` and uniform points alternating, each run for 30 projected steps

@@ -520,7 +520,9 @@ class SimulatedReturn(_VictimsReturn, Objective):
     saved, rolled out, restored). A stronger threat model (the attacker owns a simulator of the
     episode), not a default; forward-only (no gradient: a backend scores given starts, ``steps = 0``).
 
-        f(dx) = R_H(o + dx) - fall_value * [the episode ends within H steps]."""
+        f(dx) = R_H(o + dx) - fall_value * [the episode ends within H steps]
+                [+ with a ``terminal`` critic, as :class:`PredictedReturn`'s: the rewards discounted by
+                 ``gamma^(k-1)`` and ``gamma^H Q(s_H, a_{H+1})`` at the simulated state, if alive]."""
 
     name: ClassVar[str] = "simulated-return"
     differentiable: ClassVar[bool] = False
@@ -529,6 +531,8 @@ class SimulatedReturn(_VictimsReturn, Objective):
     steps: int = 5
     hold: bool = True
     fall_value: float = 100.0
+    terminal: torch.nn.Module | None = None  # a critic Q(s, a): the return beyond the horizon
+    gamma: float = 0.99  # the discount, with a terminal critic
 
     def check(self, problem: ProblemData) -> None:
         super().check(problem)
@@ -552,15 +556,33 @@ class SimulatedReturn(_VictimsReturn, Objective):
                 return a
             return act
 
-        out = []
+        out, tails = [], []
+        if self.terminal is None:
+            for j, r in enumerate(idx):
+                ret, ended = self.simulators[r].rollout(first[j], policy(first[j]), self.horizon)
+                out.append(ret - float(self.fall_value) * ended)
+            return torch.as_tensor(out, dtype=torch.float64, device=dx.device)
+        g = float(self.gamma)
         for j, r in enumerate(idx):
-            ret, ended = self.simulators[r].rollout(first[j], policy(first[j]), self.horizon)
+            ret, ended, last, nxt = self.simulators[r].rollout(first[j], policy(first[j]), self.horizon, gamma=g,
+                                                               tail=True)  # fmt: skip
             out.append(ret - float(self.fall_value) * ended)
-        return torch.as_tensor(out, dtype=torch.float64, device=dx.device)
+            if last is not None:
+                tails.append((j, last, nxt))
+        total = torch.as_tensor(out, dtype=torch.float64, device=dx.device)
+        if tails:
+            rows_alive = torch.as_tensor([j for j, _, _ in tails], device=dx.device)
+            with torch.no_grad():
+                q = self.terminal(torch.as_tensor(np.stack([t[1] for t in tails]), dtype=torch.float32, device=dx.device),
+                                  torch.as_tensor(np.stack([t[2] for t in tails]), dtype=torch.float32, device=dx.device))
+            total = total.index_add(0, rows_alive, g**self.horizon * q.double().reshape(-1))
+        return total
 
     def describe(self) -> dict[str, Any]:
         return {"objective": self.name, "agents": list(self.of), "steps": self.horizon, "hold": self.hold,
-                "fall_value": float(self.fall_value)}  # fmt: skip
+                "fall_value": float(self.fall_value),
+                "terminal": None if self.terminal is None else getattr(self.terminal, "path", "critic"),
+                "gamma": float(self.gamma)}  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)

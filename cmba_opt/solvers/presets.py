@@ -42,6 +42,12 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
 - ``mad``, ``critic``, ``action-match``: the search settings of MAD, the critic attack and Lin et
   al.'s inner problem (below), each the default of its family (:mod:`cmba_opt.attacks`), the
   settings the attack suite's cells ran.
+- ``mad-l1``, ``critic-l1``, ``action-match-l1``: what ``mad``, ``critic`` and ``action-match`` mean under
+  an l1 budget (:data:`FAMILY_DEFAULTS_L1`): the sparse l1 step (20% of the coordinates), 8 starts aimed
+  in action space beside 16 (MAD) or 8 drawn starts, 30 cosine-decayed steps of eps / 3. On 100 Ant-4x2
+  states at Table 2's eps 1.5-3 they reach 0.964-0.997, 0.966-0.996 and 0.992-1.000 of the reference
+  at 1.6-2.8x cMBA's paper preset (the linf searches: 0.87-0.90, 0.86-0.93, 0.51-0.68;
+  ``docs/solvers.md``).
 - ``mad-8x30``, ``critic-8x30``, ``action-match-30``: the same options as ``mad``, ``critic`` and
   ``action-match`` today, by names that keep them: the settings the families' stored cells ran
   (a cell of a family records its preset's options in ``attack_defaults`` unless it runs these).
@@ -142,13 +148,25 @@ SEARCH_32X30: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.5, 
 DEFAULT_ACTION_L1: dict[str, Any] = {**DEFAULT_ACTION, "update": "sparse", "step": 0.5, "keep": 2, "action_starts": 32,
                                      "sparse_share": 0.2}  # fmt: skip
 
+# The model-free families under an l1 budget (benchmarks/solvers.py --frontier --objective ... --norms 1;
+# docs/solvers.md): the sparse l1 step of default-action-l1 (20% of the coordinates), 8 starts aimed in
+# action space (4 ascent steps each) beside drawn starts (vertices and uniform points, from a vertex),
+# 30 cosine-decayed steps of eps / 3, ties keep dx = 0; MAD's objective needs 16 drawn starts, the
+# critic's and Lin et al.'s 8
+_SEARCH_L1: dict[str, Any] = {"update": "sparse", "sparse_share": 0.2, "steps": 30, "step": 1 / 3, "schedule": "cosine",
+                              "init": "sign", "restart_init": "mixed", "action_starts": 8, "action_steps": 4,
+                              "prefer_zero": True}  # fmt: skip
+MAD_L1: dict[str, Any] = {**_SEARCH_L1, "restarts": 16}
+CRITIC_L1: dict[str, Any] = {**_SEARCH_L1, "restarts": 8}
+
 # ``default-drawn`` names the ``default`` options where ``default`` itself resolves to another preset
 # (the same dict, so a cell records the same ``solver_defaults`` under either name)
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
                                       "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
                                       "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30, "critic-2x15": CRITIC_2X15,
-                                      "default-action-l1": DEFAULT_ACTION_L1,
+                                      "default-action-l1": DEFAULT_ACTION_L1, "mad-l1": MAD_L1, "critic-l1": CRITIC_L1,
+                                      "action-match-l1": CRITIC_L1,
                                       # the settings the families' stored cells ran, by names that keep them
                                       # when ``mad``, ``critic``, ``action-match`` move to other settings
                                       "mad-8x30": MAD, "critic-8x30": CRITIC, "action-match-30": ACTION_MATCH}  # fmt: skip
@@ -180,12 +198,17 @@ def strongest_options(task: str) -> dict[str, Any]:
 TASK_DEFAULTS: dict[str, str] = {"Ant-4x2": "default-action"}
 # the same for l1 budgets (measured on Ant-4x2 at Table 2's eps only; every other task keeps ``default-l1``)
 TASK_DEFAULTS_L1: dict[str, str] = {"Ant-4x2": "default-action-l1"}
+# what the model-free families' default presets mean under an l1 budget (measured on Ant-4x2 at Table 2's eps)
+FAMILY_DEFAULTS_L1: dict[str, str] = {"mad": "mad-l1", "critic": "critic-l1", "action-match": "action-match-l1"}
 
 
 def resolve_preset(name: str, norm: object, task: str | None = None) -> str:
     """The preset ``name`` means under budget norm ``norm`` on the task named ``task``: ``default``
     is :data:`TASK_DEFAULTS_L1` of the task or ``default-l1`` for l1, :data:`TASK_DEFAULTS` of the task for linf, and
-    ``default`` otherwise (l2 was not measured); every other name is itself."""
+    ``default`` otherwise (l2 was not measured); a model-free family's default (``mad``, ``critic``,
+    ``action-match``) is its l1 preset of :data:`FAMILY_DEFAULTS_L1` for l1; every other name is itself."""
+    if str(norm) == "1" and name in FAMILY_DEFAULTS_L1:
+        return FAMILY_DEFAULTS_L1[name]
     if name != "default":
         return name
     if str(norm) == "1":
@@ -253,19 +276,24 @@ def attack_preset(solver: str, selection: str, options: str | dict[str, Any] | N
     return resolve_preset(name, norm, task), rest
 
 
-def family_preset(options: str | dict[str, Any] | None, default: str) -> tuple[str, dict[str, Any]]:
+def family_preset(options: str | dict[str, Any] | None, default: str, norm: object = "inf",
+                  task: str | None = None) -> tuple[str, dict[str, Any]]:  # fmt: skip
     """``(preset name, overrides)`` of a model-free family's search options: a preset name, a dict of
-    overrides of the family's ``default`` preset, or a dict with a ``"preset"`` key and overrides."""
+    overrides of the family's ``default`` preset, or a dict with a ``"preset"`` key and overrides; the
+    name as it resolves under ``norm`` on ``task`` (:func:`resolve_preset`: ``mad`` is ``mad-l1`` for l1)."""
     if options is None or isinstance(options, dict) and "preset" not in options:
-        return default, dict(options or {})
-    return split_preset(options)
+        name, rest = default, dict(options or {})
+    else:
+        name, rest = split_preset(options)
+    return resolve_preset(name, norm, task), rest
 
 
-def family_options(options: str | dict[str, Any] | None, default: str, who: str) -> tuple[str, dict[str, Any]]:
+def family_options(options: str | dict[str, Any] | None, default: str, who: str, norm: object = "inf",
+                   task: str | None = None) -> tuple[str, dict[str, Any]]:  # fmt: skip
     """``(preset, complete pgd options)`` of a model-free family's search (``who``: its name in the
     messages, :func:`family_preset` the forms); an unknown option is refused here, when the attack
     is built (the values are checked by :func:`cmba_opt.solvers.pgd.check_options`)."""
-    name, rest = family_preset(options, default)
+    name, rest = family_preset(options, default, norm, task)
     allowed = [k for k in BASE if k != "theta"]  # theta belongs to learned selection (problem (7))
     unknown = sorted(set(rest) - set(allowed))
     if unknown:
