@@ -130,7 +130,8 @@ def test_every_iterate_is_projected(ant, monkeypatch, norm, eps):
     task, team = ant
     obs = _states(task, team, n_steps=5)
     K = 7
-    attack = _attack(task, team, eps=eps, norm=norm, attack_options={"steps": K})
+    # the one-start search (under l1 the family's default is action-match-l1, whose many starts project more often)
+    attack = _attack(task, team, eps=eps, norm=norm, attack_options={"preset": "action-match-30", "steps": K})
     iterates = []
     real = ConstraintSet.project
 

@@ -111,7 +111,9 @@ def test_gap_reports_every_backend_and_the_exact_set():
     ref = out["reference"]
     # the reference starts from every backend's answer (and Algorithm 3's), so no backend beats it
     assert ref["starts_from_backends"] == 5 and ref["starts"] == 8 and ref["steps"] == 20
-    assert ref["share_of_reference"] == 1.0 and ref["best_of_all"] == 1.0
+    # up to float32 rounding: a backend's answer and the reference's are scored on different paths (a fresh
+    # environment measured 0.9999963; the same checkout passed with exactly 1.0 elsewhere)
+    assert ref["share_of_reference"] == pytest.approx(1.0, abs=1e-5) and ref["best_of_all"] == pytest.approx(1.0, abs=1e-5)
     for b in out["backends"].values():
         assert b["max_gap"] >= 0 and b["max_violation"] <= 1e-9
         assert b["share_of_reference"] <= 1.0 + 1e-12 and b["ms_per_row"] > 0

@@ -303,7 +303,12 @@ def test_strongest_is_the_lookahead_with_its_frozen_preset():
     assert over == {**frozen, "horizon": 3}
     grid = [{"tasks": [task.name], "attacks": ["strongest", "lookahead"], "eps": [0.1], "victims": [[3]]}]
     strongest, lookahead = cells({"sweep": {"episodes": 1, "max_steps": 3}, "grid": grid})
-    assert strongest["attack_options"] == frozen and lookahead["attack_options"] == check_lookahead({})
+    # options added after cells were stored are left out at their default (the stored cells keep their hashes)
+    recorded = {k: v for k, v in frozen.items() if k != "commit"}
+    assert strongest["attack_options"] == recorded and "commit" not in lookahead["attack_options"]
+    (three,) = cells({"sweep": {"episodes": 1, "max_steps": 3, "attack_options": {"commit": 3}},
+                      "grid": [{**grid[0], "attacks": ["strongest"]}]})  # fmt: skip
+    assert three["attack_options"] == {**recorded, "commit": 3}
     with pytest.raises(CmbaError, match="critic_candidate must be true, false or a pgd preset"):
         make_attack("strongest", task, **models, eps=0.1, victims=(3,), attack_options={"critic_candidate": "fast"})
 
@@ -335,3 +340,32 @@ def test_mads_local_maxima_screened_by_the_critic():
         np.testing.assert_allclose(got, want, rtol=1e-6)
     with pytest.raises(CmbaError, match="build on MAD's answer"):
         make_attack("lookahead", task, **models, eps=0.1, attack_options={"mad": "", "screen": 2})
+
+
+def test_commit_keeps_the_chosen_family_for_its_block():
+    """``commit = 3``: a row whose scored choice is a family's answer (MAD's here, the incumbent) takes
+    that family's answer of each of the next 2 steps unscored, and is scored again after them; a row
+    whose choice is ``dx = 0`` commits to nothing and is scored at every step."""
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 3, seed=2, episodes=1)
+    models = load_models("strongest", task, team=team)
+    attack = make_attack("strongest", task, **models, eps=0.1, victims=(0,), attack_options={"commit": 3})
+    ep = np.array([4, 7, 9])
+    attack.reset(10, np.random.default_rng(0))
+    first = attack.perturb(obs, st, np.random.default_rng(1), episodes=ep)
+    assert np.isfinite(first.objective).all()
+    fams = {j: attack._kept[int(k)][0] for j, k in enumerate(ep) if int(k) in attack._kept}
+    assert fams and set(fams.values()) <= set(range(attack.families))
+    assert all(attack._kept[int(ep[j])][1] == 2 for j in fams)
+    free = [j for j in range(3) if j not in fams]
+    assert all(not first.dx[j].any() for j in free)  # only dx = 0 commits to nothing here
+    for t in (2, 3):
+        step = attack.perturb(obs, st, np.random.default_rng(t), episodes=ep)
+        for j in fams:  # unscored: this step's answer of the committed family
+            assert np.isnan(step.objective[j])
+            np.testing.assert_array_equal(step.dx[j], attack.full[fams[j], j])
+        assert np.isfinite(step.objective[free]).all()
+    assert np.isfinite(attack.perturb(obs, st, np.random.default_rng(4), episodes=ep).objective).all()
+    with pytest.raises(CmbaError, match="commit must be an integer >= 1"):
+        make_attack("strongest", task, **models, eps=0.1, victims=(0,), attack_options={"commit": 0})

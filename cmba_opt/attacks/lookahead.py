@@ -28,7 +28,10 @@ with the clean point and the re-check), and gradients run through the small acto
 the rollout) or ``simulator`` (:class:`~cmba_opt.formulations.objectives.SimulatedReturn`: the
 episode's own MuJoCo, a stronger threat model and the yardstick of the model's score). ``margin``:
 MAD's answer is the incumbent, replaced only by a candidate that scores lower by the margin
-(``pgd``'s ``incumbent_margin``).
+(``pgd``'s ``incumbent_margin``). ``commit = K``: a row whose choice is a family's answer (MAD's,
+the critic attack's, cMBA's) keeps taking that family's answer, unscored, for the next ``K - 1``
+steps of its episode (the families gain by pushing the same way step after step; a per-step
+choice can mix them into something weaker than either).
 
 ``--attack strongest`` (:class:`StrongestAttack`) is this attack with the options of
 :data:`cmba_opt.solvers.presets.STRONGEST` for the task, measured in ``docs/experiments.md`` ("The
@@ -86,7 +89,10 @@ DEFAULTS: dict[str, Any] = {
     "mad_starts": False,  # the other local maxima of MAD's search (its restarts' answers) are candidates too
     "screen": 0,  # score only MAD's answer and this many other candidates per row, those of the lowest Q(s, pi(o + dx)) (0: all)
     "target_candidate": "",  # a pgd preset: cMBA's answer on problem (1) (the paper's target) under it is a candidate too
+    "commit": 1,  # steps a row keeps the family (MAD, critic, target) its scored choice picked; 1: choose every step
 }
+# options added after cells were stored: a cell's config leaves them out at their default, so those cells keep their hashes
+ADDED_LATER: tuple[str, ...] = ("commit",)
 
 
 def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
@@ -95,10 +101,10 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
     if unknown:
         raise CmbaError(f"the lookahead attack has no option {unknown[0]!r}; its options are {', '.join(DEFAULTS)}")
     o = {**DEFAULTS, **opts}
-    for key in ("horizon", "vertices", "match_steps", "refine", "screen_vertices", "screen"):
-        v = o[key]
-        if isinstance(v, bool) or int(v) != v or v < (1 if key == "horizon" else 0):
-            raise CmbaError(f"lookahead option {key} must be an integer >= {1 if key == 'horizon' else 0}, got {v!r}")
+    for key in ("horizon", "vertices", "match_steps", "refine", "screen_vertices", "screen", "commit"):
+        v, least = o[key], 1 if key in ("horizon", "commit") else 0
+        if isinstance(v, bool) or int(v) != v or v < least:
+            raise CmbaError(f"lookahead option {key} must be an integer >= {least}, got {v!r}")
     if o["score"] not in ("model", "critic", "simulator"):
         raise CmbaError(f"lookahead option score must be 'model', 'critic' or 'simulator', got {o['score']!r}")
     if o["terminal"] and o["score"] == "critic":
@@ -194,7 +200,8 @@ class LookaheadAttack(Attack):
     @classmethod
     def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
         c = super().cell_config(cell)
-        c["attack_options"] = cls.options_of(cell["task"], c.get("attack_options"))  # the settings it ran, all of them
+        opts = cls.options_of(cell["task"], c.get("attack_options"))  # the settings it ran, all of them
+        c["attack_options"] = {k: v for k, v in opts.items() if k not in ADDED_LATER or v != DEFAULTS[k]}
         return c
 
     def problem(self, obs: np.ndarray, state: np.ndarray, objective) -> FixedVictimProblem:
@@ -225,6 +232,7 @@ class LookaheadAttack(Attack):
                                                                 Target.paper(self.task)))  # fmt: skip
             topts = pgd_options(resolve_preset(self.opts["target_candidate"], self.norm, self.task.name))
             out.append(self.solver.solve(p, initial=draw_starts(topts, B, D, self.eps, rng, zero_draws=False), **topts).dx)
+        named = len(out)  # the families' answers (MAD, critic, target) come first
         sl = self.task.act_slices
         m = sum(sl[i].stop - sl[i].start for i in self.victims)
         K = int(self.opts["vertices"])
@@ -242,12 +250,16 @@ class LookaheadAttack(Attack):
             dx = self.solver.solve(p, initial=np.stack(starts), **{**self.match, "restarts": len(starts)}).dx
             out.extend(dx.reshape(K, B, D))
         cands = np.stack(out + more)
+        self.families = named
+        self.full = cands
+        self.origin = np.repeat(np.arange(len(cands))[:, None], B, axis=1)  # (S, B): each candidate's index in ``full``
         k = int(self.opts["screen"])
         if 0 < k < len(cands) - 1:  # MAD's answer and, per row, the k others the critic values lowest
             q = self.candidate_values(obs, state, cands[1:])
             q[np.all(cands[1:] == cands[0], axis=-1)] = np.inf  # MAD's answer itself is scored anyway
             pick = np.argsort(q, axis=0, kind="stable")[:k] + 1  # (k, B)
             cands = np.concatenate([cands[:1], cands[pick, np.arange(B)]])
+            self.origin = np.concatenate([self.origin[:1], pick])
         return cands
 
     @torch.no_grad()
@@ -299,16 +311,51 @@ class LookaheadAttack(Attack):
                                    gamma=float(self.critic.meta.get("fit", {}).get("gamma", 0.99)))  # fmt: skip
         return SimulatedReturn(tuple(sims[int(k)] for k in episodes), self.victims, H, hold, fall)
 
+    def reset(self, n_episodes: int, rng: np.random.Generator) -> None:
+        self._kept: dict[int, tuple[int, int]] = {}  # episode -> (family index in ``full``, steps left) of ``commit``
+
     def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
         t0 = time.perf_counter()
         B = obs.shape[0]
         cands = self.candidates(obs, state, rng)
+        self._kept = getattr(self, "_kept", {})
+        ep = np.arange(B) if episodes is None else np.asarray(episodes)
+        kept = self._kept if int(self.opts["commit"]) > 1 and episodes is not None else {}
+        held = np.array([kept.get(int(k), (0, 0))[1] > 0 for k in ep], dtype=bool)
+        if not held.any():
+            return self.perturb_rows(obs, state, cands, self.origin, episodes, t0)
+        # rows inside a committed block take their family's answer of this step, unscored
+        dx, objective, stats = np.zeros(obs.shape), np.full(B, np.nan), {}
+        for j in np.flatnonzero(held):
+            fam, left = kept[int(ep[j])]
+            dx[j] = self.full[fam, j]
+            kept[int(ep[j])] = (fam, left - 1)
+        choose = np.flatnonzero(~held)
+        if len(choose):
+            part = self.perturb_rows(obs[choose], state[choose], cands[:, choose], self.origin[:, choose], ep[choose], t0)
+            dx[choose], objective[choose] = part.dx, part.objective
+            for key, val in part.stats.items():
+                stats[key] = np.full(B, np.nan)
+                stats[key][choose] = val
+        stats["solver_ms"] = np.full(B, 1000.0 * (time.perf_counter() - t0) / B)
+        return AttackStep(dx, victim_mask(self.task, self.victims, B), objective, stats)
+
+    def perturb_rows(self, obs, state, cands, origin, episodes, t0) -> AttackStep:
+        """Stage 2 on these rows: score the candidates, keep the best (MAD's answer unless beaten by the
+        margin); with ``commit > 1`` a row whose choice is a family's answer keeps that family."""
+        B = obs.shape[0]
         problem = self.problem(obs, state, self.objective(episodes))
         # MAD's answer (candidate 0) is the incumbent: another is chosen only when it scores lower by the margin
         opts = {**BASE, "update": "steepest", "step": 0.25, "schedule": "cosine", "steps": int(self.opts["refine"]),
                 "restarts": len(cands), "screen": 0 if self.opts["refine"] else None, "keep": 1,
                 "incumbent_margin": float(self.opts["margin"])}  # fmt: skip
         sol = self.solver.solve(problem, initial=cands, **opts)
+        if int(self.opts["commit"]) > 1 and episodes is not None and not self.opts["refine"]:
+            for j, k in enumerate(episodes):
+                same = np.flatnonzero(np.all(cands[:, j] == sol.dx[j], axis=-1))
+                fam = int(origin[same[0], j]) if len(same) else -1
+                if 0 <= fam < self.families:  # dx = 0 or a vertex's match: no commitment
+                    self._kept[int(k)] = (fam, int(self.opts["commit"]) - 1)
         return solution_step(sol, problem.objective, slice(0, B), (time.perf_counter() - t0) / B)
 
     def config(self) -> dict[str, Any]:

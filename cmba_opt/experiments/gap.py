@@ -250,7 +250,8 @@ def run_gap(
             "options": {k: v for k, v in ref_opts.items() if k != "theta"},
             "gradient_steps_per_row": float(np.mean(ref.extra["gradient_steps"])),
             "ms_per_row": 1000.0 * t_ref / problem.batch,
-            "best_of_all": float(np.mean(ref.objective <= f_best + 1e-12 * np.abs(f_best))),
+            # up to float32 rounding: Algorithm 3's answer is scored on its own problem, the reference's on this one
+            "best_of_all": float(np.mean(ref.objective <= f_best + 1e-6 * np.abs(f_best))),
             **decrease_shares(f0, ref.objective, f_best),
         }
     # rows where some method decreased the objective at all (saturated tanh policies often leave none)
