@@ -46,7 +46,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.gap import sample_states
 from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.solvers import get_solver
-from cmba_opt.solvers.presets import BASE, pgd_options
+from cmba_opt.solvers.presets import BASE, pgd_options, resolve_preset
 from cmba_opt.tasks import PAPER_TASKS, get_task
 
 
@@ -137,7 +137,8 @@ SETTINGS: dict[str, object] = {
 _S = {"update": "steepest", "schedule": "cosine", "prefer_zero": True, "init": "sign", "restart_init": "mixed",
       "step": 0.5, "step_abs": None, "steps": 30, "screen": None, "keep": 1, "patience": 0}  # fmt: skip
 POLICY_SETTINGS: dict[str, object] = {
-    "family preset": None,  # mad, critic or action-match
+    "family preset": None,  # the family's default: mad-default, critic-default or action-match-default, resolved
+    "the suite's search": None,  # mad-8x30, critic-8x30 or action-match-30: what the attack suite's stored cells ran
     "search-32x30 (preset)": "search-32x30",
     "steepest 16x30 0.5": {"preset": "paper", **_S, "restarts": 16},
     "steepest 32x30 0.5": {"preset": "paper", **_S, "restarts": 32},
@@ -176,7 +177,9 @@ POLICY_SETTINGS: dict[str, object] = {
                                                "init": "zero", "restarts": 1, "action_starts": 32, "action_steps": 4,
                                                "screen": 0, "keep": 4},
 }
-FAMILY_PRESET = {"deviation": "mad", "value": "critic", "action-match": "action-match"}
+# the families' defaults (which resolve by norm and task) and the settings the suite's stored cells ran
+FAMILY_PRESET = {"deviation": "mad-default", "value": "critic-default", "action-match": "action-match-default"}
+SUITE_SEARCH = {"deviation": "mad-8x30", "value": "critic-8x30", "action-match": "action-match-30"}
 
 
 def _state_pairs(task, team, n: int, seed: int = 0):
@@ -244,7 +247,9 @@ def frontier(args) -> None:
             paper_ms = 1000 * (time.perf_counter() - t0) / prob.batch
             res = {}
             for s in names:
-                opts = pgd_options(table[s] if table[s] is not None else FAMILY_PRESET[args.objective])
+                fam = (SUITE_SEARCH[args.objective] if s == "the suite's search"
+                       else resolve_preset(FAMILY_PRESET[args.objective], norm, name))  # the family's default here
+                opts = pgd_options(table[s] if table[s] is not None else fam)
                 initial = None
                 if "warm" in s:
                     initial = pgd.solve(prev, **opts).dx[None]

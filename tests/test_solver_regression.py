@@ -114,8 +114,8 @@ def test_l1_budgets_get_the_l1_default_and_it_beats_adam_there():
 
 def test_the_model_free_families_get_their_l1_presets_and_they_find_more_there():
     """Under an l1 budget MAD, the critic attack and Lin et al.'s attack run ``mad-l1``, ``critic-l1`` and
-    ``action-match-l1`` (the attack, its sweep cell, ``cmba gap``'s resolution); linf keeps the stored
-    cells' searches. On 32 real Ant-4x2 states at Table 2's eps 2, each finds clearly more of its own
+    ``action-match-l1`` (the attack, its sweep cell, ``cmba gap``'s resolution), under linf the frontier's
+    searches (``search-16x30`` for the team value on Ant-4x2). On 32 real Ant-4x2 states at Table 2's eps 2, each finds clearly more of its own
     objective than the linf search it replaces (measured over seeds 0-2: MAD 1.10-1.17x, the critic
     1.03-1.13x; Lin et al.'s 1.56-1.98x over seeds 0-1)."""
     from cmba_opt.agents.adversary import load_adversary
@@ -123,17 +123,17 @@ def test_the_model_free_families_get_their_l1_presets_and_they_find_more_there()
     from cmba_opt.attacks import make_attack
     from cmba_opt.experiments.gap import sample_states
     from cmba_opt.experiments.sweep import cells
-    from cmba_opt.solvers.presets import MAD_L1
+    from cmba_opt.solvers.presets import MAD_L1, SEARCH_32X30
 
     task = get_task("Ant-4x2")
     team = load_agents("zoo", task)
     models = {"mad": {}, "critic": {"critic": load_critic("zoo", task)},
               "adversarial-policy": {"adversary": load_adversary("zoo", task, agent=0)}}
     legacy = {"mad": "mad-8x30", "critic": "critic-8x30", "adversarial-policy": "action-match-30"}
-    want = {"mad": ("mad-l1", "mad", 1.05), "critic": ("critic-l1", "critic", 1.05),
-            "adversarial-policy": ("action-match-l1", "action-match", 1.3)}  # fmt: skip
+    want = {"mad": ("mad-l1", "search-32x30", 1.05), "critic": ("critic-l1", "search-16x30", 1.05),
+            "adversarial-policy": ("action-match-l1", "search-32x30", 1.3)}  # fmt: skip
     spec = {"grid": [{"tasks": ["Ant-4x2"], "attacks": ["mad"], "norms": [1, "inf"], "eps": [2.0]}]}
-    assert {c["norm"]: c.get("attack_defaults") for c in cells(spec)} == {"1": MAD_L1, "inf": None}
+    assert {c["norm"]: c.get("attack_defaults") for c in cells(spec)} == {"1": MAD_L1, "inf": SEARCH_32X30}
     assert resolve_preset("critic", 1, "Ant-4x2") == "critic-l1" and resolve_preset("mad-8x30", 1) == "mad-8x30"
     obs, st = sample_states(task, team, 32, seed=0, episodes=2)
     for fam, (l1, linf, ratio) in want.items():

@@ -159,7 +159,8 @@ def test_gap_compares_backends_on_the_policy_objectives(objective):
     out = run_gap(task, team, None, states=6, eps=0.1, norm="inf", victims="0", objective=objective, critic=critic,
                   backends=["pgd", "casadi"], options={"reference": {"restarts": 16, "steps": 40}})  # fmt: skip
     assert out["objective"]["objective"] == objective and set(out["backends"]) == {"pgd", "casadi"}
-    assert out["backends"]["pgd"]["preset"] == {"deviation": "mad", "value": "critic"}[objective]
+    # the family's default as it resolves here (linf, HalfCheetah-2x3)
+    assert out["backends"]["pgd"]["preset"] == {"deviation": "search-32x30", "value": "search-64x15"}[objective]
     for b in out["backends"].values():
         assert -1e-9 <= b["share_of_reference"] <= 1 + 1e-9 and b["max_violation"] <= 1e-9
     assert out["reference"]["share_of_reference"] == pytest.approx(1.0)

@@ -282,20 +282,25 @@ def test_attack_options_reach_the_model_free_families_from_a_spec():
     assert config_hash(tuned["mad"]) != config_hash(plain["mad"])
     task = get_task("HalfCheetah-2x3")
     attack = make_attack("mad", task, team=load_agents("zoo", task), **settings_of(tuned["mad"]))
-    assert attack.options["restarts"] == 4 and attack.options["steps"] == 5 and attack.preset == "mad-8x30"
-    # another preset is recorded by its options (as cMBA's solver_defaults): changing a preset is another cell
+    assert attack.options["restarts"] == 4 and attack.options["steps"] == 5 and attack.preset == "search-32x30"
+    # a preset is recorded by its options (as cMBA's solver_defaults): the default (mad-default, which is
+    # search-32x30 under linf) and search-32x30 by name are one cell; changing a preset is another cell
     from cmba_opt.solvers.presets import SEARCH_32X30
 
     strong = {c["attack"]: c for c in cells({"sweep": {"attack_options": "search-32x30"}, "grid": grid})}["mad"]
     assert strong["attack_defaults"] == SEARCH_32X30 and "attack_options" not in strong
+    assert config_hash(strong) == config_hash(plain["mad"])
     attack = make_attack("mad", task, team=load_agents("zoo", task), **settings_of(strong))
     assert attack.preset == "search-32x30" and attack.options["restarts"] == 32
-    assert "attack_defaults" not in plain["mad"]  # the stored cells ran the legacy settings: nothing recorded
+    # the settings the stored cells ran record nothing, so those cells keep their hashes
+    legacy = {c["attack"]: c for c in cells({"sweep": {"attack_options": "mad-8x30"}, "grid": grid})}["mad"]
+    assert "attack_defaults" not in legacy and "attack_options" not in legacy
+    assert make_attack("mad", task, team=load_agents("zoo", task), **settings_of(legacy)).preset == "mad-8x30"
     with pytest.raises(CmbaError, match="mad has no option 'restart'"):
         cells({"sweep": {"attack_options": {"restart": 4}}, "grid": grid})  # refused when the sweep is planned
     with pytest.raises(CmbaError, match="mad option update='bogus'"):
         cells({"sweep": {"attack_options": {"update": "bogus"}}, "grid": grid})
-    assert make_attack("mad", task, team=load_agents("zoo", task), eps=0.1, target="paper").preset == "mad"
+    assert make_attack("mad", task, team=load_agents("zoo", task), eps=0.1, target="paper").preset == "search-32x30"
     with pytest.raises(CmbaError, match="attack_options is one of the options of the adversarial-policy, mad, critic"):
         make_attack("uniform", task, eps=0.1, attack_options={"restarts": 4})
     with pytest.raises(CmbaError, match="mad has no option 'restart'"):

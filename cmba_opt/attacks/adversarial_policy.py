@@ -10,8 +10,9 @@ actions step (2) is, per batch row,
     min_{dx in C}  d(dx) = || pi_i(o_i + dx_i) - a* ||_2^2        (C = C_t^p: Lp ball ∩ box ∩ victim mask)
 
 problem (1)/(2) with the objective :class:`~cmba_opt.formulations.objectives.ActionMatch`, solved
-by the ``pgd`` backend under the ``action-match`` preset
-(``action-match-l1`` under an l1 budget; :mod:`cmba_opt.solvers.presets`):
+by the ``pgd`` backend under its default ``action-match-default`` (:mod:`cmba_opt.solvers.presets`:
+``search-32x30`` under linf, 32 starts x 30 cosine-decayed steps of 0.5 eps; ``action-match-l1`` under
+l1; ``docs/solvers.md``). Figure 11's and the attack suite's stored cells ran ``action-match-30``:
 
     y_0 = 0,     y_{k+1} = proj_C(y_k - 0.2 eps * D(grad d(y_k))),     k < 30,
 
@@ -20,7 +21,7 @@ iterate's distance is measured on the float32 input the evaluator feeds the vict
 (``float32(o + dx)``) and the best iterate is returned; ``dx = 0`` is always a candidate, so the
 answer is never farther from ``a*`` than no perturbation.
 
-By default ``K = 30`` steepest-descent steps of the budget norm (``sign(g)`` for linf, ``g/||g||_2``
+There ``K = 30`` steepest-descent steps of the budget norm (``sign(g)`` for linf, ``g/||g||_2``
 for l2, the largest-``|g|`` coordinate for l1) of size ``0.2 eps``. Measured on 50 Ant-4x2 states
 (victim 0, an early adversary), that comes within 1-2% of the distance 300 steps of ``0.02 eps``
 reach, for linf, l1 and l2; Adam steps (cMBA's default) are as good for linf but 15-45% worse for
@@ -49,11 +50,11 @@ __all__ = ["AdversarialPolicyAttack", "AdversaryInSeat"]
 
 class AdversarialPolicyAttack(ObjectiveAttack):
     """See module docstring. ``team`` supplies the victim's policy ``pi_i``; ``adversary`` its seat ``i``;
-    ``options``: a preset name or overrides of the ``action-match`` preset."""
+    ``options``: a preset name or overrides of the ``action-match-default`` preset."""
 
     name = "adversarial-policy"
     objectives: ClassVar[frozenset[str]] = frozenset({"action-match"})
-    default_preset: ClassVar[str] = "action-match"
+    default_preset: ClassVar[str] = "action-match-default"
     legacy_preset: ClassVar[str] = "action-match-30"
     needs: ClassVar[frozenset[str]] = frozenset({"team", "adversary"})
     gradient_refusal: ClassVar[str] = ("Lin et al.'s attack finds the observation perturbation by descending the "

@@ -8,11 +8,12 @@ with a critic ``Q(s, a)`` of the joint action (here the fitted Q-function of the
     min_{dx in C}  Q(s, pi(o + dx))          (C = C_t^p of the victims; the others act on o)
 
 This is problem (1)/(2) with the objective :class:`~cmba_opt.formulations.objectives.TeamValue`,
-solved by the ``pgd`` backend under the ``critic`` preset
-(``critic-l1`` under an l1 budget; :mod:`cmba_opt.solvers.presets`): 8
-starts (``dx = 0``, then uniform points and vertices alternating, drawn from the cell's generator) x
-30 projected steepest steps (``sign`` for linf, as their gradient attack), ``alpha = 0.2 eps``
-decayed by a cosine, the best iterate kept and never worse than ``dx = 0``. Unlike cMBA it needs no
+solved by the ``pgd`` backend under its default ``critic-default`` (:mod:`cmba_opt.solvers.presets`:
+``search-64x15`` under linf, ``search-16x30`` on Ant-4x2, ``critic-l1`` under l1; ``docs/solvers.md``):
+64 starts (vertices and uniform points, drawn from the cell's generator) x 15 projected steepest
+steps (``sign`` for linf, as their gradient attack), ``alpha = 0.5 eps``
+decayed by a cosine, the best iterate kept and never worse than ``dx = 0`` (the attack suite's stored
+cells ran ``critic-8x30``: 8 starts from ``dx = 0`` x 30 steps of 0.2 eps). Unlike cMBA it needs no
 dynamics model and no target state, but its strength is the critic's: a critic that ranks the
 perturbed actions wrongly makes a weak attack. The step's ``objective`` is ``Q`` at the answer.
 The other agents act on their clean observations, so the objective computes their actions once per
@@ -34,11 +35,11 @@ from cmba_opt.tasks import TaskSpec
 
 
 class CriticAttack(ObjectiveAttack):
-    """See module docstring; ``options``: a preset name or overrides of the ``critic`` preset."""
+    """See module docstring; ``options``: a preset name or overrides of the ``critic-default`` preset."""
 
     name = "critic"
     objectives: ClassVar[frozenset[str]] = frozenset({"value"})
-    default_preset: ClassVar[str] = "critic"
+    default_preset: ClassVar[str] = "critic-default"
     legacy_preset: ClassVar[str] = "critic-8x30"
     needs: ClassVar[frozenset[str]] = frozenset({"team", "critic"})
     gradient_refusal: ClassVar[str] = "the critic attack descends through the victims' policies"

@@ -34,7 +34,7 @@ class ObjectiveAttack(Attack):
     objective), ``default_preset`` and implement :meth:`objective`."""
 
     objectives: ClassVar[frozenset[str]] = frozenset()
-    default_preset: ClassVar[str] = "mad"
+    default_preset: ClassVar[str] = "mad-default"
     # the preset the family's cells ran before cells recorded it (those cells have no ``attack_defaults``)
     legacy_preset: ClassVar[str] = "mad-8x30"
     needs: ClassVar[frozenset[str]] = frozenset({"team"})

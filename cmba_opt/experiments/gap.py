@@ -70,7 +70,8 @@ def parse_victims(spec: str, task: TaskSpec) -> tuple[str, Any]:
 
 # the objective families ``cmba gap --objective`` compares backends on, with the pgd preset each
 # family's attack runs by default (``pgd`` in the backend list means that preset)
-GAP_OBJECTIVES: dict[str, str] = {"target": "default", "deviation": "mad", "value": "critic", "action-match": "action-match"}
+GAP_OBJECTIVES: dict[str, str] = {"target": "default", "deviation": "mad-default", "value": "critic-default",
+                                  "action-match": "action-match-default"}
 
 
 def _backend(entry: str, objective: str = "target") -> tuple[str, str | None]:

@@ -64,7 +64,7 @@ from cmba_opt.solvers.presets import PRESETS, preset_named
 from cmba_opt.tasks import get_task
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "horizons",
-             "fractions", "timings", "seeds"}  # fmt: skip
+             "fractions", "timings", "seeds", "attack_options"}  # fmt: skip
 SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "critic", "solver_options", "attack_options", "budget",
               "batch_rows", "device"}  # fmt: skip
 
@@ -146,7 +146,8 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             c["norm"] = str(parse_norm(c["norm"]))
             c["eps"] = float(check_eps(c["eps"]))
             c["victims"] = sorted(int(v) for v in c["victims"])
-            cell = family(c["attack"]).cell_config({**base, **c})  # what the family reads, as it records it
+            own = {"attack_options": g["attack_options"]} if "attack_options" in g else {}  # the block's, over [sweep]'s
+            cell = family(c["attack"]).cell_config({**base, **own, **c})  # what the family reads, as it records it
             key = config_hash(cell)
             if key not in seen:
                 seen.add(key)

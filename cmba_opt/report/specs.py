@@ -71,11 +71,16 @@ def figure4(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
 def figure11() -> list[dict[str, Any]]:
     """Paper Figure 11: Uniform, Gaussian, Lin et al.'s adversarial policy and cMBA on Ant-4x2 agent 0."""
     t = "Ant-4x2"
-    return [{"tasks": [t], "attacks": [*BASELINES, "adversarial-policy"], "eps": list(TABLE1_EPS), "norms": ["inf"],
-             "victims": [[0]]}, {"tasks": [t], "attacks": ["none"]}]  # fmt: skip
+    return [{"tasks": [t], "attacks": BASELINES, "eps": list(TABLE1_EPS), "norms": ["inf"], "victims": [[0]]},
+            {"tasks": [t], "attacks": ["adversarial-policy"], "eps": list(TABLE1_EPS), "norms": ["inf"], "victims": [[0]],
+             "attack_options": LEGACY_SEARCH["adversarial-policy"]},
+            {"tasks": [t], "attacks": ["none"]}]  # fmt: skip
 
 
 SUITE_EXTRA = ["mad", "critic", "strongest"]  # the suite's attacks beyond the linf grid's, on every single victim
+# the searches the suite's (and Figure 11's) stored cells of the model-free families ran: their defaults before
+# the families got the frontier's (``mad-default`` ...); a block names them, so those cells keep their hashes
+LEGACY_SEARCH = {"mad": "mad-8x30", "critic": "critic-8x30", "adversarial-policy": "action-match-30"}
 
 
 def adversary_seat(task: str) -> int | None:
@@ -93,13 +98,14 @@ def attack_suite(tasks=PAPER_TASKS) -> list[dict[str, Any]]:
     the ``paper`` and the ``default`` presets, the suite reads from the two linf-grid specs): MAD,
     the critic attack and the strongest attack on every single victim at the linf budgets, Lin et
     al.'s adversarial policy on the seat the zoo has an adversary for, and the clean runs."""
-    blocks = [{"tasks": [t], "attacks": SUITE_EXTRA, "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t)}
-              for t in tasks]  # fmt: skip
+    blocks = [{"tasks": [t], "attacks": [a], "eps": LINF_EPS[t], "norms": ["inf"], "victims": _singles(t),
+               **({"attack_options": LEGACY_SEARCH[a]} if a in LEGACY_SEARCH else {})}
+              for t in tasks for a in SUITE_EXTRA]  # fmt: skip
     for t in tasks:
         seat = adversary_seat(t)
         if seat is not None:
             blocks.append({"tasks": [t], "attacks": ["adversarial-policy"], "eps": LINF_EPS[t], "norms": ["inf"],
-                           "victims": [[seat]]})  # fmt: skip
+                           "victims": [[seat]], "attack_options": LEGACY_SEARCH["adversarial-policy"]})  # fmt: skip
     return blocks + [{"tasks": list(tasks), "attacks": ["none"]}]
 
 

@@ -40,8 +40,8 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
 - ``default-drawn``: the ``default`` options by a name that never resolves to another preset
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
 - ``mad``, ``critic``, ``action-match``: the search settings of MAD, the critic attack and Lin et
-  al.'s inner problem (below), each the default of its family (:mod:`cmba_opt.attacks`), the
-  settings the attack suite's cells ran.
+  al.'s inner problem (below) that the attack suite's cells ran, the families' defaults until
+  2026-12-21 and the names the lookahead's candidates use (under l1 they mean the l1 presets).
 - ``mad-l1``, ``critic-l1``, ``action-match-l1``: what ``mad``, ``critic`` and ``action-match`` mean under
   an l1 budget (:data:`FAMILY_DEFAULTS_L1`): the sparse l1 step (20% of the coordinates), 8 starts aimed
   in action space beside 16 (MAD) or 8 drawn starts, 30 cosine-decayed steps of eps / 3. On 100 Ant-4x2
@@ -51,13 +51,18 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
 - ``mad-8x30``, ``critic-8x30``, ``action-match-30``: the same options as ``mad``, ``critic`` and
   ``action-match`` today, by names that keep them: the settings the families' stored cells ran
   (a cell of a family records its preset's options in ``attack_defaults`` unless it runs these).
-- ``search-32x30``: the policy objectives' frontier choice under linf (``docs/solvers.md``): 32
-  starts, 30 cosine-decayed steepest steps of 0.5 eps, ties keep ``dx = 0``. Measured on 100 states
-  per paper task and linf eps: 0.97-1.00 of the reference for MAD's objective (the ``mad`` preset:
-  0.83-1.00), 0.92-1.00 for the critic attack's (``critic``: 0.64-0.99; HalfCheetah-2x3 at eps 0.1
-  and 0.2 stay below 0.95 with every setting tried), and for Lin et al.'s action match 0.96-1.00
-  where ``action-match`` reaches 0.20-0.61 on HalfCheetah-2x3 (its ``dx = 0`` start sits on saturated
-  actors). Not yet the families' default: that moves the suite's stored cells (see the docs).
+- ``search-32x30``, ``search-64x15``, ``search-16x30``: the policy objectives' searches under linf
+  (``docs/solvers.md``, rerun 2026-12-21 with steps relative to eps on 100 states per paper task and
+  linf eps): 32 (64, 16) starts, 30 (15) cosine-decayed steepest steps of 0.5 eps, ties keep ``dx = 0``.
+  ``search-32x30`` reaches 0.967-1.000 of the reference for MAD's objective and 0.960-1.000 for Lin
+  et al.'s action match at 0.5-2.0x cMBA's paper preset; for the team value ``search-64x15`` reaches
+  0.970-1.000 on Walker2d-2x3 and the cheetahs (1.2-2.8x; ``search-32x30`` misses HalfCheetah-2x3,
+  0.88-0.92) and ``search-16x30`` 0.971-0.994 on Ant-4x2 (1.2-1.5x; 32 or 64 starts cost 2.9-4.6x there).
+- ``mad-default``, ``critic-default``, ``action-match-default``: the families' defaults since
+  2026-12-21, role names that resolve by norm and task (:data:`FAMILY_DEFAULTS`: ``search-32x30``,
+  ``search-64x15`` (``search-16x30`` on Ant-4x2), ``search-32x30`` under linf; ``mad-l1``, ``critic-l1``,
+  ``action-match-l1`` under l1). The attack suite's stored cells ran ``mad-8x30``, ``critic-8x30`` and
+  ``action-match-30``, which its spec names (:data:`cmba_opt.report.specs.LEGACY_SEARCH`).
 - ``reference``: the yardstick of ``cmba gap``, whose only job is to be hard to beat: 128 starts
   (vertices and uniform points, and the other backends' answers where the caller passes them)
   x 200 cosine-decayed steepest steps, the best iterate kept, rows stop when they cannot move
@@ -142,6 +147,10 @@ ACTION_MATCH: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.2, 
 # 32 starts (vertices and uniform points), 30 cosine-decayed steepest steps of 0.5 eps, ties keep dx = 0
 SEARCH_32X30: dict[str, Any] = {"update": "steepest", "steps": 30, "step": 0.5, "schedule": "cosine", "restarts": 32,
                                 "init": "sign", "restart_init": "mixed", "prefer_zero": True}  # fmt: skip
+# more starts, fewer steps (the team value on HalfCheetah-2x3, whose saturated actors leave most starts without a
+# gradient), and fewer starts (the team value on Ant-4x2, whose critic pass is the dearest)
+SEARCH_64X15: dict[str, Any] = {**SEARCH_32X30, "restarts": 64, "steps": 15}
+SEARCH_16X30: dict[str, Any] = {**SEARCH_32X30, "restarts": 16}
 
 # Ant-4x2 under l1: 32 starts aimed in action space and dx = 0, screened by value, the best 2 on for 20
 # cosine-decayed sparse-l1 steps of 0.5 eps (the gradient on its largest 20% coordinates, l1-normalised)
@@ -166,7 +175,12 @@ PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "defau
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
                                       "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30, "critic-2x15": CRITIC_2X15,
                                       "default-action-l1": DEFAULT_ACTION_L1, "mad-l1": MAD_L1, "critic-l1": CRITIC_L1,
-                                      "action-match-l1": CRITIC_L1,
+                                      "action-match-l1": CRITIC_L1, "search-64x15": SEARCH_64X15,
+                                      "search-16x30": SEARCH_16X30,
+                                      # the model-free families' defaults: role names that resolve by norm and
+                                      # task (FAMILY_DEFAULTS), here with their linf meaning on most tasks
+                                      "mad-default": SEARCH_32X30, "critic-default": SEARCH_64X15,
+                                      "action-match-default": SEARCH_32X30,
                                       # the settings the families' stored cells ran, by names that keep them
                                       # when ``mad``, ``critic``, ``action-match`` move to other settings
                                       "mad-8x30": MAD, "critic-8x30": CRITIC, "action-match-30": ACTION_MATCH}  # fmt: skip
@@ -200,13 +214,25 @@ TASK_DEFAULTS: dict[str, str] = {"Ant-4x2": "default-action"}
 TASK_DEFAULTS_L1: dict[str, str] = {"Ant-4x2": "default-action-l1"}
 # what the model-free families' default presets mean under an l1 budget (measured on Ant-4x2 at Table 2's eps)
 FAMILY_DEFAULTS_L1: dict[str, str] = {"mad": "mad-l1", "critic": "critic-l1", "action-match": "action-match-l1"}
+# the families' defaults (MAD, the critic attack, Lin et al.'s: their ``default_preset``), chosen on the policy
+# objectives' frontier (docs/solvers.md): per norm, and per task where the task needs its own ("inf@TASK")
+FAMILY_DEFAULTS: dict[str, dict[str, str]] = {
+    "mad-default": {"inf": "search-32x30", "1": "mad-l1"},
+    "critic-default": {"inf": "search-64x15", "inf@Ant-4x2": "search-16x30", "1": "critic-l1"},
+    "action-match-default": {"inf": "search-32x30", "1": "action-match-l1"},
+}
 
 
 def resolve_preset(name: str, norm: object, task: str | None = None) -> str:
     """The preset ``name`` means under budget norm ``norm`` on the task named ``task``: ``default``
     is :data:`TASK_DEFAULTS_L1` of the task or ``default-l1`` for l1, :data:`TASK_DEFAULTS` of the task for linf, and
-    ``default`` otherwise (l2 was not measured); a model-free family's default (``mad``, ``critic``,
-    ``action-match``) is its l1 preset of :data:`FAMILY_DEFAULTS_L1` for l1; every other name is itself."""
+    ``default`` otherwise (l2 was not measured); a model-free family's default (``mad-default``,
+    ``critic-default``, ``action-match-default``) is its preset of :data:`FAMILY_DEFAULTS` for the norm and
+    task; ``mad``, ``critic``, ``action-match`` (the settings the suite's cells ran, under linf) are their l1
+    presets of :data:`FAMILY_DEFAULTS_L1` for l1; every other name is itself."""
+    if name in FAMILY_DEFAULTS:  # l2 takes the linf choice (not measured)
+        table, n = FAMILY_DEFAULTS[name], "1" if str(norm) == "1" else "inf"
+        return table.get(f"{n}@{task}", table[n])
     if str(norm) == "1" and name in FAMILY_DEFAULTS_L1:
         return FAMILY_DEFAULTS_L1[name]
     if name != "default":
