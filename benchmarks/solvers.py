@@ -247,9 +247,12 @@ def frontier(args) -> None:
             paper_ms = 1000 * (time.perf_counter() - t0) / prob.batch
             res = {}
             for s in names:
-                fam = (SUITE_SEARCH[args.objective] if s == "the suite's search"
-                       else resolve_preset(FAMILY_PRESET[args.objective], norm, name))  # the family's default here
-                opts = pgd_options(table[s] if table[s] is not None else fam)
+                if table[s] is not None:
+                    opts = pgd_options(table[s])
+                elif s == "the suite's search":
+                    opts = pgd_options(SUITE_SEARCH[args.objective])
+                else:  # the family's default here
+                    opts = pgd_options(resolve_preset(FAMILY_PRESET[args.objective], norm, name))
                 initial = None
                 if "warm" in s:
                     initial = pgd.solve(prev, **opts).dx[None]
