@@ -134,7 +134,7 @@ def test_the_model_free_families_get_their_l1_presets_and_they_find_more_there()
             "adversarial-policy": ("action-match-l1", "search-32x30", 1.3)}  # fmt: skip
     spec = {"grid": [{"tasks": ["Ant-4x2"], "attacks": ["mad"], "norms": [1, "inf"], "eps": [2.0]}]}
     assert {c["norm"]: c.get("attack_defaults") for c in cells(spec)} == {"1": MAD_L1, "inf": SEARCH_32X30}
-    assert resolve_preset("critic", 1, "Ant-4x2") == "critic-l1" and resolve_preset("mad-8x30", 1) == "mad-8x30"
+    assert resolve_preset("critic-default", 1, "Ant-4x2") == "critic-l1" and resolve_preset("mad-8x30", 1) == "mad-8x30"
     obs, st = sample_states(task, team, 32, seed=0, episodes=2)
     for fam, (l1, linf, ratio) in want.items():
         assert make_attack(fam, task, eps=0.1, team=team, **models[fam]).preset == linf

@@ -165,15 +165,11 @@ class LookaheadAttack(Attack):
         self.critic = None if critic is None else critic.to(module_device(team))
         self.victims = task.check_victims(victims)
         self.solver = get_solver("pgd")
-
-        def preset(name: str) -> dict[str, Any]:  # a family's default means its l1 preset under l1 (mad -> mad-l1)
-            return {**BASE, **PRESETS[resolve_preset(name, self.norm, task.name)]}
-
-        self.mad = preset(self.opts["mad"]) if self.opts["mad"] else None
+        self.mad = {**BASE, **PRESETS[self.opts["mad"]]} if self.opts["mad"] else None
         self.match = {**BASE, **PRESETS["action-match"], "steps": int(self.opts["match_steps"]), "step": 0.5,
                       "schedule": "cosine", "prefer_zero": False}  # fmt: skip
         c = self.opts["critic_candidate"]
-        self.critic_opts = preset("critic" if c is True else c) if c else None
+        self.critic_opts = {**BASE, **PRESETS["critic" if c is True else c]} if c else None
         for o in (self.mad, self.match, self.critic_opts):
             if o is not None:
                 check_options(o, self.name)

@@ -41,9 +41,9 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
 - ``mad``, ``critic``, ``action-match``: the search settings of MAD, the critic attack and Lin et
   al.'s inner problem (below) that the attack suite's cells ran, the families' defaults until
-  2026-12-21 and the names the lookahead's candidates use (under l1 they mean the l1 presets).
-- ``mad-l1``, ``critic-l1``, ``action-match-l1``: what ``mad``, ``critic`` and ``action-match`` mean under
-  an l1 budget (:data:`FAMILY_DEFAULTS_L1`): the sparse l1 step (20% of the coordinates), 8 starts aimed
+  2026-12-21 and the names the lookahead's candidates use.
+- ``mad-l1``, ``critic-l1``, ``action-match-l1``: the families' defaults under an l1 budget
+  (:data:`FAMILY_DEFAULTS`): the sparse l1 step (20% of the coordinates), 8 starts aimed
   in action space beside 16 (MAD) or 8 drawn starts, 30 cosine-decayed steps of eps / 3. On 100 Ant-4x2
   states at Table 2's eps 1.5-3 they reach 0.964-0.997, 0.966-0.996 and 0.992-1.000 of the reference
   at 1.6-2.8x cMBA's paper preset (the linf searches: 0.87-0.90, 0.86-0.93, 0.51-0.68;
@@ -212,8 +212,6 @@ def strongest_options(task: str) -> dict[str, Any]:
 TASK_DEFAULTS: dict[str, str] = {"Ant-4x2": "default-action"}
 # the same for l1 budgets (measured on Ant-4x2 at Table 2's eps only; every other task keeps ``default-l1``)
 TASK_DEFAULTS_L1: dict[str, str] = {"Ant-4x2": "default-action-l1"}
-# what the model-free families' default presets mean under an l1 budget (measured on Ant-4x2 at Table 2's eps)
-FAMILY_DEFAULTS_L1: dict[str, str] = {"mad": "mad-l1", "critic": "critic-l1", "action-match": "action-match-l1"}
 # the families' defaults (MAD, the critic attack, Lin et al.'s: their ``default_preset``), chosen on the policy
 # objectives' frontier (docs/solvers.md): per norm, and per task where the task needs its own ("inf@TASK")
 FAMILY_DEFAULTS: dict[str, dict[str, str]] = {
@@ -228,13 +226,10 @@ def resolve_preset(name: str, norm: object, task: str | None = None) -> str:
     is :data:`TASK_DEFAULTS_L1` of the task or ``default-l1`` for l1, :data:`TASK_DEFAULTS` of the task for linf, and
     ``default`` otherwise (l2 was not measured); a model-free family's default (``mad-default``,
     ``critic-default``, ``action-match-default``) is its preset of :data:`FAMILY_DEFAULTS` for the norm and
-    task; ``mad``, ``critic``, ``action-match`` (the settings the suite's cells ran, under linf) are their l1
-    presets of :data:`FAMILY_DEFAULTS_L1` for l1; every other name is itself."""
+    task (l1 measured on Ant-4x2 at Table 2's eps); every other name is itself."""
     if name in FAMILY_DEFAULTS:  # l2 takes the linf choice (not measured)
         table, n = FAMILY_DEFAULTS[name], "1" if str(norm) == "1" else "inf"
         return table.get(f"{n}@{task}", table[n])
-    if str(norm) == "1" and name in FAMILY_DEFAULTS_L1:
-        return FAMILY_DEFAULTS_L1[name]
     if name != "default":
         return name
     if str(norm) == "1":
