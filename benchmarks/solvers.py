@@ -85,6 +85,7 @@ SETTINGS: dict[str, object] = {
     "default": "default",
     "default-l1": "default-l1",
     "default-action-l1": "default-action-l1",
+    "default-target-l1": "default-target-l1",
     "adam-zero-30 (solver base)": {"preset": "default", **{k: BASE[k] for k in ("update", "step", "steps", "init",
                                    "restarts", "restart_init", "schedule", "screen", "keep")}},
     "steepest 16x8 const": {"update": "steepest", "step": 0.5, "steps": 8, "restarts": 16, "restart_init": "random",
@@ -127,6 +128,30 @@ SETTINGS: dict[str, object] = {
     "action-l1 step 1": {"preset": "default-action-l1", "step": 1.0},
     "action-l1 keep 4 as8": {"preset": "default-action-l1", "keep": 4, "action_steps": 8},
     "action-l1 + drawn 16": {"preset": "default-action-l1", "init": "sign", "restarts": 16, "restart_init": "mixed"},
+    # the best one-coordinate points (the l1 ball's vertices) as starts, scored by value
+    "coord 2, sparse x20 keep 2": {"preset": "default-action-l1", "action_starts": 0, "coordinate_starts": 2},
+    "coord 4, sparse x20 keep 2": {"preset": "default-action-l1", "action_starts": 0, "coordinate_starts": 4,
+                                   "screen": 1},
+    "coord 4, sparse x20 keep 4": {"preset": "default-action-l1", "action_starts": 0, "coordinate_starts": 4,
+                                   "keep": 4},
+    "coord 2 + action 16, keep 2": {"preset": "default-action-l1", "action_starts": 16, "coordinate_starts": 2},
+    # the best target actions of a grid over the victim's action box, realised by the action match
+    "target 4 g9, keep 2": {"preset": "default-action-l1", "action_starts": 0, "target_actions": 4},
+    "target 4 g9 + coord 2, keep 2": {"preset": "default-action-l1", "action_starts": 0, "target_actions": 4,
+                                      "coordinate_starts": 2},
+    "target 3 g7, keep 2": {"preset": "default-action-l1", "action_starts": 0, "target_actions": 3, "target_grid": 7},
+    "target 3 g7 m10, keep 2": {"preset": "default-action-l1", "action_starts": 0, "target_actions": 3,
+                                "target_grid": 7, "match_steps": 10},
+    "target 3 g7, keep 1": {"preset": "default-action-l1", "action_starts": 0, "target_actions": 3, "target_grid": 7,
+                            "keep": 1},
+    "target 2 g7, keep 2": {"preset": "default-action-l1", "action_starts": 0, "target_actions": 2, "target_grid": 7},
+    "target 4 g9, keep 1": {"preset": "default-action-l1", "action_starts": 0, "target_actions": 4, "keep": 1},
+    # linf on Ant-4x2: the target-action starts beside or instead of default-action's starts aimed in action space
+    "default-action + target 3 g7": {"preset": "default-action", "target_actions": 3, "target_grid": 7},
+    "default-action, target 3 g7 instead": {"preset": "default-action", "action_starts": 0, "target_actions": 3,
+                                            "target_grid": 7},
+    "coord 2, sparse x30 keep 2": {"preset": "default-action-l1", "action_starts": 0, "coordinate_starts": 2,
+                                   "steps": 30},
 }
 
 

@@ -360,12 +360,14 @@ def test_commit_keeps_the_chosen_family_for_its_block():
     assert all(attack._kept[int(ep[j])][1] == 2 for j in fams)
     free = [j for j in range(3) if j not in fams]
     assert all(not first.dx[j].any() for j in free)  # only dx = 0 commits to nothing here
-    for t in (2, 3):
+    for t in (2, 3, 4):
+        # the rows inside a block when the step starts (the first step's, and any a free row began since)
+        held = {j: attack._kept[int(ep[j])][0] for j in range(3) if attack._kept.get(int(ep[j]), (0, 0))[1] > 0}
+        assert (set(fams) <= set(held)) == (t < 4)  # the first block covers steps 2 and 3, not 4
         step = attack.perturb(obs, st, np.random.default_rng(t), episodes=ep)
-        for j in fams:  # unscored: this step's answer of the committed family
+        for j, fam in held.items():  # unscored: this step's answer of the committed family
             assert np.isnan(step.objective[j])
-            np.testing.assert_array_equal(step.dx[j], attack.full[fams[j], j])
-        assert np.isfinite(step.objective[free]).all()
-    assert np.isfinite(attack.perturb(obs, st, np.random.default_rng(4), episodes=ep).objective).all()
+            np.testing.assert_array_equal(step.dx[j], attack.full[fam, j])
+        assert np.isfinite(step.objective[[j for j in range(3) if j not in held]]).all()
     with pytest.raises(CmbaError, match="commit must be an integer >= 1"):
         make_attack("strongest", task, **models, eps=0.1, victims=(0,), attack_options={"commit": 0})

@@ -82,34 +82,36 @@ def test_a_weakened_solver_fails_the_check(fixture, name):
 
 
 def test_l1_budgets_get_the_l1_default_and_it_beats_adam_there():
-    """``default`` means ``default-l1`` under an l1 budget (attack, sweep, gap), ``default-action-l1``
+    """``default`` means ``default-l1`` under an l1 budget (attack, sweep, gap), ``default-target-l1``
     on Ant-4x2; on real Ant-4x2 states at Table 2's eps 2.0 the l1-steepest rule finds clearly more
     decrease than the linf default's Adam rule (0.85 against 0.63 of the reference on 48 states,
-    ``docs/solvers.md``), and Ant's action starts with sparse l1 steps more again."""
+    ``docs/solvers.md``), Ant's action starts with sparse l1 steps more again, and the starts that
+    realise the best target actions more than those (1.06-1.22x over seeds 0-2 of these 32 states)."""
     from cmba_opt.attacks import make_attack
     from cmba_opt.experiments.gap import sample_states
     from cmba_opt.experiments.sweep import cells
-    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_ACTION, DEFAULT_ACTION_L1, DEFAULT_L1
+    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_ACTION, DEFAULT_L1, DEFAULT_TARGET_L1
 
     task = get_task("Ant-4x2")
     team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
-    assert make_attack("cmba", task, eps=2.0, norm=1, team=team, dynamics=dyn).config()["solver_preset"] == "default-action-l1"
+    assert make_attack("cmba", task, eps=2.0, norm=1, team=team, dynamics=dyn).config()["solver_preset"] == "default-target-l1"
     assert make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn).config()["solver_preset"] == "default-action"
     walker = get_task("Walker2d-2x3")
     assert make_attack("cmba", walker, eps=0.1, team=load_agents("zoo", walker), dynamics=load_dynamics("zoo", walker)
                        ).config()["solver_preset"] == "default"  # fmt: skip
     spec = {"sweep": {"solver_options": "default"},
             "grid": [{"tasks": ["Ant-4x2", "Walker2d-2x3"], "attacks": ["cmba"], "norms": [1, "inf"], "eps": [0.1]}]}
-    want = {("Ant-4x2", "1"): DEFAULT_ACTION_L1, ("Ant-4x2", "inf"): DEFAULT_ACTION, ("Walker2d-2x3", "1"): DEFAULT_L1,
+    want = {("Ant-4x2", "1"): DEFAULT_TARGET_L1, ("Ant-4x2", "inf"): DEFAULT_ACTION, ("Walker2d-2x3", "1"): DEFAULT_L1,
             ("Walker2d-2x3", "inf"): DEFAULT}  # fmt: skip
     assert {(c["task"], c["norm"]): c["solver_defaults"] for c in cells(spec)} == want
     obs, st = sample_states(task, team, 32, seed=0, episodes=2)  # 1.29x here; 1.29-1.43x over the seeds tried
     prob = FixedVictimProblem.build(task, team, dyn, obs, st, eps=2.0, norm=1, victims=(0,))
     f0 = prob.clean_value()
     gain = {p: float((f0 - get_solver("pgd").solve(prob, **pgd_options(p)).objective).sum())
-            for p in ("default-drawn", "default-l1", "default-action-l1")}  # fmt: skip
+            for p in ("default-drawn", "default-l1", "default-action-l1", "default-target-l1")}  # fmt: skip
     assert gain["default-l1"] > 1.15 * gain["default-drawn"] > 0, gain
     assert gain["default-action-l1"] > 1.1 * gain["default-l1"], gain  # 1.23x on these 32 states
+    assert gain["default-target-l1"] > 1.03 * gain["default-action-l1"], gain  # 1.06x on these 32 states
 
 
 def test_the_model_free_families_get_their_l1_presets_and_they_find_more_there():

@@ -188,6 +188,103 @@ def test_sparse_l1_rule_is_a_unit_step_on_the_largest_coordinates_and_reaches_th
         assert np.all(gap <= 2e-3) and np.all(sol.violation <= 1e-9 * np.maximum(1, known.problem.eps)), known.name
 
 
+def test_coordinate_starts_are_the_best_l1_vertices():
+    """``coordinate_starts``: the one-coordinate points ``proj_C(+-eps e_j)`` of the free coordinates,
+    best first by value. A linear objective's l1 optimum is one of them (a vertex of the ball), so the
+    starts alone reach it with no step; every start is feasible and moves one free coordinate."""
+    import torch
+
+    from cmba_opt.solvers.pgd import coordinate_starts
+
+    known = linear_over_ball(1)
+    prob = known.problem
+    sol = get_solver("pgd").solve(prob, steps=0, coordinate_starts=1)
+    np.testing.assert_allclose(sol.objective, known.optimum, rtol=1e-5)
+    y = coordinate_starts(prob.loss, prob.cset, 3)
+    assert y.shape == (3, prob.batch, prob.task.obs_dim)
+    free = (prob.cset.hi > prob.cset.lo).numpy()
+    for k in range(3):
+        v = y[k].numpy()
+        assert np.all((np.abs(v) > 0).sum(1) == 1) and np.all(np.abs(v)[~free] == 0)
+        np.testing.assert_allclose(np.abs(v).sum(1), prob.eps, rtol=1e-12)
+    f = torch.stack([prob.loss(y[k]) for k in range(3)]).numpy()
+    assert np.all(np.diff(f, axis=0) >= 0)  # lowest first
+    with pytest.raises(CmbaError, match="coordinate_starts >= 0"):
+        get_solver("pgd").solve(prob, coordinate_starts=-1)
+
+
+def test_every_action_reading_objective_is_its_function_of_the_joint_action():
+    """``f(dx) = F(pi(o + dx))``: ``of_actions`` at the team's perturbed joint action equals ``loss`` at
+    ``dx`` (float32, the same models) for the target distance (1 and 2 steps), the action deviation,
+    the team value, the action match and their weighted sum, on shipped HalfCheetah-2x3 models."""
+    from dataclasses import replace
+
+    import torch
+
+    from cmba_opt.agents import load_agents
+    from cmba_opt.agents.critic import load_critic
+    from cmba_opt.dynamics import load_dynamics
+    from cmba_opt.experiments.gap import sample_states
+    from cmba_opt.formulations.objectives import ActionDeviation, ActionMatch, TeamValue, WeightedSum
+    from cmba_opt.formulations.problems import FixedVictimProblem, Target
+    from cmba_opt.tasks import get_task
+
+    task = get_task("HalfCheetah-2x3")
+    team, dyn, critic = load_agents("zoo", task), load_dynamics("zoo", task), load_critic("zoo", task)
+    obs, st = sample_states(task, team, 6, seed=0, episodes=1)
+    target = torch.full((6, task.act_dims[0]), 0.3)
+    objectives = [ActionDeviation((0,)), TeamValue(critic, (0,)), ActionMatch((0,), target),
+                  WeightedSum(((1.0, ActionMatch((0,), target)), (0.5, TeamValue(critic, (0,)))))]  # fmt: skip
+    problems = [FixedVictimProblem.build(task, team, dyn, obs, st, eps=0.1, victims=(0,), target=t)
+                for t in (None, replace(Target.paper(task), horizon=2))]
+    problems += [FixedVictimProblem.build(task, team, None, obs, st, eps=0.1, victims=(0,), objective=f)
+                 for f in objectives]  # fmt: skip
+    dx = torch.as_tensor(np.random.default_rng(0).uniform(-0.1, 0.1, obs.shape)) * problems[0].cset.victims.repeat_interleave(
+        torch.as_tensor(task.obs_dims), 1)  # fmt: skip
+    rows = torch.tensor([4, 1, 1])
+    for p in problems:
+        assert p.objective.reads_actions
+        a = team((p.obs64 + dx).to(torch.float32))
+        torch.testing.assert_close(p.objective.of_actions(p, a), p.loss(dx), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(p.objective.of_actions(p, a[rows], rows), p.loss(dx[rows], rows), rtol=1e-5, atol=1e-6)
+
+
+def test_target_action_starts_realise_the_best_reachable_target():
+    """``target_actions``: the grid's best joint action for the objective as a function of the action,
+    realised by the action match. With a linear actor, a wide box and an l2 ball that reaches every
+    grid point, the action match to a grid point has its optimum 0 at that point, which the starts
+    alone (no outer step) reach; a grid too fine for the victims' actions and an objective that is
+    not a function of the joint action get one line each."""
+    import torch
+
+    from cmba_opt.formulations.objectives import ActionMatch
+    from cmba_opt.formulations.problems import FixedVictimProblem
+    from cmba_opt.tasks import get_task
+    from tests.known_optima import linear_models, real_batch
+
+    task = get_task("Walker2d-2x3")
+    team, _ = linear_models(task, 5)
+    obs, st = real_batch(task, 3, 5)
+    grid_point = torch.tensor([[1.0, -0.5, 0.0], [-1.0, 1.0, 0.5], [0.0, 0.0, -1.0]])  # points of a 5-value grid
+    prob = FixedVictimProblem.build(task, team, None, obs, st, eps=50.0, norm=2, victims=(0,),
+                                    objective=ActionMatch((0,), grid_point))  # fmt: skip
+    from dataclasses import replace
+
+    big = prob.cset.__class__.build(obs, -1e6 * np.ones(task.obs_dim), 1e6 * np.ones(task.obs_dim), 50.0, 2,
+                                    prob.cset.victims.numpy(), task.obs_dims)  # fmt: skip
+    prob = replace(prob, cset=big)
+    sol = get_solver("pgd").solve(prob, steps=0, target_actions=1, target_grid=5, match_steps=200)
+    assert np.all(sol.objective < 1e-4), sol.objective
+    assert np.all(sol.violation <= 1e-9 * 50)
+    with pytest.raises(CmbaError, match="more than 4096"):
+        get_solver("pgd").solve(prob, steps=0, target_actions=1, target_grid=20)
+    with pytest.raises(CmbaError, match="target_grid >= 2"):
+        get_solver("pgd").solve(prob, target_actions=1, target_grid=1)
+    from cmba_opt.formulations.objectives import SimulatedReturn
+
+    assert not SimulatedReturn.reads_actions
+
+
 def test_drawn_starts_follow_the_cells_generator_start_by_start():
     """``draw_starts``: one ``B x D`` uniform draw per non-zero start in order (cMBA's stream: a
     ``zero`` start draws nothing), or also one discarded per ``zero`` start (``zero_draws``, the

@@ -218,6 +218,16 @@ class Objective(ABC):
         """``f(dx)`` ``(R,)`` for iterates ``dx`` ``(R, D)`` (float64 or float32) of problem rows ``rows``
         (``None``: every row, ``R = B``)."""
 
+    #: whether :meth:`of_actions` exists: ``f(dx) = F(pi(o + dx))`` reads ``dx`` only through this step's joint action
+    reads_actions: ClassVar[bool] = False
+
+    def of_actions(self, problem: ProblemData, actions: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``F(a)`` ``(R,)`` for joint actions ``a`` ``(R, A)`` (float32) of problem rows ``rows``, where
+        ``f(dx) = F(pi(o + dx))``: the objective as a function of this step's joint action, which is
+        what a search over target actions scores (:func:`cmba_opt.solvers.pgd.target_action_starts`)."""
+        raise CmbaError(f"the {self.name} objective is not a function of this step's joint action alone: "
+                        "target-action starts cannot score it (leave target_actions at 0)")  # fmt: skip
+
     def quantity(self, f: np.ndarray) -> np.ndarray:
         """The family's own quantity of loss values ``f``: ``f``, or ``-f`` for a maximised objective."""
         return -np.asarray(f) if self.maximise else np.asarray(f)
@@ -247,6 +257,11 @@ class _VictimsReturn:
     @property
     def agents(self) -> tuple[int, ...]:
         return self.of
+
+
+def _columns(task: TaskSpec, agents) -> list[int]:
+    """The joint action's columns of ``agents``, in that order."""
+    return [c for i in agents for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
 
 
 def _policy_input(problem: ProblemData, dx: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
@@ -313,13 +328,18 @@ class TargetDistance(Objective):
                 torch.as_tensor(self.target_index, device=dev),
                 torch.as_tensor(self.target_weight, dtype=torch.float32, device=dev))  # fmt: skip
 
+    reads_actions: ClassVar[bool] = True
+
     def loss(self, problem, dx, rows=None):
-        o, s = problem.obs32, problem.state32
-        t = self._tensors[0]
+        o = problem.obs32 if rows is None else problem.obs32[rows]
+        return self.of_actions(problem, problem.team(o + dx.to(torch.float32)), rows)
+
+    def of_actions(self, problem, actions, rows=None):
+        s, t = problem.state32, self._tensors[0]
         if rows is not None:
-            o, s, t = o[rows], s[rows], t[rows]
+            s, t = s[rows], t[rows]
         team = problem.team
-        s_hat = self.dynamics(s, team(o + dx.to(torch.float32)))
+        s_hat = self.dynamics(s, actions)
         f = self.distance(s_hat, t)
         if self.horizon > 1:
             cols = problem.obs_columns
@@ -370,6 +390,13 @@ class ActionDeviation(Objective):
         clean = clean if rows is None else clean[rows]
         return -(actions_of(problem.team, _policy_input(problem, dx, rows), self.of) - clean).pow(2).sum(-1)
 
+    reads_actions: ClassVar[bool] = True
+
+    def of_actions(self, problem, actions, rows=None):
+        clean = self.clean_actions(problem)
+        clean = clean if rows is None else clean[rows]
+        return -(actions[:, _columns(problem.task, self.of)] - clean).pow(2).sum(-1)
+
     def describe(self) -> dict[str, Any]:
         return {"objective": self.name, "agents": list(self.of)}
 
@@ -407,6 +434,12 @@ class TeamValue(Objective):
         s = problem.state32 if rows is None else problem.state32[rows]
         return self.critic(s, torch.cat(act, dim=-1))
 
+    reads_actions: ClassVar[bool] = True
+
+    def of_actions(self, problem, actions, rows=None):
+        s = problem.state32 if rows is None else problem.state32[rows]
+        return self.critic(s, actions)
+
     def describe(self) -> dict[str, Any]:
         return {"objective": self.name, "critic": getattr(self.critic, "path", None),
                 "agents": None if self.of is None else list(self.of)}  # fmt: skip
@@ -436,6 +469,12 @@ class ActionMatch(Objective):
     def loss(self, problem, dx, rows=None):
         t = self.action if rows is None else self.action[rows]
         return (actions_of(problem.team, _policy_input(problem, dx, rows), self.of) - t).pow(2).sum(-1)
+
+    reads_actions: ClassVar[bool] = True
+
+    def of_actions(self, problem, actions, rows=None):
+        t = self.action if rows is None else self.action[rows]
+        return (actions[:, _columns(problem.task, self.of)] - t).pow(2).sum(-1)
 
     def describe(self) -> dict[str, Any]:
         return {"objective": self.name, "agents": list(self.of)}
@@ -480,14 +519,17 @@ class PredictedReturn(_VictimsReturn, Objective):
         task = problem.task
         _check_dynamics(self.dynamics, task)
 
+    reads_actions: ClassVar[bool] = True
+
     def loss(self, problem, dx, rows=None):
-        o, s = problem.obs32, problem.state32
-        if rows is not None:
-            o, s = o[rows], s[rows]
+        o = problem.obs32 if rows is None else problem.obs32[rows]
+        return self.of_actions(problem, problem.team(o + dx.to(torch.float32)), rows)
+
+    def of_actions(self, problem, actions, rows=None):
+        s = problem.state32 if rows is None else problem.state32[rows]
         team, cols = problem.team, problem.obs_columns
-        sl = problem.task.act_slices
-        vcols = [c for i in self.of for c in range(sl[i].start, sl[i].stop)]
-        a = team(o + dx.to(torch.float32))
+        vcols = _columns(problem.task, self.of)
+        a = actions
         held = a[:, vcols]
         total = torch.zeros(a.shape[0], dtype=a.dtype, device=a.device)
         alive = torch.ones_like(total)
@@ -620,6 +662,13 @@ class WeightedSum(Objective):
 
     def loss(self, problem, dx, rows=None):
         return sum(float(w) * f.loss(problem, dx, rows) for w, f in self.terms)
+
+    @property
+    def reads_actions(self) -> bool:  # type: ignore[override]
+        return all(f.reads_actions for _, f in self.terms)
+
+    def of_actions(self, problem, actions, rows=None):
+        return sum(float(w) * f.of_actions(problem, actions, rows) for w, f in self.terms)
 
     def describe(self) -> dict[str, Any]:
         return {"objective": self.name, "terms": [[float(w), f.describe()] for w, f in self.terms]}

@@ -23,7 +23,15 @@ decays the step, ``alpha_k = alpha (1 + cos(pi k / K)) / 2``. ``action_starts = 
 on ``dx`` only through the actions ``pi(o + dx)``, so each start pushes the actions as far as the
 budget allows along one of ``S_a`` fixed random directions ``u_j`` (the steepest point of the
 linearised ``u_j . pi(o + dx)`` over the ball, then ``action_steps`` ascent steps on the actors
-alone, which cost a few percent of a model pass). ``screen = k_s`` with ``keep``
+alone, which cost a few percent of a model pass). ``coordinate_starts = S_c > 0`` adds the ``S_c``
+best of the ``2 k`` one-coordinate points ``proj_C(+-eps e_j)`` of the ``k`` coordinates the set can
+move, by their objective values (:func:`coordinate_starts`; one forward pass each, no gradient):
+under l1 these are the ball's vertices, where a sparse optimum lives. ``target_actions = S_t > 0``
+adds ``S_t`` starts that realise target actions (:func:`target_action_starts`): the objective, as
+a function of the joint action, is scored on a grid of ``target_grid`` values per victim action
+coordinate, and the ``S_t`` best joint actions of each row are reached as closely as the set allows
+by the action match (``match_starts`` starts aimed in action space, ``match_steps`` steps, on the
+actors alone). ``screen = k_s`` with ``keep``
 runs every start for ``k_s`` steps (0: by its start value) and only the ``keep`` best of each row
 after that. A row stops as soon as it cannot move again (a zero gradient that no momentum carries
 past), which changes no answer, and after ``patience`` steps without improvement when ``patience
@@ -159,6 +167,108 @@ def action_vertices(team, obs: torch.Tensor, cset: ConstraintSet, directions: to
     return y.detach().reshape(S, R, -1)
 
 
+@torch.no_grad()
+def coordinate_starts(loss, cset: ConstraintSet, count: int, chunk: int = 4096) -> torch.Tensor:
+    """The ``count`` best one-coordinate points of the set, ``(count, R, D)``: every coordinate ``j``
+    that some row of ``cset`` (``R`` rows) can move, both signs, ``y = proj_C(+-eps e_j)``, scored by
+    ``loss(y, rows)`` (``(M,)`` values of the points ``y`` ``(M, D)`` on batch rows ``rows``), lowest first.
+
+    Under l1 these are the ``2 k`` vertices of the ball (clipped by the box), the maximisers of a
+    linear objective, and where a sparse optimum lives: on Ant-4x2 the reference's answers to problem
+    (1) under l1 move 2-4 of the victim's 42 coordinates (docs/solvers.md). With fewer than ``count``
+    points the best is repeated."""
+    R, D = cset.lo.shape
+    dev = cset.lo.device
+    cols = torch.nonzero((cset.hi > cset.lo).any(0)).flatten()
+    if len(cols) == 0:
+        return torch.zeros(count, R, D, dtype=torch.float64, device=dev)
+    M = 2 * len(cols)
+    signs = torch.tensor([1.0, -1.0], dtype=torch.float64, device=dev).repeat(len(cols))
+    which = cols.repeat_interleave(2)
+    # points laid out as point m * R + row r
+    y = torch.zeros(M * R, D, dtype=torch.float64, device=dev)
+    rows = torch.arange(R, device=dev).repeat(M)
+    y[torch.arange(M * R, device=dev), which.repeat_interleave(R)] = signs.repeat_interleave(R) * cset.eps[rows]
+    big = cset.subset(rows)
+    y = big.project(y)
+    f = torch.cat([loss(y[a:a + chunk], rows[a:a + chunk]).double() for a in range(0, M * R, chunk)])
+    order = f.reshape(M, R).argsort(0)[:count]  # (min(count, M), R)
+    if order.shape[0] < count:
+        order = torch.cat([order, order[:1].expand(count - order.shape[0], R)])
+    return y.reshape(M, R, D)[order, torch.arange(R, device=dev)]
+
+
+# the most target actions a grid may score per row (``target_grid ** m`` for ``m`` victim action coordinates)
+MAX_TARGET_GRID = 4096
+
+
+def match_options(opts: dict[str, Any]) -> dict[str, Any]:
+    """The search that realises a target action (:func:`target_action_starts`): the action match from
+    ``dx = 0`` and ``match_starts`` starts aimed in action space, ``match_steps`` cosine-decayed steps
+    of 0.5 eps, with the outer search's rule (``steepest`` where it runs Adam or plain gradients)."""
+    rule = opts["update"] if opts["update"] in ("steepest", "sparse") else "steepest"
+    return {**BASE, "update": rule, "sparse_share": opts["sparse_share"], "step": 0.5, "schedule": "cosine",
+            "steps": int(opts["match_steps"]), "action_starts": int(opts["match_starts"]),
+            "action_steps": int(opts["action_steps"]) or 4, "seed": opts["seed"]}  # fmt: skip
+
+
+def target_action_starts(problem: AttackProblem, cset: ConstraintSet, opts: dict[str, Any]) -> torch.Tensor:
+    """Starts that realise the best target actions, ``(k, R, D)`` with ``k = target_actions``:
+
+    1. the victims' action coordinates (``m`` of them: the action columns of every agent ``cset``
+       moves) take every point of a grid of ``G = target_grid`` values per coordinate over the
+       actors' range ``[-1, 1]``, the other agents' actions their clean values, and each of the
+       ``G^m`` joint actions is scored by the objective as a function of the joint action,
+       ``F(a)`` with ``f(dx) = F(pi(o + dx))`` (:meth:`~cmba_opt.formulations.objectives.Objective.of_actions`:
+       one model pass per point, no gradient, no actor);
+    2. the ``k`` best ``a*`` of each row are realised by the action match
+       ``min_{dx in C} ||pi_V(o + dx) - a*_V||^2`` (Lin et al.'s inner problem, a second pgd solve on the
+       actors alone, :func:`match_options`), all targets in one batch.
+
+    The answers are feasible points of ``C``; the outer search scores and descends from them. This is
+    stage 1 and 2 of a target-action attack (issue 28) as starts of one problem: the grid sees the
+    whole reachable action box, where the starts aimed in action space only see its edge along
+    random directions (on Ant-4x2 under l1 the reference's answers sit at corners of the victim's
+    action box that no other start reached, docs/solvers.md)."""
+    from cmba_opt.formulations.objectives import ActionMatch
+    from cmba_opt.formulations.problems import FixedVictimProblem
+
+    task, objective = problem.task, problem.objective
+    if not objective.reads_actions:
+        objective.of_actions(problem, torch.zeros(0, task.act_dim), None)  # raises, naming the objective
+    R, k, G = cset.lo.shape[0], int(opts["target_actions"]), int(opts["target_grid"])
+    dev = cset.lo.device
+    agents = [i for i in range(task.n_agents) if bool(cset.victims[:, i].any())]
+    cols = [c for i in agents for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
+    m = len(cols)
+    if G**m > MAX_TARGET_GRID:
+        raise CmbaError(f"target_grid {G} over the victims' {m} action coordinates is {G**m} target actions per row, "
+                        f"more than {MAX_TARGET_GRID}: lower target_grid or target fewer victims")  # fmt: skip
+    rows = torch.arange(R, device=dev)
+    with torch.no_grad():
+        clean = problem.team(problem.obs32[rows])  # (R, A)
+        axis = torch.linspace(-1.0, 1.0, G, device=dev)
+        grid = torch.cartesian_prod(*[axis] * m).reshape(-1, m)  # (M, m)
+        M = grid.shape[0]
+        a = clean.repeat(M, 1)
+        # a row's agents outside its own victim set keep their clean actions
+        own = cset.victims[:, [i for i in agents for _ in range(task.act_dims[i])]].repeat(M, 1)  # (M R, m)
+        a[:, cols] = torch.where(own, grid.repeat_interleave(R, dim=0), a[:, cols])
+        flat = rows.repeat(M)
+        chunk = 8192
+        f = torch.cat([objective.of_actions(problem, a[j:j + chunk], flat[j:j + chunk]).double()
+                       for j in range(0, M * R, chunk)]).reshape(M, R)  # fmt: skip
+        best = f.argsort(0)[: min(k, M)]  # (k', R)
+    if best.shape[0] < k:
+        best = torch.cat([best, best[:1].expand(k - best.shape[0], R)])
+    target = a.reshape(M, R, -1)[best, rows][..., cols]  # (k, R, m)
+    pick = rows.repeat(k)
+    match = FixedVictimProblem(task, problem.team, problem.obs[pick.cpu().numpy()], problem.state[pick.cpu().numpy()],
+                               cset.subset(pick), ActionMatch(tuple(agents), target.reshape(k * R, m).to(torch.float32)))  # fmt: skip
+    dx = PGDSolver().solve(match, **match_options(opts)).dx
+    return torch.as_tensor(dx, dtype=torch.float64, device=dev).reshape(k, R, -1)
+
+
 def restart_kind(restart_init: str, j: int) -> str:
     """The start kind of the ``j``-th extra start (``j >= 1``): ``mixed`` alternates vertices and
     uniform points from a vertex at ``j = 1``, ``alternate`` from a uniform point at ``j = 1`` (so
@@ -208,10 +318,18 @@ def check_options(opts: dict[str, Any], who: str = "pgd") -> None:
             raise CmbaError(f"{who} option {key}={opts[key]!r} is not one of {allowed}")
     K, restarts, patience = int(opts["steps"]), int(opts["restarts"]), int(opts["patience"])
     n_action, action_steps = int(opts["action_starts"]), int(opts["action_steps"])
-    if K < 0 or restarts < 1 or patience < 0 or n_action < 0 or action_steps < 0 or not float(opts["step"]) > 0:
-        raise CmbaError(f"{who} needs steps >= 0, restarts >= 1, step > 0, patience >= 0, action_starts >= 0 and "
-                        f"action_steps >= 0, got steps={K}, restarts={restarts}, step={opts['step']}, "
-                        f"patience={patience}, action_starts={n_action}, action_steps={action_steps}")  # fmt: skip
+    n_coord = int(opts["coordinate_starts"])
+    n_target, grid = int(opts["target_actions"]), int(opts["target_grid"])
+    if n_target < 0 or grid < 2 or int(opts["match_steps"]) < 1 or int(opts["match_starts"]) < 0:
+        raise CmbaError(f"{who} needs target_actions >= 0, target_grid >= 2, match_steps >= 1 and match_starts >= 0, "
+                        f"got target_actions={n_target}, target_grid={grid}, match_steps={opts['match_steps']}, "
+                        f"match_starts={opts['match_starts']}")  # fmt: skip
+    if (K < 0 or restarts < 1 or patience < 0 or n_action < 0 or action_steps < 0 or n_coord < 0
+            or not float(opts["step"]) > 0):  # fmt: skip
+        raise CmbaError(f"{who} needs steps >= 0, restarts >= 1, step > 0, patience >= 0, action_starts >= 0, "
+                        f"action_steps >= 0 and coordinate_starts >= 0, got steps={K}, restarts={restarts}, "
+                        f"step={opts['step']}, patience={patience}, action_starts={n_action}, "
+                        f"action_steps={action_steps}, coordinate_starts={n_coord}")  # fmt: skip
     screen = opts["screen"]
     if screen is not None and not 0 <= int(screen):
         raise CmbaError(f"{who} option screen must be None (no screening) or >= 0, got {screen!r}")
@@ -416,23 +534,29 @@ class PGDSolver(Solver):
     def _solve(self, problem: AttackProblem, initial, opts) -> dict[str, Any]:
         check_options(opts)
         K, restarts, patience = int(opts["steps"]), int(opts["restarts"]), int(opts["patience"])
+        if int(opts["target_actions"]) and not problem.objective.reads_actions:
+            raise CmbaError(f"target_actions needs an objective of this step's joint action alone, and the "
+                            f"{problem.objective.name} objective is not one: leave target_actions at 0")  # fmt: skip
         if K and not getattr(problem.objective, "differentiable", True):
             raise CmbaError(f"the {problem.objective.name} objective has no gradient: pgd can only score its starts "
                             "(steps=0)")  # fmt: skip
         n_action, action_steps = int(opts["action_starts"]), int(opts["action_steps"])
+        n_coord, n_target = int(opts["coordinate_starts"]), int(opts["target_actions"])
         gen = torch.Generator().manual_seed(int(opts["seed"]))
         if isinstance(problem, LearnedSelectionProblem):
             if restarts != 1 or (initial is not None and initial.ndim == 3 and initial.shape[0] != 1):
                 raise CmbaError("pgd on the learned-selection problem (7) takes no restarts (theta carries the state)")
             if initial is not None and initial.ndim == 3:
                 initial = initial[0]
-            if n_action:
-                raise CmbaError("pgd on the learned-selection problem (7) takes no action_starts (one start, theta carries the state)")
+            if n_action or n_coord or n_target:
+                raise CmbaError("pgd on the learned-selection problem (7) takes no action, coordinate or target-action starts "
+                                "(one start, theta carries the state)")  # fmt: skip
             return self._learned(problem, initial, opts, gen)
         B, n, dev = problem.batch, problem.task.n_agents, problem.cset.lo.device
         given = [] if initial is None else list(initial if initial.ndim == 3 else initial[None])
         drawn = max(restarts, len(given))  # the given starts first, then drawn ones up to `restarts`
-        restarts = drawn + n_action  # then the action-space starts
+        # then the action-space starts, the coordinate starts, the target-action starts
+        restarts = drawn + n_action + n_coord + n_target
         if isinstance(problem, VictimSelectionProblem):
             subsets = problem.subsets()
         else:
@@ -462,10 +586,18 @@ class PGDSolver(Solver):
                 y0[block] = sub.project(torch.as_tensor(given[r], device=dev))
             elif r < drawn:
                 y0[block] = initial_point(opts["init"] if r == 0 else restart_kind(opts["restart_init"], r), sub, gen)
-            elif r == drawn:  # one subset's action starts, all directions at once
+            elif r == drawn and n_action:  # one subset's action starts, all directions at once
                 ya = action_vertices(problem.team, obs, sub, dirs, action_steps)
                 for i in range(n_action):
                     y0[block + i * B] = ya[i]
+            elif r == drawn + n_action and n_coord:  # one subset's coordinate starts
+                yc = coordinate_starts(problem.loss, sub, n_coord)
+                for i in range(n_coord):
+                    y0[block + i * B] = yc[i]
+            elif r == drawn + n_action + n_coord and n_target:  # one subset's target-action starts
+                yt = target_action_starts(problem, sub, opts)
+                for i in range(n_target):
+                    y0[block + i * B] = yt[i]
         direction = Direction(opts["update"], cset.norm, y0.shape, device=dev, share=float(opts["sparse_share"]))
         steps_done = torch.zeros(C * restarts * B, dtype=torch.int64, device=dev)
         screen, keep = opts["screen"], int(opts["keep"])

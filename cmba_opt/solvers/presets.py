@@ -37,6 +37,11 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   states at Table 2's eps 1.5 / 2 / 2.5 it reaches 0.936 / 0.953 / 0.932 of the reference against
   ``default-l1``'s 0.823 / 0.853 / 0.889, at about the same time (``docs/solvers.md``). Still short
   of 0.95 at two of the four eps.
+- ``default-target-l1``: the l1 default on Ant-4x2 since 2026-12-21 (:data:`TASK_DEFAULTS_L1`): ``dx = 0``
+  and the starts that realise the 3 best target actions of a 7 x 7 grid over the victim's action box
+  (``target_actions``, :func:`cmba_opt.solvers.pgd.target_action_starts`), screened by value, the
+  best one on for 20 sparse steps. On 100 Ant-4x2 states at Table 2's eps it reaches 0.97-0.99 of the
+  reference where ``default-action-l1`` reached 0.89-0.92 (``docs/solvers.md``).
 - ``default-drawn``: the ``default`` options by a name that never resolves to another preset
   (``default`` on Ant-4x2 means ``default-action``; ``default-drawn`` is the drawn-start default there).
 - ``mad``, ``critic``, ``action-match``: the search settings of MAD, the critic attack and Lin et
@@ -93,6 +98,11 @@ BASE: dict[str, Any] = {
     "theta_lr": 1e-3,
     "action_starts": 0,
     "action_steps": 0,
+    "coordinate_starts": 0,
+    "target_actions": 0,
+    "target_grid": 9,
+    "match_steps": 15,
+    "match_starts": 8,
     "prefer_zero": False,
     "sparse_share": 0.1,
     "incumbent_margin": 0.0,
@@ -157,6 +167,17 @@ SEARCH_16X30: dict[str, Any] = {**SEARCH_32X30, "restarts": 16}
 DEFAULT_ACTION_L1: dict[str, Any] = {**DEFAULT_ACTION, "update": "sparse", "step": 0.5, "keep": 2, "action_starts": 32,
                                      "sparse_share": 0.2}  # fmt: skip
 
+# the inner max of hardening's regulariser (cmba_opt.training.harden, SA-DDPG's): MAD's objective from a
+# random vertex, 5 cosine-decayed steepest steps of 0.5 eps (one solve per actor update, on the batch)
+SA_INNER: dict[str, Any] = {"update": "steepest", "steps": 5, "step": 0.5, "schedule": "cosine", "restarts": 1,
+                            "init": "sign", "prefer_zero": True}  # fmt: skip
+
+# Ant-4x2 under l1 since 2026-12-21: dx = 0 and the starts that realise the 3 best target actions of a 7 x 7
+# grid over the victim's action box (each an action match of 8 starts aimed in action space x 15 steps),
+# screened by value, the best one on for 20 cosine-decayed sparse-l1 steps of 0.5 eps
+DEFAULT_TARGET_L1: dict[str, Any] = {**DEFAULT_ACTION_L1, "action_starts": 0, "target_actions": 3, "target_grid": 7,
+                                     "keep": 1}  # fmt: skip
+
 # The model-free families under an l1 budget (benchmarks/solvers.py --frontier --objective ... --norms 1;
 # docs/solvers.md): the sparse l1 step of default-action-l1 (20% of the coordinates), 8 starts aimed in
 # action space (4 ascent steps each) beside drawn starts (vertices and uniform points, from a vertex),
@@ -174,7 +195,9 @@ PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "defau
                                       "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
                                       "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30, "critic-2x15": CRITIC_2X15,
-                                      "default-action-l1": DEFAULT_ACTION_L1, "mad-l1": MAD_L1, "critic-l1": CRITIC_L1,
+                                      "default-action-l1": DEFAULT_ACTION_L1,
+                                      "default-target-l1": DEFAULT_TARGET_L1, "sa-inner": SA_INNER,
+                                      "mad-l1": MAD_L1, "critic-l1": CRITIC_L1,
                                       "action-match-l1": CRITIC_L1, "search-64x15": SEARCH_64X15,
                                       "search-16x30": SEARCH_16X30,
                                       # the model-free families' defaults: role names that resolve by norm and
@@ -211,7 +234,7 @@ def strongest_options(task: str) -> dict[str, Any]:
 # (every other task, and every outside config, keeps ``default``).
 TASK_DEFAULTS: dict[str, str] = {"Ant-4x2": "default-action"}
 # the same for l1 budgets (measured on Ant-4x2 at Table 2's eps only; every other task keeps ``default-l1``)
-TASK_DEFAULTS_L1: dict[str, str] = {"Ant-4x2": "default-action-l1"}
+TASK_DEFAULTS_L1: dict[str, str] = {"Ant-4x2": "default-target-l1"}
 # the families' defaults (MAD, the critic attack, Lin et al.'s: their ``default_preset``), chosen on the policy
 # objectives' frontier (docs/solvers.md): per norm, and per task where the task needs its own ("inf@TASK")
 FAMILY_DEFAULTS: dict[str, dict[str, str]] = {
