@@ -220,6 +220,32 @@ def cmd_train_adversary(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_harden(args: argparse.Namespace) -> int:
+    from cmba_opt.agents import load_agents
+    from cmba_opt.tasks import get_task
+    from cmba_opt.training.harden import HardenConfig, harden, ship
+    from cmba_opt.training.maddpg import TrainConfig, plot_curve
+
+    task = get_task(args.task, agent_obsk=args.obsk)
+    out = Path(args.out)
+    if args.plot is not None:
+        run = json.loads((out / "config.json").read_text())
+        print(plot_curve(out / "curve.csv", args.plot, title=f"{task.name}: hardened ({run['hardening']['method']}, "
+                                                          f"eps {run['hardening']['eps']:g}), seed {run['seed']}"))  # fmt: skip
+        return 0
+    if not args.ship_only:
+        hcfg = _config_from_args(args, HardenConfig)  # checked before any work
+        config = _config_from_args(args, TrainConfig)
+        team = load_agents(args.agents, task)
+        path = harden(task, team, source=args.agents, hcfg=hcfg, steps=args.steps, seed=args.seed, out=out,
+                      resume=args.resume, config=config, progress=not args.no_progress, time_limit_s=args.time_limit,
+                      device=args.device)  # fmt: skip
+        print(f"hardened team: {path}")
+    if args.ship or args.ship_only:
+        print(json.dumps(ship(task, out), indent=1))
+    return 0
+
+
 def cmd_collect(args: argparse.Namespace) -> int:
     from cmba_opt.dynamics.data import collect
     from cmba_opt.tasks import get_task
@@ -564,14 +590,17 @@ def _add_bounds(sub, device: argparse.ArgumentParser) -> None:
     b.set_defaults(func=cmd_bounds)
 
 
-def _add_config_flags(parser: argparse.ArgumentParser, config: type) -> None:
-    """One ``--<field>`` flag per field of the dataclass ``config``, with its default (the one place
-    a trainer's hyper-parameters become flags)."""
+def _add_config_flags(parser: argparse.ArgumentParser, config: type, defaults: object | None = None) -> None:
+    """One ``--<field>`` flag per field of the dataclass ``config``, with its default (``defaults``'
+    value where an instance is given; the one place a trainer's hyper-parameters become flags)."""
     import dataclasses
 
     group = parser.add_argument_group(f"{config.__name__} (training hyper-parameters)")
     for f in dataclasses.fields(config):
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if defaults is not None:
+            default = getattr(defaults, f.name)
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         flag = "--" + f.name.replace("_", "-")
         if isinstance(default, bool):
             group.add_argument(flag, type=_boolean, default=default, metavar="{true,false}")
@@ -595,8 +624,9 @@ def _config_from_args(args: argparse.Namespace, config: type):
     return config.from_dict({f.name: getattr(args, f.name) for f in dataclasses.fields(config)})
 
 
-def _add_train_flags(tr: argparse.ArgumentParser, what: str) -> None:
-    """The flags ``train-agents`` and ``train-adversary`` share: the run, and :class:`TrainConfig`'s."""
+def _add_train_flags(tr: argparse.ArgumentParser, what: str, defaults: object | None = None) -> None:
+    """The flags ``train-agents``, ``train-adversary`` and ``harden`` share: the run, and :class:`TrainConfig`'s
+    (with ``defaults``' values where given)."""
     from cmba_opt.training.maddpg import TrainConfig
 
     tr.add_argument("--task", required=True)
@@ -610,7 +640,7 @@ def _add_train_flags(tr: argparse.ArgumentParser, what: str) -> None:
     tr.add_argument("--plot", type=Path, default=None, help="don't train: plot --out/curve.csv to this PNG")
     tr.add_argument("--obsk", type=int, default=1)
     tr.add_argument("--no-progress", action="store_true")
-    _add_config_flags(tr, TrainConfig)
+    _add_config_flags(tr, TrainConfig, defaults)
 
 
 def _add_train_agents(sub, device: argparse.ArgumentParser) -> None:
@@ -625,6 +655,17 @@ def _add_train_adversary(sub, device: argparse.ArgumentParser) -> None:
     ta.add_argument("--team", default="zoo", help="the frozen team: zoo | PATH (default zoo)")
     _add_train_flags(ta, "adversary")
     ta.set_defaults(func=cmd_train_adversary)
+
+
+def _add_harden(sub, device: argparse.ArgumentParser) -> None:
+    from cmba_opt.training.harden import HardenConfig, default_config
+
+    h = sub.add_parser("harden", parents=[device], help="fine-tune a team against observation perturbations "
+                       "(SA regulariser or adversarial training)")  # fmt: skip
+    h.add_argument("--agents", default="zoo", help="the team to harden: zoo | PATH (default zoo)")
+    _add_train_flags(h, "hardened team", default_config())
+    _add_config_flags(h, HardenConfig)
+    h.set_defaults(func=cmd_harden, steps=100_000)
 
 
 def _add_collect(sub, device: argparse.ArgumentParser) -> None:
@@ -800,6 +841,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_bounds,
         _add_train_agents,
         _add_train_adversary,
+        _add_harden,
         _add_collect,
         _add_fit_critic,
         _add_failure_state,

@@ -28,6 +28,8 @@ def _load(spec: str, task: TaskSpec, seed: int) -> Team:
         return Team.random(task, seed=seed)
     if spec == "zoo":
         return Team.load(zoo_path(task, "agents"), task)
+    if spec.startswith("zoo:"):  # another team the zoo ships for the task, e.g. zoo:hardened (cmba harden --ship)
+        return Team.load(zoo_path(task, f"agents-{spec[4:]}"), task)
     if is_outside_spec(spec):
         return load_outside(spec, task)
     path = Path(spec)

@@ -163,21 +163,27 @@ class Learner:
         self.n_updates += 1
         out = {"critic_loss": critic_loss.item()}
         if self.n_updates % self.delay == 0:
-            pi = self.actors(s)
-            if cfg.actor_grad == "joint":
-                actor_loss = -self.q1(s, pi).mean()
-            else:  # MADDPG: agent i's action from its policy, the others' from the buffer
-                mix = self.masks * pi.unsqueeze(0) + (1.0 - self.masks) * a.unsqueeze(0)
-                n, b = mix.shape[0], mix.shape[1]
-                qs = self.q1(s.unsqueeze(0).expand(n, -1, -1).reshape(n * b, -1), mix.reshape(n * b, -1))
-                actor_loss = -qs.view(n, b).mean(dim=1).sum()
-            self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_opt.step()
+            actor_loss = self.actor_loss(s, a, out)
+            if actor_loss is not None:  # None: the actors do not move in this update (a critic warm-up)
+                self.actor_opt.zero_grad(set_to_none=True)
+                actor_loss.backward()
+                self.actor_opt.step()
+                out["actor_loss"] = actor_loss.item()
             with torch.no_grad():
                 torch._foreach_lerp_(self._target, self._online, cfg.tau)
-            out["actor_loss"] = actor_loss.item()
         return out
+
+    def actor_loss(self, s: torch.Tensor, a: torch.Tensor, out: dict[str, float]) -> torch.Tensor | None:
+        """``L_pi`` of the module docstring on states ``s`` and buffer actions ``a`` (subclasses add terms,
+        logging them in ``out``)."""
+        pi = self.actors(s)
+        if self.cfg.actor_grad == "joint":
+            return -self.q1(s, pi).mean()
+        # MADDPG: agent i's action from its policy, the others' from the buffer
+        mix = self.masks * pi.unsqueeze(0) + (1.0 - self.masks) * a.unsqueeze(0)
+        n, b = mix.shape[0], mix.shape[1]
+        qs = self.q1(s.unsqueeze(0).expand(n, -1, -1).reshape(n * b, -1), mix.reshape(n * b, -1))
+        return -qs.view(n, b).mean(dim=1).sum()
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -241,13 +247,29 @@ class TeamRole:
         """The Team-like object (``act_numpy``, ``task``) that evaluation runs."""
         return learner.team()
 
+    # uniform random actions before ``learning_starts`` (a run from scratch); a fine-tuning role acts with its policy
+    random_warmup = True
+
+    def act(self, learner: Learner, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The learner's noise-free action ``(A,)`` in ``state`` (the loop adds the exploration noise)."""
+        with torch.no_grad():
+            return learner.actors(torch.from_numpy(state)[None].to(learner.device))[0].cpu().numpy()
+
+    def evaluate(self, task: TaskSpec, agents, episodes: int, seed: int) -> list[tuple[str, np.ndarray]]:
+        """The evaluations of ``agents`` as ``(curve kind, returns)`` rows; the first is the score's."""
+        return [("eval", clean_returns(task, agents, episodes, seed))]
+
+    def score(self, rows: list[tuple[str, np.ndarray]]) -> float:
+        """What "best" means, higher is better: ``reward_sign`` times the first row's mean return."""
+        return self.reward_sign * float(rows[0][1].mean())
+
     def save(self, agents, path: Path, meta: dict[str, Any]) -> Path:
         """Save ``agents`` (what :meth:`agents` returned; built once per save, as building draws on torch's RNG)."""
         return agents.save(path, meta=meta)
 
 
 # ---------------------------------------------------------------------------- evaluation
-def _evaluate(task: TaskSpec, team: Team, episodes: int, seed: int) -> np.ndarray:
+def clean_returns(task: TaskSpec, team: Team, episodes: int, seed: int) -> np.ndarray:
     """Noise-free returns of ``team`` over ``episodes`` episodes, from the project's one evaluator."""
     return np.asarray(evaluate(task, team, None, episodes=episodes, seed=seed).returns, dtype=np.float64)
 
@@ -275,6 +297,32 @@ def _load_checkpoint(ckdir: Path, learner: Learner, buffer: ReplayBuffer, rng) -
     info = json.loads(payload["info"])
     buffer.load_chunks(ckdir / "replay", upto=int(info["step"]))
     return info
+
+
+def _physics(env):
+    """The MuJoCo model and data under a MaMuJoCo environment."""
+    raw = env.unwrapped if hasattr(env, "unwrapped") else env
+    base = raw.single_agent_env.unwrapped
+    return base.model, base.data
+
+
+def _env_snapshot(env) -> list[float]:
+    """The episode's full integration state (``mj_getState``), so a resumed run goes on mid-episode."""
+    import mujoco
+
+    m, d = _physics(env)
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    out = np.empty(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, d, out, spec)
+    return out.tolist()
+
+
+def _env_restore(env, snapshot: list[float]) -> None:
+    import mujoco
+
+    m, d = _physics(env)
+    mujoco.mj_setState(m, d, np.asarray(snapshot, dtype=np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_forward(m, d)
 
 
 def _rewrite_curve(path: Path, upto_step: int) -> None:
@@ -375,22 +423,14 @@ def train(
         nonlocal best_eval, last_eval_step
         last_eval_step = step
         agents = role.agents(learner)
-        rets = _evaluate(task, agents, cfg.eval_episodes, eval_seed)
-        mean = float(rets.mean())
-        curve.writerow(
-            {
-                "step": step,
-                "wall_s": f"{wall():.1f}",
-                "kind": "eval",
-                "episode": episode,
-                "return": f"{mean:.2f}",
-                "length": "",
-                "eval_std": f"{rets.std():.2f}",
-            }
-        )
+        rows = role.evaluate(task, agents, cfg.eval_episodes, eval_seed)
+        for kind, rets in rows:
+            curve.writerow({"step": step, "wall_s": f"{wall():.1f}", "kind": kind, "episode": episode,
+                            "return": f"{float(rets.mean()):.2f}", "length": "", "eval_std": f"{rets.std():.2f}"})  # fmt: skip
         curve_f.flush()
-        if sign * mean > best_eval:
-            best_eval = sign * mean
+        mean, score = float(rows[0][1].mean()), role.score(rows)
+        if score > best_eval:
+            best_eval = score
             role.save(agents, out / role.best_stem, meta=_meta(step, mean))
         return mean
 
@@ -409,8 +449,11 @@ def train(
 
     env = task.make_env()
     obs, _ = env.reset(seed=seed + 7919 * episode)
-    state = np.asarray(env.state(), dtype=np.float32)
     ep_ret, ep_len = 0.0, 0
+    if resuming and "env" in info:  # the episode the checkpoint was written in goes on where it was
+        _env_restore(env, info["env"]["physics"])
+        ep_ret, ep_len = float(info["env"]["ep_ret"]), int(info["env"]["ep_len"])
+    state = np.asarray(env.state(), dtype=np.float32)
     last_eval = float("nan")
     bar = None
     if progress:
@@ -430,11 +473,10 @@ def train(
     try:
         while step < steps:
             # ---- act
-            if step < cfg.learning_starts:
+            if step < cfg.learning_starts and role.random_warmup:
                 action = rng.uniform(-1.0, 1.0, size=role.act_dim).astype(np.float32)
             else:
-                with torch.no_grad():
-                    action = learner.actors(torch.from_numpy(state)[None].to(learner.device))[0].cpu().numpy()
+                action = role.act(learner, state, rng)
                 action = np.clip(action + cfg.expl_noise * rng.standard_normal(role.act_dim), -1.0, 1.0)
                 action = action.astype(np.float32)
             joint = role.env_action(action, state)
@@ -485,6 +527,7 @@ def train(
                     "wall_s": wall(),
                     "best_eval": best_eval,
                     "recent": list(recent),
+                    "env": {"physics": _env_snapshot(env), "ep_ret": ep_ret, "ep_len": ep_len},
                 }
                 curve_f.flush()
                 _save_checkpoint(ckdir, learner, buffer, info, rng)
@@ -497,6 +540,7 @@ def train(
                 stopped_early = step < steps
                 break
     finally:
+        env_snapshot = _env_snapshot(env)
         env.close()
         if bar is not None:
             bar.close()
@@ -505,7 +549,8 @@ def train(
     if last_eval_step != step and (step >= cfg.learning_starts or not (out / f"{role.best_stem}.safetensors").exists()):
         last_eval = run_eval(step)
     role.save(role.agents(learner), out / role.last_stem, meta=_meta(step, last_eval))
-    info = {"step": step, "episode": episode, "wall_s": wall(), "best_eval": best_eval, "recent": list(recent)}
+    info = {"step": step, "episode": episode, "wall_s": wall(), "best_eval": best_eval, "recent": list(recent),
+            "env": {"physics": env_snapshot, "ep_ret": ep_ret, "ep_len": ep_len}}
     _save_checkpoint(ckdir, learner, buffer, info, rng)
     curve_f.close()
     (out / "STOP").unlink(missing_ok=True)
@@ -524,8 +569,9 @@ def ship(
     episodes: int = 16,
     seed: int = 0,
     candidates: tuple[str, ...] = ("agents", "team_last"),
+    stem: str = "agents",
 ) -> dict[str, Any]:
-    """Copy the run's best Team into the zoo (``cmba_opt/zoo/<task>/agents``).
+    """Copy the run's best Team into the zoo (``cmba_opt/zoo/<task>/<stem>``, default ``agents``).
 
     Each candidate Team of ``run_dir`` (best in-training evaluation, last step) is scored with the
     project's evaluator, clean, over ``episodes`` episodes with ``seed``; the higher mean return is
@@ -562,7 +608,7 @@ def ship(
     )
     if run_cfg.get("history"):  # config changes made by hand between resumes
         meta["run_history"] = run_cfg["history"]
-    path = Team(task, list(team.actors)).save(ZOO_DIR / task.name / "agents", meta=meta)
+    path = Team(task, list(team.actors)).save(ZOO_DIR / task.name / stem, meta=meta)
     return {
         "path": str(path),
         "source": best,

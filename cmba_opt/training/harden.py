@@ -1,0 +1,314 @@
+"""Hardening a trained team against observation perturbations (``cmba harden``).
+
+A trained team (the zoo's, or any in the trainer's format) is fine-tuned by the MATD3 trainer of
+:mod:`cmba_opt.training.maddpg` (the loop, replay buffer, checkpoints, resume, learning curve, ``STOP``
+file and time limit are its own), starting from the team's actors and a fresh critic, with one of:
+
+- ``sa``: the smoothness regulariser of SA-DDPG (Zhang et al., NeurIPS 2020) on every actor,
+
+      L_pi = - mean Q_1(s, pi(o)) + kappa_t mean_batch sum_i || pi_i(o_i + dx*_i) - pi_i(o_i) ||_2^2,
+      dx* = argmax_{dx in C} sum_i || pi_i(o_i + dx_i) - pi_i(o_i) ||_2^2,
+
+  ``C`` the lp ball of radius ``eps`` on every agent's observation, inside the task's observation
+  box. The inner max is MAD's action-deviation objective
+  (:class:`~cmba_opt.formulations.objectives.ActionDeviation`, every agent a victim) solved through
+  the solver layer (``pgd``, preset ``inner``, default ``sa-inner``: a random vertex and 5 steepest
+  steps), with ``dx*`` held fixed while ``theta`` moves (the regulariser's gradient runs through
+  both ``pi(o + dx*)`` and ``pi(o)``). Since ``pi_i`` reads only ``o_i`` and a linf ball is a
+  product of the agents' balls, the sum's max is the sum of every agent's own max.
+- ``adversarial``: training against an attack, after ATLA (Zhang et al., ICLR 2021) with MAD as the
+  adversary: a share ``attack_ratio`` of the rollout steps act on MAD-perturbed observations
+  ``pi(o + dx_MAD)`` (the buffer stores the true state), and the actor loss mixes the clean and
+  the perturbed value of the true state,
+
+      L_pi = - mean [ (1 - rho) Q_1(s, pi(o)) + rho Q_1(s, pi(o + dx*)) ],   rho = attack_ratio,
+
+  ``dx*`` MAD's answer on the batch (the same inner solve as ``sa``).
+
+The twin critics (and their targets) start from ``critic``, a team critic fitted for this team by
+fitted Q-evaluation (``cmba fit-critic``; the zoo ships one per task), with its input and output
+normalisation folded into the first and last layers, or ``fresh``. The first ``critic_warmup``
+updates train the critics alone (the actors do not move, so the team's behaviour is what the
+critics learn first; a fresh critic's gradient would otherwise drag the actors anywhere), and ``kappa_t`` ramps linearly from 0 to ``kappa``
+over the next ``kappa_ramp`` updates. Every ``eval_every`` steps the team is evaluated clean and
+under MAD on every agent at ``eps`` (``eval_attack``); the best team is the one with the highest
+attacked return among those whose clean return is at least ``clean_floor`` times the starting team's
+(measured at step 0 on the same evaluation seeds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from cmba_opt.agents.team import Team
+from cmba_opt.errors import CmbaError
+from cmba_opt.formulations.objectives import ActionDeviation
+from cmba_opt.formulations.problems import FixedVictimProblem
+from cmba_opt.formulations.sets import check_eps, parse_norm
+from cmba_opt.nn import MLP
+from cmba_opt.solvers import get_solver
+from cmba_opt.solvers.presets import PRESETS, pgd_options
+from cmba_opt.tasks import TaskSpec
+from cmba_opt.training.maddpg import Learner, TeamRole, TrainConfig, clean_returns
+from cmba_opt.training.maddpg import train as _train
+
+__all__ = ["METHODS", "HardenConfig", "HardenLearner", "HardenRole", "ObsActors", "default_config", "harden", "ship"]
+
+METHODS = ("sa", "adversarial")
+
+
+@dataclass
+class HardenConfig:
+    """What hardening does (module docstring). Every field is a ``--<field>`` flag of ``cmba harden``."""
+
+    method: str = "sa"
+    eps: float = 0.1
+    norm: str = "inf"
+    kappa: float = 1.0  # sa: the regulariser's weight
+    alpha: float = 2.5  # the value term's weight against the anchor to the starting team (TD3+BC's alpha; 0: none)
+    kappa_ramp: int = 10_000  # sa: updates over which kappa_t ramps from 0 to kappa (after the warm-up)
+    attack_ratio: float = 0.5  # adversarial: the share of attacked rollout steps and of the perturbed value
+    inner: str = "sa-inner"  # the pgd preset of the inner max (MAD's objective)
+    critic: str = "zoo"  # the critics' start: zoo | PATH (a critic fitted for this team, `cmba fit-critic`) | fresh
+    critic_warmup: int = 5_000  # critic-only updates before the actors move
+    clean_floor: float = 0.95  # the best team keeps at least this share of the starting team's clean return
+    eval_attack: str = "mad"  # the pgd preset of the evaluation's MAD attack (every agent a victim)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise CmbaError(f"unknown hardening method {self.method!r}: use one of {', '.join(METHODS)}")
+        check_eps(float(self.eps))
+        if not float(self.eps) > 0:
+            raise CmbaError(f"hardening needs eps > 0, got {self.eps!r}")
+        parse_norm(self.norm)
+        if not (np.isfinite(self.kappa) and self.kappa >= 0):
+            raise CmbaError(f"kappa must be finite and >= 0, got {self.kappa!r}")
+        if not (np.isfinite(self.alpha) and self.alpha >= 0):
+            raise CmbaError(f"alpha must be finite and >= 0, got {self.alpha!r}")
+        if not 0 <= float(self.attack_ratio) <= 1:
+            raise CmbaError(f"attack_ratio must be in [0, 1], got {self.attack_ratio!r}")
+        if int(self.kappa_ramp) < 0 or int(self.critic_warmup) < 0:
+            raise CmbaError(f"kappa_ramp and critic_warmup must be >= 0, got {self.kappa_ramp}, {self.critic_warmup}")
+        if not 0 <= float(self.clean_floor) <= 1:
+            raise CmbaError(f"clean_floor must be in [0, 1], got {self.clean_floor!r}")
+        for key in ("inner", "eval_attack"):
+            if getattr(self, key) not in PRESETS:
+                raise CmbaError(f"{key} {getattr(self, key)!r} is not a pgd preset: use one of {', '.join(PRESETS)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> HardenConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def default_config() -> TrainConfig:
+    """The fine-tuning run's trainer settings: the trainer's, with a tenth of its learning rates, updates
+    from the 5000th step and no uniform random warm-up (the team acts from the start)."""
+    return TrainConfig(actor_lr=1e-4, critic_lr=1e-3, learning_starts=5_000, eval_every=10_000)
+
+
+class ObsActors(nn.Module):
+    """The learner's batched actors as a team on concatenated observations ``(B, D) -> (B, A)``
+    (differentiable in the observations and the weights), for the solver layer and the perturbed loss."""
+
+    def __init__(self, actors) -> None:
+        super().__init__()
+        self.actors, self.task = actors, actors.task
+        self.differentiable = True
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        task, a = self.task, self.actors
+        padded = obs.new_zeros(task.n_agents, obs.shape[0], a.dmax)
+        for i, sl in enumerate(task.obs_slices):
+            padded[i, :, : sl.stop - sl.start] = obs[:, sl]
+        return a.joint(a.net(padded))
+
+
+def _plain(mlp: MLP) -> bool:
+    """Whether ``mlp``'s input and output normalisation is the identity."""
+    return bool((mlp.in_mean == 0).all() and (mlp.in_std == 1).all() and (mlp.out_mean == 0).all()
+                and (mlp.out_std == 1).all())  # fmt: skip
+
+
+@torch.no_grad()
+def load_grouped(net, mlp: MLP) -> None:
+    """Copy ``mlp`` (identity output activation) into every group of the :class:`GroupedMLP` ``net``, its
+    normalisation folded in: ``W_1 (x - mu) / sd + b_1 = (W_1 / sd) x + b_1 - W_1 (mu / sd)`` and
+    ``(W_L h + b_L) * sd_o + mu_o``, so every group computes exactly ``mlp``'s function."""
+    if tuple(net.hidden) != tuple(mlp.hidden) or net.in_dim != mlp.in_dim or net.out_dim != mlp.out_dim:
+        raise CmbaError(f"the critic is {mlp.in_dim} -> {list(mlp.hidden)} -> {mlp.out_dim}, the trainer's "
+                        f"{net.in_dim} -> {list(net.hidden)} -> {net.out_dim}")  # fmt: skip
+    ws = [layer.weight.double().clone() for layer in mlp.layers]
+    bs = [layer.bias.double().clone() for layer in mlp.layers]
+    mu, sd = mlp.in_mean.double(), mlp.in_std.double()
+    bs[0] = bs[0] - ws[0] @ (mu / sd)
+    ws[0] = ws[0] / sd
+    ws[-1], bs[-1] = ws[-1] * mlp.out_std.double()[:, None], bs[-1] * mlp.out_std.double() + mlp.out_mean.double()
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        net.weights[k].copy_(w.t().to(net.weights[k].dtype).expand_as(net.weights[k]))
+        net.biases[k].copy_(b.to(net.biases[k].dtype).expand_as(net.biases[k]))
+
+
+class HardenLearner(Learner):
+    """The trainer's learner, started from ``team``'s actors, with the hardening term in ``L_pi``."""
+
+    def __init__(self, task: TaskSpec, cfg: TrainConfig, hcfg: HardenConfig, team: Team, device=None,
+                 critic: MLP | None = None) -> None:  # fmt: skip
+        super().__init__(task, cfg, device)
+        self.hcfg = hcfg
+        self.actors.load_mlps([m.to(self.device) for m in team.actors])
+        self.actors_t.load_state_dict(self.actors.state_dict())
+        self.actors0 = self._make_actors().to(self.device)  # the starting team, frozen: the anchor
+        self.actors0.load_state_dict(self.actors.state_dict())
+        self.actors0.requires_grad_(False)
+        if critic is not None:
+            load_grouped(self.critic.net, critic.to(self.device))
+            self.critic_t.load_state_dict(self.critic.state_dict())
+        self.view = ObsActors(self.actors)
+        self.obs_cols = torch.as_tensor(np.concatenate([np.asarray(i, dtype=np.int64) for i in task.obs_index]),
+                                        device=self.device)  # fmt: skip
+        self._pgd = get_solver("pgd")
+
+    def kappa_now(self) -> float:
+        """``kappa_t``: 0 during the warm-up, then a linear ramp to ``kappa`` over ``kappa_ramp`` updates."""
+        k = self.n_updates - int(self.hcfg.critic_warmup)
+        ramp = int(self.hcfg.kappa_ramp)
+        return float(self.hcfg.kappa) * (1.0 if ramp == 0 else min(1.0, max(k, 0) / ramp))
+
+    def inner(self, obs: torch.Tensor, seed: int) -> torch.Tensor:
+        """MAD's answer ``dx*`` ``(B, D)`` (float32, detached) on observations ``obs``, every agent a victim:
+        the action-deviation objective through the solver layer (``inner`` preset; starts drawn from ``seed``)."""
+        task, h = self.task, self.hcfg
+        o = obs.detach().double().cpu().numpy()
+        prob = FixedVictimProblem.build(task, self.view, None, o, np.zeros((o.shape[0], task.state_dim)), eps=h.eps,
+                                        norm=h.norm, victims=tuple(range(task.n_agents)),
+                                        objective=ActionDeviation(tuple(range(task.n_agents))))  # fmt: skip
+        sol = self._pgd.solve(prob, **{**pgd_options(h.inner), "seed": int(seed)})
+        return torch.as_tensor(sol.dx, dtype=torch.float32, device=self.device)
+
+    def actor_loss(self, s, a, out):
+        if self.n_updates <= int(self.hcfg.critic_warmup):
+            return None
+        h = self.hcfg
+        o = s.index_select(1, self.obs_cols)
+        pi = self.view(o)
+        anchor = (pi - self.actors0(s)).pow(2).sum(-1).mean()
+        out["anchor"] = anchor.item()
+        if h.method == "sa":
+            q = self.q1(s, pi)
+            loss = anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
+            k = self.kappa_now()
+            if k == 0:
+                return loss
+            dx = self.inner(o, self.n_updates)
+            reg = (self.view(o + dx) - pi).pow(2).sum(-1).mean()
+            out["regulariser"] = reg.item()
+            return loss + k * reg
+        rho = float(h.attack_ratio)
+        dx = self.inner(o, self.n_updates)
+        q = (1.0 - rho) * self.q1(s, pi) + rho * self.q1(s, self.view(o + dx))
+        out["attacked_q"] = q.mean().item()
+        return anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
+
+
+class HardenRole(TeamRole):
+    """What :func:`harden` trains: the whole team, from ``team``, scored clean and under MAD."""
+
+    trainer = "cmba_opt.training.harden"
+    random_warmup = False
+
+    def __init__(self, task: TaskSpec, hcfg: HardenConfig, team: Team, source: str) -> None:
+        super().__init__(task)
+        if team.task.name != task.name:
+            raise CmbaError(f"the team was trained on {team.task.name}, not {task.name}: harden it on its own task")
+        if not all(isinstance(a, MLP) and a.output_activation == "tanh" and _plain(a) for a in team.actors):
+            raise CmbaError("only a team of the trainer's actors (tanh MLPs without normalisation, saved by cmba "
+                            "train-agents) can be fine-tuned here")  # fmt: skip
+        self.hcfg, self.team0, self.source = hcfg, team, source
+        self.critic0 = None
+        if hcfg.critic != "fresh":
+            from cmba_opt.agents.critic import check_critic_team, load_critic
+
+            c = load_critic(hcfg.critic, task)
+            check_critic_team(c, team)
+            self.critic0 = c.q
+        self._clean0: float | None = None
+        self._rng_attack: np.random.Generator | None = None
+
+    def describe(self) -> dict[str, Any]:
+        return {"hardening": self.hcfg.to_dict(), "source_team": self.source}
+
+    def label(self, algo: str) -> str:
+        return f"harden ({self.hcfg.method}, eps {self.hcfg.eps:g})"
+
+    def agents(self, learner):
+        with torch.random.fork_rng(devices=[]):  # building the Team draws initial weights: keep the run's stream
+            return learner.team()
+
+    def make_learner(self, cfg: TrainConfig, device=None) -> HardenLearner:
+        return HardenLearner(self.task, cfg, self.hcfg, self.team0, device, critic=self.critic0)
+
+    def act(self, learner: HardenLearner, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.hcfg.method != "adversarial" or rng.uniform() >= float(self.hcfg.attack_ratio):
+            return super().act(learner, state, rng)
+        with torch.no_grad():
+            o = torch.from_numpy(state)[None].to(learner.device).index_select(1, learner.obs_cols)
+        dx = learner.inner(o, int(rng.integers(2**31)))
+        with torch.no_grad():
+            return learner.view(o + dx)[0].cpu().numpy()
+
+    def evaluate(self, task, agents, episodes, seed):
+        from cmba_opt.attacks import make_attack
+        from cmba_opt.evaluation import evaluate
+
+        if self._clean0 is None:  # the starting team's clean return on the same seeds: the floor's reference
+            self._clean0 = float(clean_returns(task, self.team0, episodes, seed).mean())
+        clean = clean_returns(task, agents, episodes, seed)
+        attack = make_attack("mad", task, eps=self.hcfg.eps, norm=self.hcfg.norm, team=agents,
+                             victims=tuple(range(task.n_agents)), attack_options=self.hcfg.eval_attack)  # fmt: skip
+        attacked = np.asarray(evaluate(task, agents, attack, episodes=episodes, seed=seed).returns, dtype=np.float64)
+        return [("eval", clean), ("eval-mad", attacked)]
+
+    def score(self, rows):
+        clean, attacked = float(rows[0][1].mean()), float(rows[1][1].mean())
+        floor = float(self.hcfg.clean_floor) * (self._clean0 if self._clean0 is not None else clean)
+        # a team under the floor ranks below every team over it, by its clean return
+        return attacked if clean >= floor else -1e9 + clean
+
+
+def harden(task: TaskSpec, team: Team, *, source: str, hcfg: HardenConfig, steps: int, seed: int, out: Path,
+           resume: bool = False, config: TrainConfig | None = None, progress: bool = True,
+           time_limit_s: float | None = None, device: str | None = None) -> Path:  # fmt: skip
+    """Fine-tune ``team`` on ``task`` for ``steps`` env steps with ``hcfg``; returns the path (no suffix)
+    of the best hardened team (``out/agents``; ``out/team_last`` is the last). ``resume`` continues
+    ``out/checkpoint`` (the trainer refuses a run of other hardening settings or another source team)."""
+    role = HardenRole(task, hcfg, team, source)
+    config = config or default_config()
+    widths = {tuple(a.hidden) for a in team.actors}
+    if len(widths) != 1:
+        raise CmbaError(f"the team's actors have different hidden widths {sorted(widths)}: the trainer batches actors "
+                        "of one width")  # fmt: skip
+    config = dataclasses.replace(config, hidden=widths.pop())  # the actors keep their widths
+    if role.critic0 is not None:  # the twin critics take the fitted critic's widths
+        config = dataclasses.replace(config, critic_hidden=tuple(role.critic0.hidden))
+    return _train(task, steps=steps, seed=seed, out=out, resume=resume, config=config,
+                  progress=progress, time_limit_s=time_limit_s, role=role, device=device)  # fmt: skip
+
+
+def ship(task: TaskSpec, out: Path, *, episodes: int = 16, seed: int = 0) -> dict[str, Any]:
+    """Copy the run's best hardened team (``out/agents``: the highest return under MAD of those over the
+    clean floor) into the zoo as ``cmba_opt/zoo/<task>/agents-hardened``, loadable as ``--agents
+    zoo:hardened``, with its clean return over ``episodes`` episodes and the run's settings in the sidecar."""
+    from cmba_opt.training.maddpg import ship as _ship
+
+    return _ship(task, out, episodes=episodes, seed=seed, candidates=("agents",), stem="agents-hardened")

@@ -1,0 +1,99 @@
+"""``cmba harden``: the SA regulariser lowers the action deviation an attack finds on a short real run,
+a resumed run equals an uninterrupted one, and bad input gets one line and exit 2 before any work."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cmba_opt.agents import Team, load_agents
+from cmba_opt.cli import main
+from cmba_opt.errors import CmbaError
+from cmba_opt.experiments.gap import sample_states
+from cmba_opt.formulations.objectives import ActionDeviation
+from cmba_opt.formulations.problems import FixedVictimProblem
+from cmba_opt.solvers import get_solver
+from cmba_opt.solvers.presets import pgd_options
+from cmba_opt.tasks import get_task
+from cmba_opt.training.harden import HardenConfig, harden, load_grouped
+from cmba_opt.training.maddpg import TrainConfig
+
+SMALL = {"learning_starts": 200, "batch_size": 64, "eval_every": 300, "eval_episodes": 1, "checkpoint_every": 300,
+         "actor_lr": 1e-3}  # fmt: skip
+
+
+def _deviation(team, task, obs, st) -> float:
+    """MAD's answer (``mad-default``) at linf eps 0.1 on every agent: the total squared action deviation."""
+    n = tuple(range(task.n_agents))
+    prob = FixedVictimProblem.build(task, team, None, obs, st, eps=0.1, victims=n, objective=ActionDeviation(n))
+    return float(-get_solver("pgd").solve(prob, **pgd_options("search-32x30")).objective.sum())
+
+
+def test_sa_regulariser_lowers_the_deviation_an_attack_finds(tmp_path):
+    """200 actor updates of the regulariser (kappa 10, no value term) on the zoo's Walker2d-2x3 team: the
+    deviation MAD's default search finds on 24 real states falls below 0.7 of the starting team's."""
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 24, seed=0, episodes=1)
+    h = HardenConfig(kappa=10.0, alpha=0.0, critic_warmup=0, kappa_ramp=0, eval_attack="sa-inner")
+    harden(task, team, source="zoo", hcfg=h, steps=1000, seed=0, out=tmp_path / "run", config=TrainConfig(**SMALL),
+           progress=False)  # fmt: skip
+    after = Team.load(tmp_path / "run" / "team_last", task)
+    before_dev, after_dev = _deviation(team, task, obs, st), _deviation(after, task, obs, st)
+    assert after_dev < 0.7 * before_dev, (before_dev, after_dev)
+
+
+def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
+    """Adversarial training (MAD-perturbed rollouts and value) for 600 steps at once, and 300 + a resume to
+    600 (the checkpoint holds the episode's MuJoCo state): the same actors, bit for bit (one computation
+    path twice)."""
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    h = HardenConfig(method="adversarial", critic_warmup=20, eval_attack="sa-inner")
+    cfg = TrainConfig(**SMALL)
+    harden(task, team, source="zoo", hcfg=h, steps=600, seed=1, out=tmp_path / "a", config=cfg, progress=False)
+    harden(task, team, source="zoo", hcfg=h, steps=300, seed=1, out=tmp_path / "b", config=cfg, progress=False)
+    harden(task, team, source="zoo", hcfg=h, steps=600, seed=1, out=tmp_path / "b", resume=True, progress=False)
+    a, b = (Team.load(tmp_path / k / "team_last", task) for k in "ab")
+    for pa, pb in zip((p for m in a.actors for p in m.parameters()), (p for m in b.actors for p in m.parameters())):
+        assert torch.equal(pa, pb)
+    assert not all(torch.equal(pa, pt) for pa, pt in zip(a.actors[0].parameters(), team.actors[0].parameters()))
+    with pytest.raises(CmbaError, match="cannot resume"):  # other settings on the same run
+        harden(task, team, source="zoo", hcfg=HardenConfig(method="sa"), steps=700, seed=1, out=tmp_path / "b",
+               resume=True, progress=False)  # fmt: skip
+
+
+def test_the_fitted_critic_starts_the_twin_critics_exactly():
+    """The zoo critic's function, normalisation folded in, in both groups of the trainer's twin critic."""
+    from cmba_opt.agents.batched import TwinCritic
+    from cmba_opt.agents.critic import load_critic
+
+    task = get_task("Walker2d-2x3")
+    critic = load_critic("zoo", task)
+    twin = TwinCritic(task.state_dim, task.act_dim, critic.q.hidden)
+    load_grouped(twin.net, critic.q)
+    g = torch.Generator().manual_seed(0)
+    s, a = torch.randn(16, task.state_dim, generator=g), torch.rand(16, task.act_dim, generator=g) * 2 - 1
+    with torch.no_grad():
+        q = twin(s, a)
+        torch.testing.assert_close(q[0], critic(s, a), rtol=1e-5, atol=1e-3)
+        torch.testing.assert_close(q[0], q[1], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--method", "bogus"], "unknown hardening method 'bogus'"),
+    (["--kappa", "-1"], "kappa must be finite and >= 0"),
+    (["--eps", "nan"], "eps must be a finite number"),
+    (["--attack-ratio", "1.5"], "attack_ratio must be in [0, 1]"),
+    (["--inner", "nope"], "inner 'nope' is not a pgd preset"),
+    (["--agents", "HC"], "was made for task='HalfCheetah-2x3'"),
+])  # fmt: skip
+def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, flags, message):
+    if "HC" in flags:  # a team of another task
+        load_agents("zoo", get_task("HalfCheetah-2x3")).save(tmp_path / "hc")
+        flags = ["--agents", str(tmp_path / "hc")]
+    out = tmp_path / "run"
+    assert main(["harden", "--task", "Walker2d-2x3", "--out", str(out), "--steps", "10", *flags]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not out.exists()  # caught before any work
