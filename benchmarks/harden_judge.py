@@ -14,6 +14,11 @@ baseline's gap ``clean - worst`` the hardened team recovers,
 
 and paired 95% bootstrap intervals of hardened minus baseline for the clean return and for every
 family (same reset seeds). One evaluator batch per team (every cell in lockstep).
+
+Then per agent, on ``--bound-states`` clean states of the baseline team (the same states for both
+teams), the certified bound on ``max_{dx} ||pi_i(o_i + dx) - pi_i(o_i)||_inf``
+(:func:`cmba_opt.certify.deviation.deviation_bound`, linear relaxations) and MAD's estimate of it
+(the deviation its default search reaches), both means over the states.
 """
 
 from __future__ import annotations
@@ -43,6 +48,25 @@ def returns(task, team, families, eps, episodes):
     return {(f, v): np.asarray(r.returns, dtype=np.float64) for (f, v, _), r in zip(cells, res)}
 
 
+def deviations(task, team, obs, st, eps):
+    """Per agent: (mean certified bound, mean deviation MAD's default search reaches), linf."""
+    from cmba_opt.certify.deviation import deviation_bound
+    from cmba_opt.formulations.objectives import ActionDeviation
+    from cmba_opt.formulations.problems import FixedVictimProblem
+    from cmba_opt.solvers import get_solver
+    from cmba_opt.solvers.presets import pgd_options
+
+    out = {}
+    o = torch.as_tensor(obs, dtype=torch.float32)
+    for i in range(task.n_agents):
+        prob = FixedVictimProblem.build(task, team, None, obs, st, eps=eps, victims=(i,), objective=ActionDeviation((i,)))
+        sol = get_solver("pgd").solve(prob, **pgd_options("search-32x30"))
+        with torch.no_grad():
+            found = (team(o + torch.as_tensor(sol.dx, dtype=torch.float32)) - team(o))[:, task.act_slices[i]]
+        out[i] = (float(deviation_bound(prob, i).mean()), float(found.abs().amax(-1).mean()))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", required=True)
@@ -52,6 +76,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--families", default="uniform,gaussian,mad,cmba")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--bound-states", type=int, default=100)
     ap.add_argument("--json", default=None, help="also write the returns and the summary here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -77,6 +102,17 @@ def main() -> None:
             line.append(f"{f} {b[(f, v)].mean():.0f} -> {h[(f, v)].mean():.0f} [{lo_hi[1]:.0f}, {lo_hi[2]:.0f}]")
         print(" ".join(line))
         summary[v] = {"worst_baseline": [wb, worst_b], "worst_hardened": [wh, worst_h], "recovered": rec}
+    from cmba_opt.experiments.gap import sample_states
+
+    base = load_agents(args.baseline, task)
+    obs, st = sample_states(task, base, args.bound_states, seed=0, episodes=2)
+    bounds = {k: deviations(task, load_agents(spec, task), obs, st, args.eps)
+              for k, spec in (("baseline", args.baseline), ("hardened", args.hardened))}  # fmt: skip
+    for i in range(task.n_agents):
+        (bb, fb), (bh, fh) = bounds["baseline"][i], bounds["hardened"][i]
+        print(f"agent {i}: certified deviation bound {bb:.3f} -> {bh:.3f}; MAD's estimate {fb:.3f} -> {fh:.3f} "
+              f"(linf, mean over {len(obs)} clean states)")
+        summary.setdefault("bounds", {})[i] = {"baseline": [bb, fb], "hardened": [bh, fh]}
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"args": vars(args), "summary": summary,

@@ -86,6 +86,8 @@ SETTINGS: dict[str, object] = {
     "default-l1": "default-l1",
     "default-action-l1": "default-action-l1",
     "default-target-l1": "default-target-l1",
+    "default-action": "default-action",  # a name: "default" here is the drawn-start DEFAULT options, on every task
+    "default-target": "default-target",
     "adam-zero-30 (solver base)": {"preset": "default", **{k: BASE[k] for k in ("update", "step", "steps", "init",
                                    "restarts", "restart_init", "schedule", "screen", "keep")}},
     "steepest 16x8 const": {"update": "steepest", "step": 0.5, "steps": 8, "restarts": 16, "restart_init": "random",

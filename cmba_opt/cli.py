@@ -401,6 +401,17 @@ def cmd_gap(args: argparse.Namespace) -> int:
                         ("max_gap", "max gap", ".4f"), ("ms_per_row", "ms/row", ".1f")])  # fmt: skip
     if "set_agreement" in out:
         print("victim-set agreement: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in out["set_agreement"].items()))
+    _print_certificate(out)
+    if "exact" in out:
+        for r in out["exact"]["first_rows"]:
+            print(f"exact (MIQP on the linearisation): set {r['set']}, certified linearised optimum "
+                  f"{r['linearized_optimum']:.6g}, relaxation bound {r['lower_bound']:.6g}, true objective "
+                  f"{r['true_objective']:.6g} (clean {r['f0']:.6g})")
+    return 0
+
+
+def _print_certificate(out: dict) -> None:
+    """``cmba gap --certify``'s lines: the certified bounds and, for problem (5), the victim sets."""
     if "certificate" in out:
         c = out["certificate"]
         print(f"certified lower bounds ({', '.join(f'{k} {v}' for k, v in c['bound_methods'].items())} rows): "
@@ -417,12 +428,6 @@ def cmd_gap(args: argparse.Namespace) -> int:
                 print(f"  row {r}: best set {row['best_set']}, optimum of problem (5) in [{lo:.6g}, {hi:.6g}]"
                       f"{' (certified optimal set)' if row['certified'] else ' (not certified: another set may do better)'}; "
                       f"greedy chose {row['greedy_set']}")
-    if "exact" in out:
-        for r in out["exact"]["first_rows"]:
-            print(f"exact (MIQP on the linearisation): set {r['set']}, certified linearised optimum "
-                  f"{r['linearized_optimum']:.6g}, relaxation bound {r['lower_bound']:.6g}, true objective "
-                  f"{r['true_objective']:.6g} (clean {r['f0']:.6g})")
-    return 0
 
 
 def _plain(value):
@@ -548,7 +553,7 @@ def _add_evaluate(sub, device: argparse.ArgumentParser) -> None:
     e.add_argument("--dynamics", default="zoo", help="cmba dynamics model: zoo | PATH (default zoo)")
     e.add_argument("--solver-options", default=None,
                    help='a pgd preset (paper, default, default-l1, default-action, default-drawn, reference; default means '
-                        'default-l1 under l1 and default-action on Ant-4x2) or options as JSON, e.g. {"preset": "paper", "steps": 50}')
+                        'default-l1 under l1 and default-target on Ant-4x2) or options as JSON, e.g. {"preset": "paper", "steps": 50}')
     e.add_argument("--eps", type=float, default=0.1, help="budget eps >= 0 (default 0.1)")
     e.add_argument("--norm", default="inf", help="budget norm: inf, 1 or 2 (default inf)")
     e.add_argument(

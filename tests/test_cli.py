@@ -69,3 +69,17 @@ def test_checkpoint_for_another_task_is_refused(tmp_path, capsys):
     assert main([*EVAL[:3], "--agents", str(tmp_path / "cheetah"), "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "HalfCheetah-2x3" in err and "Ant-4x2" in err
+
+
+def test_no_cli_function_is_over_80_lines():
+    """The redesign's rule for ``cli.py``: every command stays a short function (flags from config
+    dataclasses, work in the library)."""
+    import ast
+    from pathlib import Path
+
+    import cmba_opt.cli
+
+    tree = ast.parse(Path(cmba_opt.cli.__file__).read_text())
+    long = [(n.name, n.end_lineno - n.lineno + 1) for n in ast.walk(tree)
+            if isinstance(n, ast.FunctionDef) and n.end_lineno - n.lineno + 1 > 80]  # fmt: skip
+    assert not long, long

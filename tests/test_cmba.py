@@ -102,10 +102,10 @@ def test_gap_reports_every_backend_and_the_exact_set():
     out = run_gap(task, team, dyn, states=4, eps=0.1, norm="inf", victims="choose:1",
                   options={"pgd": {"steps": 10}, "casadi": {"max_iter": 15}, "reference": {"restarts": 8, "steps": 20}})  # fmt: skip
     assert set(out["backends"]) == {"pgd", "pgd:paper", "casadi", "miqp"}
-    # the JSON names the preset each pgd entry ran: on Ant-4x2 (linf) the default is default-action
-    assert out["backends"]["pgd"]["preset"] == "default-action" and out["backends"]["pgd:paper"]["preset"] == "paper"
+    # the JSON names the preset each pgd entry ran: on Ant-4x2 (linf) the default is default-target
+    assert out["backends"]["pgd"]["preset"] == "default-target" and out["backends"]["pgd:paper"]["preset"] == "paper"
     # and the options it meant then (with the caller's overrides), so a kept JSON stays readable
-    want = {k: v for k, v in pgd_options({"preset": "default-action", "steps": 10}).items() if k != "theta"}
+    want = {k: v for k, v in pgd_options({"preset": "default-target", "steps": 10}).items() if k != "theta"}
     assert out["backends"]["pgd"]["options"] == want
     json.dumps(out)
     ref = out["reference"]

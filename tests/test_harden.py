@@ -97,3 +97,27 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, flags, message):
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
     assert not out.exists()  # caught before any work
+
+
+def test_certified_deviation_bound_holds_against_an_attack():
+    """The certified bound on ``max ||pi_i(o_i + dx) - pi_i(o_i)||_inf`` (linear and interval relaxations)
+    is at least what MAD's default search reaches on 24 real Walker2d-2x3 states at linf eps 0.1, for
+    both agents; the linear bound is no looser than the interval one; at eps 0 it is 0."""
+    from cmba_opt.certify.deviation import deviation_bound
+
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 24, seed=0, episodes=1)
+    for i in range(task.n_agents):
+        prob = FixedVictimProblem.build(task, team, None, obs, st, eps=0.1, victims=(i,),
+                                        objective=ActionDeviation((i,)))  # fmt: skip
+        sol = get_solver("pgd").solve(prob, **pgd_options("search-32x30"))
+        with torch.no_grad():
+            o = torch.as_tensor(obs, dtype=torch.float32)
+            sl = task.act_slices[i]
+            found = (team(o + torch.as_tensor(sol.dx, dtype=torch.float32)) - team(o))[:, sl].abs().amax(-1).numpy()
+        lin, ibp = deviation_bound(prob, i), deviation_bound(prob, i, "interval")
+        assert (lin >= found - 1e-5).all() and (lin <= ibp + 1e-9).all()
+        assert found.mean() > 0
+        zero = FixedVictimProblem.build(task, team, None, obs, st, eps=0.0, victims=(i,), objective=ActionDeviation((i,)))
+        assert deviation_bound(zero, i).max() < 1e-9

@@ -3,7 +3,7 @@
 The fixture (``tests/data/reference_objectives.*``, written by ``make_reference_fixture.py`` beside
 it) holds real states of every paper task on which the reference solve decreases problem (1)
 (linf, eps 0.1, victim agent 0, the paper's target), with ``f_0`` and the reference's objective
-``f_ref``. The engine's ``default`` preset (as it resolves on each task: ``default-action`` on
+``f_ref``. The engine's ``default`` preset (as it resolves on each task: ``default-target`` on
 Ant-4x2) must reach ``SHARE`` of the total reference decrease,
 ``sum (f_0 - f) / sum (f_0 - f_ref)``, on every task. A weakened solver (one start, the solver's
 neutral options) must fail the same check: that is what shows the test can fail.
@@ -33,8 +33,9 @@ FIXTURE = Path(__file__).parent / "data" / "reference_objectives"
 # reference; 0.9 leaves room for float32 rounding on other CPUs and fails any solver that loses a
 # tenth of the decrease (one zero start reaches 0.57-0.82 of it, the paper settings 0.48-0.87).
 SHARE = 0.9
-# the default's rule from one zero start (no drawn starts, no action-space starts)
-WEAKENED = {"restarts": 1, "screen": None, "init": "zero", "action_starts": 0}
+# the default's rule from one zero start (no drawn, action-space, coordinate or target-action starts)
+WEAKENED = {"restarts": 1, "screen": None, "init": "zero", "action_starts": 0, "coordinate_starts": 0,
+            "target_actions": 0}
 
 
 @pytest.fixture(scope="module")
@@ -90,18 +91,18 @@ def test_l1_budgets_get_the_l1_default_and_it_beats_adam_there():
     from cmba_opt.attacks import make_attack
     from cmba_opt.experiments.gap import sample_states
     from cmba_opt.experiments.sweep import cells
-    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_ACTION, DEFAULT_L1, DEFAULT_TARGET_L1
+    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_L1, DEFAULT_TARGET, DEFAULT_TARGET_L1
 
     task = get_task("Ant-4x2")
     team, dyn = load_agents("zoo", task), load_dynamics("zoo", task)
     assert make_attack("cmba", task, eps=2.0, norm=1, team=team, dynamics=dyn).config()["solver_preset"] == "default-target-l1"
-    assert make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn).config()["solver_preset"] == "default-action"
+    assert make_attack("cmba", task, eps=0.1, team=team, dynamics=dyn).config()["solver_preset"] == "default-target"
     walker = get_task("Walker2d-2x3")
     assert make_attack("cmba", walker, eps=0.1, team=load_agents("zoo", walker), dynamics=load_dynamics("zoo", walker)
                        ).config()["solver_preset"] == "default"  # fmt: skip
     spec = {"sweep": {"solver_options": "default"},
             "grid": [{"tasks": ["Ant-4x2", "Walker2d-2x3"], "attacks": ["cmba"], "norms": [1, "inf"], "eps": [0.1]}]}
-    want = {("Ant-4x2", "1"): DEFAULT_TARGET_L1, ("Ant-4x2", "inf"): DEFAULT_ACTION, ("Walker2d-2x3", "1"): DEFAULT_L1,
+    want = {("Ant-4x2", "1"): DEFAULT_TARGET_L1, ("Ant-4x2", "inf"): DEFAULT_TARGET, ("Walker2d-2x3", "1"): DEFAULT_L1,
             ("Walker2d-2x3", "inf"): DEFAULT}  # fmt: skip
     assert {(c["task"], c["norm"]): c["solver_defaults"] for c in cells(spec)} == want
     obs, st = sample_states(task, team, 32, seed=0, episodes=2)  # 1.29x here; 1.29-1.43x over the seeds tried
@@ -198,9 +199,10 @@ def test_learned_selection_refuses_action_starts():
 def test_every_cell_runs_the_preset_it_records():
     """A sweep cell records its preset's options (``solver_defaults``); the name the worker gives the
     attack back must mean those options on that task and norm: on Ant-4x2, ``default`` means
-    ``default-action``, and a cell planned with ``default-drawn`` must not run it."""
+    ``default-target``, a cell planned with ``default-drawn`` must not run it, and one planned with
+    ``default-action`` (what the experiments' stored cells ran) runs ``default-action``."""
     from cmba_opt.experiments.sweep import cells
-    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_ACTION, PRESETS, attack_preset, preset_named
+    from cmba_opt.solvers.presets import DEFAULT, DEFAULT_ACTION, DEFAULT_TARGET, PRESETS, attack_preset, preset_named
 
     seen = {}
     for options in ("default", "default-drawn", "default-action", "paper"):
@@ -211,5 +213,6 @@ def test_every_cell_runs_the_preset_it_records():
             ran, _ = attack_preset("pgd", "fixed", {"preset": name}, c["norm"], c["task"])
             assert PRESETS[ran] == c["solver_defaults"], (options, c["task"], c["norm"], name, ran)
             seen[(options, c["task"], c["norm"])] = c["solver_defaults"]
-    assert seen[("default", "Ant-4x2", "inf")] == DEFAULT_ACTION
+    assert seen[("default", "Ant-4x2", "inf")] == DEFAULT_TARGET
+    assert seen[("default-action", "Ant-4x2", "inf")] == DEFAULT_ACTION
     assert seen[("default-drawn", "Ant-4x2", "inf")] == DEFAULT == seen[("default", "Walker2d-2x3", "inf")]

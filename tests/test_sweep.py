@@ -259,7 +259,8 @@ def test_presets_in_a_spec_keep_the_paper_cells_and_learned_selection_single_sta
         elif c["selection"] == "learned":  # Algorithm 3 keeps the paper's single start: the same cells
             assert c["solver_defaults"] == PAPER and config_hash(c) in paper
         else:
-            # Table 1 is Ant-4x2's, where the default is default-action (docs/solvers.md)
+            # Table 1 is Ant-4x2's, whose stored default cells ran default-action (the spec names it,
+            # report/specs.py:LEGACY_DEFAULT; default there is default-target since 2026-12-21)
             assert c["solver_defaults"] == DEFAULT_ACTION and config_hash(c) not in paper
 
 

@@ -124,7 +124,7 @@ class InputSet:
         return 0.5 * (self.lo + self.hi)
 
 
-def _mlp_parts(m: torch.nn.Module, what: str) -> MLP:
+def mlp_parts(m: torch.nn.Module, what: str) -> MLP:
     if not isinstance(m, MLP):
         raise CmbaError(f"bounds need the engine's MLPs; the {what} is a {type(m).__name__}")
     if m.activation not in ACTIVATIONS:
@@ -166,11 +166,11 @@ def composite_chain(problem: AttackProblem, victims: tuple[int, ...]) -> tuple[C
     team = problem.team
     if not getattr(team, "exportable", False):
         raise CmbaError("bounds need a team of the engine's MLP actors (load it from the zoo or a cmba checkpoint)")
-    actors = [_mlp_parts(a, f"actor of agent {i}") for i, a in enumerate(team.actors)]
+    actors = [mlp_parts(a, f"actor of agent {i}") for i, a in enumerate(team.actors)]
     dyn = getattr(problem.objective.dynamics, "net", None)
     if dyn is None:
         raise CmbaError("bounds need the engine's DynamicsModel (an MLP f_d)")
-    _mlp_parts(dyn, "dynamics model")
+    mlp_parts(dyn, "dynamics model")
     V = tuple(int(v) for v in victims)
     vic = [actors[i] for i in V]
     depth = {len(a.layers) for a in vic}

@@ -28,6 +28,8 @@ is the union of its blocks, duplicates removed)::
                                    # family that solves a problem: cmba, mad, critic, adversarial-policy)
     timings = ["decrease"]         # with fractions < 1: choose the steps by the predicted decrease, or "random"
     seeds = [0]
+    # attack_options / solver_options here: this block's, over [sweep]'s (e.g. a spec that pins the preset
+    # its stored cells ran)
 
 A cell's config includes the SHA-256 of the agent and dynamics files it used, so results of other
 models are never mixed in. Cells of one task, agents, episodes, max_steps and dynamics are batched
@@ -64,7 +66,7 @@ from cmba_opt.solvers.presets import PRESETS, preset_named
 from cmba_opt.tasks import get_task
 
 GRID_KEYS = {"tasks", "attacks", "eps", "norms", "victims", "selection", "n_victims", "solver", "targets", "horizons",
-             "fractions", "timings", "seeds", "attack_options"}  # fmt: skip
+             "fractions", "timings", "seeds", "attack_options", "solver_options"}  # fmt: skip
 SWEEP_KEYS = {"episodes", "max_steps", "agents", "dynamics", "critic", "solver_options", "attack_options", "budget",
               "batch_rows", "device"}  # fmt: skip
 
@@ -146,7 +148,7 @@ def cells(spec: dict[str, Any]) -> list[dict[str, Any]]:
             c["norm"] = str(parse_norm(c["norm"]))
             c["eps"] = float(check_eps(c["eps"]))
             c["victims"] = sorted(int(v) for v in c["victims"])
-            own = {"attack_options": g["attack_options"]} if "attack_options" in g else {}  # the block's, over [sweep]'s
+            own = {k: g[k] for k in ("attack_options", "solver_options") if k in g}  # the block's, over [sweep]'s
             cell = family(c["attack"]).cell_config({**base, **own, **c})  # what the family reads, as it records it
             key = config_hash(cell)
             if key not in seen:

@@ -239,7 +239,12 @@ def _versions() -> str:
 def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], how: dict[str, str], out: Path,
                  wall_s: float, store_path: Path, counts: dict[str, int], target: str) -> Path:  # fmt: skip
     """``OUT/report.md`` (see module docstring)."""
+    from cmba_opt.solvers.presets import resolve_preset
+
     sw = spec["sweep"]
+    name = sw["solver_options"]
+    meant = resolve_preset(name, "inf", task.name) if isinstance(name, str) else name
+    preset_txt = f"`{name}`" + (f" (on {task.name}: `{meant}`)" if meant != name else "")
     clean = _find(recs, "none", 0.0)
     fig = _figure(task, recs, eps, out)
     L = [f"# Robustness of the {task.name} team to observation perturbations", "",
@@ -248,7 +253,7 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
          "starts from the same reset seed); linf budgets eps = " + ", ".join(f"{e:g}" for e in eps),
          f"- cMBA: problem (1) over one step towards the target `{target}` "
          f"({'Appendix A of the paper' if target == 'paper' else 'not a paper target'}), "
-         f"`pgd` preset `{sw['solver_options']}`; MAD, the critic attack (critic: {how['critic']}) and the "
+         f"`pgd` preset {preset_txt}; MAD, the critic attack (critic: {how['critic']}) and the "
          "engine's strongest attack (`--attack strongest`: the lookahead with its frozen options) on every single victim",
          f"- store: `{store_path}` (rerun the command to resume); this call computed {counts['run']} cells and took "
          f"{counts['skipped']} from the store, wall time {wall_s:.0f} s",

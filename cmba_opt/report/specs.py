@@ -152,4 +152,39 @@ def spec(name: str, *, episodes: int = 16, max_steps: int = 1000, tasks=None, ho
         grid = linf_grid(tasks if tasks is not None else PAPER_TASKS, horizon)
     else:
         grid = build(tasks) if tasks is not None and name in ("figure1", "figure4", "attack-suite", "cmba-d", "timed") else build()
+    if preset == "default":
+        grid = pin_legacy_default(grid)
     return {"sweep": {"episodes": episodes, "max_steps": max_steps, "solver_options": preset}, "grid": grid}
+
+
+# What ``default`` meant for cMBA under linf when the experiments' stored cells ran, where it has moved
+# since (``solvers/presets.py:TASK_DEFAULTS``): Ant-4x2's ``default-action`` until 2026-12-21, now
+# ``default-target`` (docs/solvers.md). The experiments' specs name it, so their cells keep their hashes
+# and say which preset they ran.
+LEGACY_DEFAULT = {"Ant-4x2": "default-action"}
+
+
+def pin_legacy_default(grid: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``grid`` with every cMBA block's linf cells on a task of :data:`LEGACY_DEFAULT` in a block of their
+    own that names the preset they ran (the others unchanged)."""
+    out = []
+    for g in grid:
+        tasks, norms = g.get("tasks", ["HalfCheetah-2x3"]), g.get("norms", ["inf"])
+        pinned = [t for t in tasks if t in LEGACY_DEFAULT]
+        if "cmba" not in g.get("attacks", []) or "solver_options" in g or not pinned or "inf" not in norms:
+            out.append(g)
+            continue
+        sel = g.get("selection", ["fixed"])
+        if "learned" in sel:  # learned selection's default is the paper's one start: nothing to pin
+            out.append({**g, "selection": ["learned"]})
+            if len(sel) == 1:
+                continue
+            g = {**g, "selection": [x for x in sel if x != "learned"]}
+        rest_tasks, rest_norms = [t for t in tasks if t not in LEGACY_DEFAULT], [n for n in norms if n != "inf"]
+        if rest_tasks:
+            out.append({**g, "tasks": rest_tasks})
+        for t in pinned:
+            if rest_norms:
+                out.append({**g, "tasks": [t], "norms": rest_norms})
+            out.append({**g, "tasks": [t], "norms": ["inf"], "solver_options": LEGACY_DEFAULT[t]})
+    return out

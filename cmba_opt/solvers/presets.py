@@ -20,8 +20,13 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   20 steps from the same 32 screened starts, best 2 kept. On Ant-4x2 at Table 2's eps 1.5-3 it
   reaches 0.84-0.89 of the reference against the Adam default's 0.51-0.76, at 2.1-2.4x the paper
   preset's time (``docs/solvers.md``): Adam's per-coordinate steps fight the l1 projection.
-- ``default-action``: the default for linf budgets on the tasks of :data:`TASK_DEFAULTS`
-  (Ant-4x2), whose actors do not saturate: 16 starts aimed in the victim's action space
+- ``default-target``: the default for linf budgets on the tasks of :data:`TASK_DEFAULTS` (Ant-4x2)
+  since 2026-12-21: ``dx = 0`` and the starts that realise the 3 best target actions of a 7 x 7 grid
+  over the victim's action box (``target_actions``), screened by value, the best one on for 20 Adam
+  steps. On 100 Ant-4x2 states it reaches 0.977 / 0.978 of the reference at eps 0.075 / 0.1, where
+  ``default-action`` reached 0.972 / 0.941 (``docs/solvers.md``). The experiments' stored Ant-4x2 cells
+  ran ``default-action``, which their specs name (:data:`cmba_opt.report.specs.LEGACY_DEFAULT`).
+- ``default-action``: the default for linf budgets on Ant-4x2 until 2026-12-21 (its actors do not saturate): 16 starts aimed in the victim's action space
   (``action_starts``, ``action_steps = 4``, :func:`cmba_opt.solvers.pgd.action_vertices`) and
   ``dx = 0``, screened by their values alone (``screen = 0``: no gradient), the best one on for
   20 cosine-decayed Adam steps. On the 200 Ant-4x2 states of ``cmba gap`` it reaches 0.995 /
@@ -142,6 +147,11 @@ DEFAULT_L1: dict[str, Any] = {**DEFAULT, "update": "steepest", "step": 0.5, "ste
 DEFAULT_ACTION: dict[str, Any] = {**DEFAULT, "init": "zero", "restarts": 1, "action_starts": 16,
                                   "action_steps": 4, "screen": 0, "keep": 1, "steps": 20}  # fmt: skip
 
+# Ant-4x2 under linf since 2026-12-21: dx = 0 and the starts that realise the 3 best target actions of a 7 x 7 grid
+# over the victim's action box (instead of the 16 starts aimed along random action directions), the best one on
+# for 20 of the default's Adam steps
+DEFAULT_TARGET: dict[str, Any] = {**DEFAULT_ACTION, "action_starts": 0, "target_actions": 3, "target_grid": 7}
+
 # The search settings of the model-free families, each a pgd preset of its objective (the attack
 # draws the starts from the cell's generator, :func:`cmba_opt.solvers.pgd.draw_starts`):
 # MAD: 8 starts, vertices and uniform points alternating from a vertex, 30 cosine-decayed steepest
@@ -192,7 +202,8 @@ CRITIC_L1: dict[str, Any] = {**_SEARCH_L1, "restarts": 8}
 # ``default-drawn`` names the ``default`` options where ``default`` itself resolves to another preset
 # (the same dict, so a cell records the same ``solver_defaults`` under either name)
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
-                                      "default-action": DEFAULT_ACTION, "default-drawn": DEFAULT,
+                                      "default-action": DEFAULT_ACTION, "default-target": DEFAULT_TARGET,
+                                      "default-drawn": DEFAULT,
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
                                       "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30, "critic-2x15": CRITIC_2X15,
                                       "default-action-l1": DEFAULT_ACTION_L1,
@@ -232,7 +243,7 @@ def strongest_options(task: str) -> dict[str, Any]:
 
 # The linf default per task where the frontier measured another preset better than ``default``
 # (every other task, and every outside config, keeps ``default``).
-TASK_DEFAULTS: dict[str, str] = {"Ant-4x2": "default-action"}
+TASK_DEFAULTS: dict[str, str] = {"Ant-4x2": "default-target"}
 # the same for l1 budgets (measured on Ant-4x2 at Table 2's eps only; every other task keeps ``default-l1``)
 TASK_DEFAULTS_L1: dict[str, str] = {"Ant-4x2": "default-target-l1"}
 # the families' defaults (MAD, the critic attack, Lin et al.'s: their ``default_preset``), chosen on the policy
