@@ -325,3 +325,20 @@ def test_a_sweep_names_the_critic_of_the_cells_that_read_one():
             assert with_model_ids(n)["critic"].startswith(path + "@")
         else:
             assert config_hash(p) == config_hash(n)
+
+
+def test_the_experiments_name_the_preset_their_stored_ant_cells_ran():
+    """``default`` on Ant-4x2 under linf is ``default-target`` since 2026-12-21; the experiments' specs
+    pin their Ant-4x2 cMBA cells to ``default-action`` (what the stored cells ran), learned selection
+    keeps the paper's single start, and a user's sweep with ``default`` plans ``default-target``."""
+    from cmba_opt.report.specs import spec
+    from cmba_opt.solvers.presets import DEFAULT_ACTION, DEFAULT_TARGET, PAPER
+
+    for name in ("linf-grid", "timed", "cmba-d", "table1"):
+        for c in cells(spec(name, preset="default")):
+            if c["attack"] == "cmba" and c["task"] == "Ant-4x2":
+                want = PAPER if c["selection"] == "learned" else DEFAULT_ACTION
+                assert c["solver_defaults"] == want, (name, c["selection"])
+    user = {"sweep": {"solver_options": "default"},
+            "grid": [{"tasks": ["Ant-4x2"], "attacks": ["cmba"], "eps": [0.1], "norms": ["inf"]}]}
+    assert [c["solver_defaults"] for c in cells(user)] == [DEFAULT_TARGET]
