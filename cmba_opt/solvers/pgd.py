@@ -233,9 +233,7 @@ def target_action_starts(problem: AttackProblem, cset: ConstraintSet, opts: dict
     from cmba_opt.formulations.objectives import ActionMatch
     from cmba_opt.formulations.problems import FixedVictimProblem
 
-    task, objective = problem.task, problem.objective
-    if not objective.reads_actions:
-        objective.of_actions(problem, torch.zeros(0, task.act_dim), None)  # raises, naming the objective
+    task, objective = problem.task, problem.objective  # _solve refused an objective that does not read actions
     R, k, G = cset.lo.shape[0], int(opts["target_actions"]), int(opts["target_grid"])
     dev = cset.lo.device
     agents = [i for i in range(task.n_agents) if bool(cset.victims[:, i].any())]

@@ -243,7 +243,6 @@ class HardenRole(TeamRole):
             check_critic_team(c, team)
             self.critic0 = c.q
         self._clean0: float | None = None
-        self._rng_attack: np.random.Generator | None = None
 
     def describe(self) -> dict[str, Any]:
         return {"hardening": self.hcfg.to_dict(), "source_team": self.source}
