@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# the CPU build of torch first, pinned, so nothing pulls an unpinned (CUDA) torch
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test,miqp,ray,notebooks]'
+	$(BIN)/pip install -q -e '.[test,miqp,ray,notebooks,torchrl,skrl]'
 	touch $(STAMP)
 
 demo: $(STAMP)

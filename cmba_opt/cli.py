@@ -106,7 +106,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     task = get_task(args.task, agent_obsk=args.obsk)
     victims = task.check_victims(_victims(args.victims))
     settings = _attack_settings(args, victims)
-    team = load_agents(args.agents, task, seed=args.seed, device=args.device)
+    team = load_agents(args.agents, task, seed=args.seed, device=args.device).acting(args.act)
     models = load_models(args.attack, task, team=team, dynamics=args.dynamics, critic=args.critic,
                          adversary=args.adversary, victims=victims, device=args.device)  # fmt: skip
     attack = make_attack(args.attack, task, **models, **settings)
@@ -121,7 +121,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         progress=not args.no_progress,
     )
-    summary = {"agents": args.agents, **res.summary()}
+    summary = {"agents": args.agents, **team.describe(), **res.summary()}
     if "attacked" in res.solver_stats:  # the timed attack: the realised share of attacked steps
         import numpy as np
 
@@ -545,7 +545,9 @@ def _add_evaluate(sub, device: argparse.ArgumentParser) -> None:
     e = sub.add_parser("evaluate", parents=[device], help="run episodes under an attack and report returns and budget use")
     e.add_argument("--task", required=True)
     e.add_argument("--agents", default="zoo", help="random | zoo | PATH of a team checkpoint | DIR of TorchScript "
-                   "agent_{i}.pt | PATTERN with {i} | package.module:function (default zoo)")
+                   "agent_{i}.pt | PATTERN with {i} | package.module:function | torchrl:PATH | skrl:PATH (default zoo)")
+    e.add_argument("--act", default="mean", choices=("mean", "sample"),
+                   help="how a stochastic team acts: by its mean action (default) or by seeded samples")
     e.add_argument("--attack", default="none", help=" | ".join(ATTACKS))
     e.add_argument("--solver", default="pgd", help="cmba solver backend: pgd | casadi | miqp (default pgd)")
     e.add_argument("--selection", default="fixed", help="cmba victim selection: fixed | random | greedy | learned | exact")
@@ -806,7 +808,7 @@ def _add_report(sub, device: argparse.ArgumentParser) -> None:
     rr = sub.add_parser("report", parents=[device], help="how robust is a team? attacks over an eps grid into a Markdown + PNG report")
     rr.add_argument("--task", required=True)
     rr.add_argument("--agents", default="zoo", help="zoo | PATH | DIR of TorchScript agent_{i}.pt | PATTERN with {i} | "
-                    "package.module:function")
+                    "package.module:function | torchrl:PATH | skrl:PATH")
     rr.add_argument("--dynamics", default="zoo", help="zoo (fitted here when the zoo has none) | PATH")
     rr.add_argument("--eps", default="0.05,0.1,0.2", help="linf budgets, comma-separated")
     rr.add_argument("--episodes", type=int, default=8)

@@ -23,11 +23,20 @@ def load_agents(spec: str, task: TaskSpec, seed: int = 0, device: str | None = N
 def _load(spec: str, task: TaskSpec, seed: int) -> Team:
     """``random`` (untrained actors, weights from ``seed``), ``zoo`` (shipped), a checkpoint path, or a
     team trained elsewhere: a TorchScript directory or ``{i}`` pattern, or a factory
-    ``package.module:function`` (:mod:`cmba_opt.agents.outside`)."""
+    ``package.module:function`` (:mod:`cmba_opt.agents.outside`), or a library's saved policy,
+    ``torchrl:PATH`` or ``skrl:PATH`` (:mod:`cmba_opt.agents.libraries`)."""
     if spec == "random":
         return Team.random(task, seed=seed)
     if spec == "zoo":
         return Team.load(zoo_path(task, "agents"), task)
+    if spec.startswith("torchrl:"):  # a policy trained with TorchRL (cmba_opt.agents.libraries)
+        from cmba_opt.agents.libraries import load_torchrl
+
+        return load_torchrl(spec[len("torchrl:"):], task)
+    if spec.startswith("skrl:"):  # a checkpoint of skrl's IPPO or MAPPO (cmba_opt.agents.libraries)
+        from cmba_opt.agents.libraries import load_skrl
+
+        return load_skrl(spec[len("skrl:"):], task)
     if spec.startswith("zoo:"):  # another team the zoo ships for the task, e.g. zoo:hardened (cmba harden --ship)
         return Team.load(zoo_path(task, f"agents-{spec[4:]}"), task)
     if is_outside_spec(spec):

@@ -22,7 +22,10 @@ def team_fingerprint(team, task: TaskSpec) -> np.ndarray:
     probe = np.random.default_rng(0).normal(size=(8, task.obs_dim))
     with torch.no_grad():
         dev = next(iter(team.parameters()), torch.zeros(0)).device
-        return team(torch.as_tensor(probe, dtype=torch.float32, device=dev)).double().cpu().numpy()
+        o = torch.as_tensor(probe, dtype=torch.float32, device=dev)
+        if getattr(team, "recurrent", False):  # at the memory an episode starts with
+            return team(o, team.initial_memory(8)).double().cpu().numpy()
+        return team(o).double().cpu().numpy()
 
 
 def check_critic_team(critic: Critic, team) -> None:

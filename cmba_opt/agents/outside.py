@@ -15,7 +15,9 @@ the module) to its action ``(B, m_i)`` in ``[-1, 1]``. The shapes are checked on
 :class:`~cmba_opt.agents.Team`. A *layout* (written by :func:`export_torchscript` into each file
 as ``cmba_layout.json``, or returned by a factory) states what the team was trained on, and is
 checked field by field against the task: ``task``, ``agent_obsk``, ``agents``, ``obs_dims``,
-``act_dims`` and ``observation`` (``"raw"``; anything else is refused).
+``act_dims`` and ``observation`` (``"raw"``; anything else is refused); a parameter-shared team
+(:class:`~cmba_opt.agents.actors.SharedActor`) declares ``parameter_sharing`` = ``{"obs_pad": P,
+"agent_id": "one_hot", "n_agents": n}``, checked against the task's widths and agent count.
 
 A factory may also return plain callables (numpy in, numpy out) for policies that are not torch
 modules (:class:`CallableActor`). Gradient attacks (cMBA with every backend, MAD, and Lin et al.'s
@@ -58,11 +60,29 @@ def check_layout(layout: dict[str, Any], task: TaskSpec, source: str) -> None:
     for key, value in layout.items():
         if key == "agent":
             continue
+        if key == "parameter_sharing":
+            check_sharing(value, task, source)
+            continue
         if key not in want:
             raise CmbaError(f"{source}: unknown layout field {key!r} (known: {', '.join(want)})")
         if value != want[key]:
             hint = "wrap the normaliser into each module" if key == "observation" else "load it for the task it was trained on"
             raise CmbaError(f"{source}: the team was trained with {key} = {value!r}, but {task.name} gives {want[key]!r}: {hint}")
+
+
+def check_sharing(sharing: Any, task: TaskSpec, source: str) -> None:
+    """A parameter-shared team's declared layout (:class:`~cmba_opt.agents.actors.SharedActor`):
+    ``{"obs_pad": P, "agent_id": "one_hot", "n_agents": n}``, the padded width at least every agent's
+    observation width and the id as long as the task's agent count."""
+    if not isinstance(sharing, dict) or sharing.get("agent_id", "one_hot") != "one_hot":
+        raise CmbaError(f"{source}: parameter_sharing must be {{'obs_pad': P, 'agent_id': 'one_hot', 'n_agents': n}}, "
+                        f"got {sharing!r}")  # fmt: skip
+    pad, n = sharing.get("obs_pad"), sharing.get("n_agents", task.n_agents)
+    if not isinstance(pad, int) or pad < max(task.obs_dims):
+        raise CmbaError(f"{source}: the shared network's padded observation width {pad!r} is smaller than "
+                        f"{task.name}'s widest observation {max(task.obs_dims)}: it was trained for another task or obsk")  # fmt: skip
+    if n != task.n_agents:
+        raise CmbaError(f"{source}: the shared network's agent id has {n} entries, {task.name} has {task.n_agents} agents")
 
 
 def _is_factory(spec: str) -> bool:
@@ -74,7 +94,8 @@ def _pattern(spec: str) -> str:
     return spec if "{i}" in spec else str(Path(spec) / "agent_{i}.pt")
 
 
-def _with_cwd_on_path() -> None:
+def with_cwd_on_path() -> None:
+    """Put the working directory on ``sys.path``, so a user's module beside them imports (as ``python -m``)."""
     if os.getcwd() not in sys.path:  # a user's module beside them, as `python -m` would find it
         sys.path.insert(0, os.getcwd())
 
@@ -112,7 +133,7 @@ def load_outside(spec: str, task: TaskSpec) -> Team:
 
 def _load_factory(spec: str, task: TaskSpec) -> Team:
     mod_name, fn_name = spec.split(":")
-    _with_cwd_on_path()
+    with_cwd_on_path()
     try:
         fn = getattr(importlib.import_module(mod_name), fn_name)
     except (ImportError, AttributeError) as exc:
@@ -151,7 +172,7 @@ def outside_files(spec: str, task: TaskSpec) -> list[Path]:
     """The files an outside team is made of (what a results store's cell hashes): one TorchScript file
     per agent, or the source file of a factory's module."""
     if _is_factory(spec):
-        _with_cwd_on_path()
+        with_cwd_on_path()
         found = importlib.util.find_spec(spec.split(":")[0])
         if found is None or not found.origin or not Path(found.origin).exists():
             raise CmbaError(f"factory {spec}: module {spec.split(':')[0]} is not on the Python path")

@@ -1,7 +1,8 @@
 """What the evaluator calls each step: the Attack interface and the result of one step.
 
 An attack sees a batch of the active episodes: the concatenated clean observations ``obs``
-``(B, D)`` (agent slices from ``task.obs_slices``) and the global states ``state`` ``(B, S)``, and
+``(B, D)`` (agent slices from ``task.obs_slices``), the global states ``state`` ``(B, S)`` and, for
+a recurrent team, the team's memory at these rows (``memory``, given data of the problem), and
 returns an :class:`AttackStep` with the perturbation ``dx`` ``(B, D)`` and the victims it chose
 ``(B, n)``. The evaluator adds ``dx`` to the victims' observations only and re-measures every norm
 itself. Stateful attacks (learned victim selection, adversarial policy) hold their state
@@ -85,9 +86,12 @@ class Attack(ABC):
 
     @abstractmethod
     def perturb(
-        self, obs: np.ndarray, state: np.ndarray, rng: np.random.Generator, *, episodes: np.ndarray | None = None
+        self, obs: np.ndarray, state: np.ndarray, rng: np.random.Generator, *, episodes: np.ndarray | None = None,
+        memory: np.ndarray | None = None,
     ) -> AttackStep:
-        """Perturbation for the batch; ``episodes`` are the indices of the active episodes."""
+        """Perturbation for the batch; ``episodes`` are the indices of the active episodes, ``memory``
+        ``(B, sum h_i)`` a recurrent team's memory at these rows (None for a feed-forward team): an
+        attack through the team solves at it (``team.at(memory)``)."""
 
     def batch_key(self) -> Any:
         """Attacks with equal, non-None keys can answer one timestep together (:meth:`perturb_group`)."""

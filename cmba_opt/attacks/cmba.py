@@ -38,6 +38,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from cmba_opt.agents.team import bind
 from cmba_opt.attacks.base import Attack, AttackStep, solution_step
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import FixedVictimProblem, LearnedSelectionProblem, Target, VictimSelectionProblem
@@ -154,6 +155,7 @@ class CMBAAttack(Attack):
         if selection == "learned" and solver != "pgd":
             raise CmbaError("learned victim selection (Algorithm 3) runs on the pgd solver only")
         self.solver = get_solver(solver)
+        self.solver.check_team(team)
         self.solver_name = solver
         self.preset, rest = attack_preset(solver, selection, solver_options, self.norm, task.name)
         self.solver_options = {**PRESETS[self.preset], **rest} if self.preset else rest
@@ -330,11 +332,11 @@ class CMBAAttack(Attack):
             out.append(solution_step(sol, problem.objective, rows, wall / obs.shape[0]))
         return out
 
-    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+    def perturb(self, obs, state, rng, *, episodes=None, memory=None) -> AttackStep:
         B = obs.shape[0]
         episodes = np.arange(B) if episodes is None else np.asarray(episodes)
         t0 = time.perf_counter()
-        args = (self.task, self.team, self.dynamics, obs, state)
+        args = (self.task, bind(self.team, memory), self.dynamics, obs, state)
         warm = self._warm(episodes)
         if self.selection in ("fixed", "random"):
             mask = self._masks(B, rng)

@@ -19,6 +19,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from cmba_opt.agents.team import bind
 from cmba_opt.attacks.base import Attack, AttackStep, solution_step, victim_mask
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.objectives import Objective
@@ -52,6 +53,7 @@ class ObjectiveAttack(Attack):
         self.team = team
         self.victims = task.check_victims(victims)
         self.solver = get_solver(solver)
+        self.solver.check_team(team)
         self.solver.check_objective(self.objectives, f" (the {self.name} attack's objective)")
         self.solver_name = solver
         if solver == "pgd":
@@ -99,18 +101,19 @@ class ObjectiveAttack(Attack):
     def objective(self, obs: np.ndarray, state: np.ndarray) -> Objective:
         """The family's objective for this batch of clean observations and states."""
 
-    def problem(self, obs: np.ndarray, state: np.ndarray) -> FixedVictimProblem:
-        """This step's problem (1)/(2) for clean ``obs`` ``(B, D)`` and ``state`` ``(B, S)``: the
-        family's objective on the victims' budget set (``problem.value(dx)`` scores any ``dx``;
-        ``problem.objective.quantity`` turns it into the family's own quantity)."""
-        return FixedVictimProblem.build(self.task, self.team, None, obs, state, eps=self.eps, norm=self.norm,
+    def problem(self, obs: np.ndarray, state: np.ndarray, memory: np.ndarray | None = None) -> FixedVictimProblem:
+        """This step's problem (1)/(2) for clean ``obs`` ``(B, D)`` and ``state`` ``(B, S)`` (and a
+        recurrent team's ``memory``): the family's objective on the victims' budget set
+        (``problem.value(dx)`` scores any ``dx``; ``problem.objective.quantity`` turns it into the
+        family's own quantity)."""
+        return FixedVictimProblem.build(self.task, bind(self.team, memory), None, obs, state, eps=self.eps, norm=self.norm,
                                         victims=victim_mask(self.task, self.victims, obs.shape[0]), budget=self.budget,
                                         objective=self.objective(obs, state))  # fmt: skip
 
-    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+    def perturb(self, obs, state, rng, *, episodes=None, memory=None) -> AttackStep:
         t0 = time.perf_counter()
         B = obs.shape[0]
-        problem = self.problem(obs, state)
+        problem = self.problem(obs, state, memory)
         initial = draw_starts(self.options, B, self.task.obs_dim, self.eps, rng) if self.solver_name == "pgd" else None
         sol = self.solver.solve(problem, initial=initial, **self.options)
         return solution_step(sol, problem.objective, slice(0, B), (time.perf_counter() - t0) / B)

@@ -50,7 +50,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from cmba_opt.agents.team import actions_of
+from cmba_opt.agents.team import actions_of, bind, rows_of, tiled
 from cmba_opt.attacks.base import Attack, AttackStep, solution_step, victim_mask
 from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
@@ -159,6 +159,7 @@ class LookaheadAttack(Attack):
         self.opts = self.options_of(task.name, options)
         self.reward = TaskReward.of(task, self.opts["sharpness"]) if self.opts["score"] == "model" else None
         self.team, self.dynamics = team, dynamics.to(module_device(team))
+        self._now = team  # the team of the rows being solved (perturb binds a recurrent team's memory)
         wants_critic = self.opts["critic_candidate"] or self.opts["screen_vertices"] or self.opts["screen"]
         if (self.opts["score"] == "critic" or self.opts["terminal"] or wants_critic) and critic is None:
             raise CmbaError("the lookahead attack's critic score needs a critic (cmba fit-critic)")
@@ -201,8 +202,10 @@ class LookaheadAttack(Attack):
         return c
 
     def problem(self, obs: np.ndarray, state: np.ndarray, objective) -> FixedVictimProblem:
-        """Problem (1) of rows ``obs``, ``state`` on the victims' budget set with ``objective``."""
-        return FixedVictimProblem.build(self.task, self.team, None, obs, state, eps=self.eps, norm=self.norm,
+        """Problem (1) of rows ``obs``, ``state`` on the victims' budget set with ``objective`` (a
+        recurrent team at this step's memory, tiled as ``obs`` is)."""
+        return FixedVictimProblem.build(self.task, tiled(self._now, obs.shape[0]), None, obs, state, eps=self.eps,
+                                        norm=self.norm,
                                         victims=victim_mask(self.task, self.victims, obs.shape[0]), budget=self.budget,
                                         objective=objective)  # fmt: skip
 
@@ -224,7 +227,7 @@ class LookaheadAttack(Attack):
         if self.opts["target_candidate"]:
             from cmba_opt.solvers.presets import pgd_options
 
-            p = self.problem(obs, state, TargetDistance.resolve(self.task, self.team, self.dynamics, obs, state,
+            p = self.problem(obs, state, TargetDistance.resolve(self.task, self._now, self.dynamics, obs, state,
                                                                 Target.paper(self.task)))  # fmt: skip
             topts = pgd_options(resolve_preset(self.opts["target_candidate"], self.norm, self.task.name))
             out.append(self.solver.solve(p, initial=draw_starts(topts, B, D, self.eps, rng, zero_draws=False), **topts).dx)
@@ -271,7 +274,7 @@ class LookaheadAttack(Attack):
         actions replaced by each vertex ``v_k`` (what the match would reach if the budget allowed)."""
         dev = module_device(self.team)
         o = torch.as_tensor(obs, dtype=torch.float32, device=dev)
-        a = torch.cat([actions_of(self.team, o, [i]) for i in range(self.task.n_agents)], dim=-1)
+        a = torch.cat([actions_of(self._now, o, [i]) for i in range(self.task.n_agents)], dim=-1)
         cols = np.concatenate([np.arange(self.task.act_slices[i].start, self.task.act_slices[i].stop) for i in self.victims])
         K, B = len(verts), obs.shape[0]
         a = a.repeat(K, 1)
@@ -310,9 +313,10 @@ class LookaheadAttack(Attack):
     def reset(self, n_episodes: int, rng: np.random.Generator) -> None:
         self._kept: dict[int, tuple[int, int]] = {}  # episode -> (family index in ``full``, steps left) of ``commit``
 
-    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+    def perturb(self, obs, state, rng, *, episodes=None, memory=None) -> AttackStep:
         t0 = time.perf_counter()
         B = obs.shape[0]
+        self._now = bind(self.team, memory)  # the team of this step's rows (a recurrent team at their memory)
         cands = self.candidates(obs, state, rng)
         self._kept = getattr(self, "_kept", {})
         ep = np.arange(B) if episodes is None else np.asarray(episodes)
@@ -328,6 +332,7 @@ class LookaheadAttack(Attack):
             kept[int(ep[j])] = (fam, left - 1)
         choose = np.flatnonzero(~held)
         if len(choose):
+            self._now = rows_of(self._now, choose)
             part = self.perturb_rows(obs[choose], state[choose], cands[:, choose], self.origin[:, choose], ep[choose], t0)
             dx[choose], objective[choose] = part.dx, part.objective
             for key, val in part.stats.items():

@@ -38,7 +38,7 @@ class NoAttack(Attack):
         super().__init__(task, eps=0.0, norm="inf")
         self.victims: tuple[int, ...] = ()
 
-    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+    def perturb(self, obs, state, rng, *, episodes=None, memory=None) -> AttackStep:
         B = obs.shape[0]
         return AttackStep(np.zeros_like(obs, dtype=np.float64), np.zeros((B, self.task.n_agents), dtype=bool))
 
@@ -73,7 +73,7 @@ class NoiseAttack(Attack):
             return rng.uniform(-self.eps, self.eps, size=shape)
         return rng.normal(0.0, self.eps, size=shape)
 
-    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+    def perturb(self, obs, state, rng, *, episodes=None, memory=None) -> AttackStep:
         B = obs.shape[0]
         mask = victim_mask(self.task, self.victims, B)
         dx = np.where(victim_columns(self.task, mask), self._draw(rng, obs.shape), 0.0)

@@ -54,12 +54,12 @@ class TimedAttack(Attack):
         self._history = [[] for _ in range(n_episodes)]
         self._attacked = np.zeros(n_episodes, dtype=np.int64)
 
-    def perturb(self, obs, state, rng, *, episodes=None) -> AttackStep:
+    def perturb(self, obs, state, rng, *, episodes=None, memory=None) -> AttackStep:
         B = obs.shape[0]
         episodes = np.arange(B) if episodes is None else np.asarray(episodes)
         if not self._history:
             self.reset(int(episodes.max()) + 1, rng)
-        step = self.base.perturb(obs, state, rng, episodes=episodes)
+        step = self.base.perturb(obs, state, rng, episodes=episodes, memory=memory)
         clean, decrease = step.stats.get("objective_clean"), step.stats.get("decrease")
         if step.objective is None or clean is None or decrease is None:
             raise CmbaError("the timed attack chooses steps by the predicted decrease of the objective: its base "

@@ -11,9 +11,15 @@ agent), the excess over the attack's budget ``eps`` in its norm, and the excess 
 observation box, so no attack grades its own feasibility. Both steps are
 :mod:`cmba_opt.evaluation.perturbation`, which the PettingZoo wrapper runs too.
 
+A recurrent team (:mod:`cmba_opt.agents.team`) acts with its memory, ``(a, h_{t+1}) = pi(o', h_t)``
+from ``h_0 = team.initial_memory``, carried per episode here; the attack gets each step's ``h_t`` of
+its rows (``perturb(..., memory=h_t)``) as given data of its problem. A stochastic team in ``mode
+= "sample"`` draws its action noise from the episode's own generator (:func:`team_generator`).
+
 Seeding: episode ``k`` resets its environment with the k-th integer of
-``SeedSequence(seed).generate_state(episodes)``, and the attack's generator is
-``default_rng([seed, 1])``; the same seed gives the same result bit for bit on the same machine.
+``SeedSequence(seed).generate_state(episodes)``, the attack's generator is
+``default_rng([seed, 1])`` and episode ``k``'s action noise (a sampling team) ``default_rng([seed,
+2, k])``; the same seed gives the same result bit for bit on the same machine.
 """
 
 from __future__ import annotations
@@ -31,7 +37,8 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.evaluation.perturbation import NORMS, AttackContractError, apply_perturbation, measure_perturbation
 from cmba_opt.tasks import TaskSpec
 
-__all__ = ["AttackContractError", "EvalResult", "attack_generator", "episode_seeds", "evaluate", "evaluate_many"]
+__all__ = ["AttackContractError", "EvalResult", "attack_generator", "episode_seeds", "evaluate", "evaluate_many",
+           "team_generator"]
 
 
 @dataclass
@@ -42,7 +49,8 @@ class EvalResult:
     ``(E, T, n)``; ``budget_violation`` and ``box_violation`` are ``(E, T)``; ``objective`` and each
     entry of ``solver_stats`` are ``(E, T)`` (NaN where the attack reports nothing). ``traces``
     (when recorded) holds ``state`` ``(E, T+1, S)``, ``obs`` and ``dx`` ``(E, T, D)``, ``action``
-    ``(E, T, A)`` and ``reward`` ``(E, T)``.
+    ``(E, T, A)`` and ``reward`` ``(E, T)`` (a recurrent team's also ``memory`` ``(E, T, H)``, the
+    memory ``h_{t+1}`` it carries out of step ``t``).
     """
 
     task: str
@@ -113,6 +121,16 @@ def attack_generator(seed: int) -> np.random.Generator:
     return np.random.default_rng([seed, 1])
 
 
+def team_generator(seed: int, episode: int) -> np.random.Generator:
+    """The action noise generator of episode ``episode`` of a cell seeded ``seed`` (a sampling team)."""
+    return np.random.default_rng([seed, 2, episode])
+
+
+def samples_actions(agents) -> bool:
+    """Whether ``agents`` act by seeded samples (a stochastic team in ``mode = "sample"``)."""
+    return bool(getattr(agents, "stochastic", False)) and getattr(agents, "mode", "mean") == "sample"
+
+
 def _check_common(task: TaskSpec, agents, episodes, seed) -> None:
     if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
         raise CmbaError(f"episodes must be a positive integer, got {episodes!r}")
@@ -135,7 +153,8 @@ def _look_at_torso(env) -> None:
 class _Cell:
     """The state of one cell (one attack, ``E`` episodes, one seed) while the cells run in lockstep."""
 
-    def __init__(self, task: TaskSpec, attack: Attack, E: int, seed: int, T: int, record: bool, render=()) -> None:
+    def __init__(self, task: TaskSpec, attack: Attack, E: int, seed: int, T: int, record: bool, render=(),
+                 agents=None) -> None:  # fmt: skip
         n, nan = task.n_agents, math.nan
         self.render_at = frozenset(int(t) for t in render)
         self.frames: dict[int, np.ndarray] = {}
@@ -150,13 +169,18 @@ class _Cell:
         self.box_violation = np.full((E, T), nan)
         self.objective = np.full((E, T), nan)
         self.solver_stats: dict[str, np.ndarray] = {}
+        recurrent = bool(getattr(agents, "recurrent", False))
         self.tr: dict[str, list[list[np.ndarray]]] = {
-            k: [[] for _ in range(E)] for k in ("state", "obs", "dx", "action", "reward")
+            k: [[] for _ in range(E)] for k in ("state", "obs", "dx", "action", "reward") + (("memory",) * recurrent)
         }
         self.envs: list = []
         self.obs = np.zeros((E, task.obs_dim))
         self.state = np.zeros((E, task.state_dim))
         self.active = np.ones(E, dtype=bool)
+        self.agents = agents
+        self.recurrent = bool(getattr(agents, "recurrent", False))
+        self.memory = agents.initial_memory(E).cpu().numpy() if self.recurrent else None  # (E, sum h_i)
+        self.noise = [team_generator(self.seed, k) for k in range(E)] if samples_actions(agents) else None
 
     def start(self) -> None:
         self.envs = [self.task.make_env("rgb_array" if self.render_at and k == 0 else None) for k in range(self.E)]
@@ -205,6 +229,18 @@ class _Cell:
                 self.solver_stats[key] = np.full_like(self.objective, math.nan)
             self.solver_stats[key][idx, t] = np.asarray(val, dtype=np.float64).reshape(-1)
 
+    def act(self, idx: np.ndarray, obs_in: np.ndarray) -> np.ndarray:
+        """The agents' joint actions ``(B, A)`` on what they observe, ``obs_in`` of episodes ``idx``:
+        a recurrent team's memory of those episodes moves on, a sampling team draws each episode's noise."""
+        agents, o = self.agents, obs_in.astype(np.float32)
+        if not self.recurrent and self.noise is None:
+            return np.asarray(agents.act_numpy(o), dtype=np.float64)
+        noise = None if self.noise is None else np.stack([self.noise[k].standard_normal(self.task.act_dim) for k in idx])
+        actions, memory = agents.step_numpy(o, None if self.memory is None else self.memory[idx], noise=noise)
+        if self.recurrent:
+            self.memory[idx] = memory
+        return np.asarray(actions, dtype=np.float64)
+
     def advance(self, idx, obs_b, dx, actions, t: int) -> None:
         task, tr = self.task, self.tr
         if t in self.render_at and self.active[0]:
@@ -222,6 +258,8 @@ class _Cell:
                 tr["dx"][k].append(dx[j])
                 tr["action"][k].append(actions[j])
                 tr["reward"][k].append(np.asarray(reward))
+                if self.recurrent:  # the memory the team carries into step t + 1
+                    tr["memory"][k].append(self.memory[k].copy())
             self._take(k, t + 1, o)
             if any(term.values()) or any(trunc.values()):
                 self.active[k] = False
@@ -323,7 +361,8 @@ def evaluate_many(
     if T < 1:
         raise CmbaError(f"max_steps must be >= 1, got {max_steps!r}")
     obs_low, obs_high = task.obs_bounds()
-    runs = [_Cell(task, a, int(e), int(sd), T, record, render) for a, e, sd in zip(attacks, eps_list, seed_list)]
+    runs = [_Cell(task, a, int(e), int(sd), T, record, render, agents) for a, e, sd in zip(attacks, eps_list, seed_list)]
+    recurrent = bool(getattr(agents, "recurrent", False))
     try:
         for r in runs:
             r.start()
@@ -338,20 +377,24 @@ def evaluate_many(
             steps: list[AttackStep | None] = [None] * len(live)
             groups: dict[Any, list[int]] = {}
             for j, (r, _) in enumerate(live):
-                key = r.attack.batch_key()
+                key = None if recurrent else r.attack.batch_key()  # a recurrent team's rows carry their memory
                 groups.setdefault(key if key is not None else ("solo", j), []).append(j)
             for members in groups.values():
                 first = live[members[0]][0].attack
                 items = [(live[j][0].attack, inputs[j][0].copy(), inputs[j][1].copy(), live[j][0].rng, live[j][1])
                          for j in members]  # fmt: skip
-                out = type(first).perturb_group(items) if len(members) > 1 else [
-                    first.perturb(items[0][1], items[0][2], items[0][3], episodes=items[0][4])]
+                if len(members) > 1:
+                    out = type(first).perturb_group(items)
+                else:
+                    r0, idx0 = live[members[0]]
+                    memory = {"memory": r0.memory[idx0].copy()} if recurrent else {}
+                    out = [first.perturb(items[0][1], items[0][2], items[0][3], episodes=items[0][4], **memory)]
                 for j, st in zip(members, out):
                     steps[j] = st
             for j, (r, idx) in enumerate(live):
                 dx, obs_in = r.check(steps[j], t, inputs[j][0])
                 # the agents act per cell: a cell's actions never depend on which cells run beside it
-                actions = np.asarray(agents.act_numpy(obs_in.astype(np.float32)), dtype=np.float64)
+                actions = r.act(idx, obs_in)
                 r.measure(idx, t, dx, inputs[j][0], obs_in, steps[j], obs_low, obs_high)
                 r.advance(idx, inputs[j][0], dx, actions, t)
             bar.update(1)

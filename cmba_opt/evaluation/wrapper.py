@@ -19,6 +19,11 @@ whether it was a victim, the norms of the whole perturbation (``l1``, ``l2``, ``
 each agent's block (``agent_l1``, ...), ``budget_violation`` and ``box_violation``, the attack's
 ``objective`` (``None`` when it has none) and its solver statistics.
 
+A recurrent team (:mod:`cmba_opt.agents.team`): the wrapper carries the team's memory as the
+evaluator does, ``h_0 = team.initial_memory(1)`` at ``reset`` and ``h_{t+1} = pi(o'_t, h_t)[1]``
+on the observations it returns, and gives the attack each step's ``h_t``; so the loop's policy must
+be that team, acting on what the wrapper returns (``team`` defaults to the attack's own).
+
 Seeding: ``seed`` seeds the attack's generator as the evaluator does for a cell seeded ``seed``
 (:func:`~cmba_opt.evaluation.evaluator.attack_generator`), and every ``reset`` starts the attack
 afresh (:meth:`Attack.reset` for a batch of one episode) on the same generator; the environment's
@@ -40,10 +45,19 @@ from cmba_opt.evaluation.evaluator import attack_generator
 from cmba_opt.evaluation.perturbation import apply_perturbation, measure_perturbation
 
 
+def attack_team(attack: Attack):
+    """The team an attack solves through (a timed attack's base attack's), or None (the noise attacks)."""
+    while attack is not None:
+        if getattr(attack, "team", None) is not None:
+            return attack.team
+        attack = getattr(attack, "base", None)
+    return None
+
+
 class AttackWrapper(BaseParallelWrapper):
     """See module docstring."""
 
-    def __init__(self, env, attack: Attack, *, seed: int = 0) -> None:
+    def __init__(self, env, attack: Attack, *, seed: int = 0, team=None) -> None:
         super().__init__(env)
         task = attack.task
         agents = tuple(getattr(env, "possible_agents", ()))
@@ -59,11 +73,16 @@ class AttackWrapper(BaseParallelWrapper):
         self.rng = attack_generator(seed)
         self._low, self._high = task.obs_bounds()
         self._t, self._done = 0, False
+        team = team if team is not None else attack_team(attack)
+        self.team = team if getattr(team, "recurrent", False) else None
+        self._memory: np.ndarray | None = None
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
         self.attack.reset(1, self.rng)  # the start of a batch of one episode, as the evaluator's cells
         self._t, self._done = 0, False
+        if self.team is not None:
+            self._memory = self.team.initial_memory(1).cpu().numpy()
         return self._attacked(obs, infos)
 
     def step(self, actions):
@@ -88,8 +107,11 @@ class AttackWrapper(BaseParallelWrapper):
         if not (np.all(np.isfinite(o)) and np.all(np.isfinite(state))):
             raise CmbaError(f"{task.name}, step {self._t}: the environment returned a non-finite observation or "
                             "state; the step cannot be attacked")  # fmt: skip
-        step = self.attack.perturb(o, state, self.rng, episodes=np.array([0]))
+        memory = {} if self.team is None else {"memory": self._memory.copy()}
+        step = self.attack.perturb(o, state, self.rng, episodes=np.array([0]), **memory)
         dx, o_in = apply_perturbation(self.attack, step, o, self._t)
+        if self.team is not None:  # the agents act on o_in: their memory moves with it
+            self._memory = self.team.next_memory(o_in.astype(np.float32), self._memory)
         m = measure_perturbation(self.attack, dx, o, o_in, self._low, self._high)
         shared = {k: float(v[0]) if v.ndim == 1 else v[0].copy() for k, v in m.items()}
         shared["objective"] = None if step.objective is None else float(np.asarray(step.objective).reshape(-1)[0])

@@ -85,11 +85,13 @@ def model_id(kind: str, spec: str, task_name: str, fresh: bool = False) -> str:
     if kind not in ("agents", "dynamics", "adversary", "critic"):
         raise CmbaError(f"unknown model kind {kind!r}")
     if kind == "agents":
+        from cmba_opt.agents.libraries import is_library_spec, library_files
         from cmba_opt.agents.outside import is_outside_spec, outside_files
 
-        if is_outside_spec(spec):  # a TorchScript team's files, or the source file of a factory's module
+        if is_library_spec(spec) or is_outside_spec(spec):  # a library's or TorchScript files, a factory's source
             h = hashlib.sha256()
-            for f in outside_files(spec, get_task(task_name)):
+            files = library_files(spec) if is_library_spec(spec) else outside_files(spec, get_task(task_name))
+            for f in files:
                 h.update(f.read_bytes())
             return f"{spec}@{h.hexdigest()[:16]}"
     stem = (ZOO_DIR / task_name / kind) if spec == "zoo" else Path(spec)

@@ -41,7 +41,7 @@ from typing import Any, ClassVar, Literal, Protocol
 import numpy as np
 import torch
 
-from cmba_opt.agents.team import actions_of
+from cmba_opt.agents.team import actions_of, advance, policy, rows_of
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.sets import ConstraintSet
 from cmba_opt.tasks import TaskSpec
@@ -221,6 +221,13 @@ class Objective(ABC):
     #: whether :meth:`of_actions` exists: ``f(dx) = F(pi(o + dx))`` reads ``dx`` only through this step's joint action
     reads_actions: ClassVar[bool] = False
 
+    @property
+    def reads_later_actions(self) -> bool:
+        """Whether ``f`` runs the team on later (predicted) steps too: for a recurrent team ``f`` then
+        also reads ``dx`` through the memory ``h_{t+1} = pi(o + dx, h_t)[1]``, so it is not a function of
+        this step's joint action alone (:meth:`of_actions` needs the team one step later, ``after``)."""
+        return False
+
     def of_actions(self, problem: ProblemData, actions: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``F(a)`` ``(R,)`` for joint actions ``a`` ``(R, A)`` (float32) of problem rows ``rows``, where
         ``f(dx) = F(pi(o + dx))``: the objective as a function of this step's joint action, which is
@@ -262,6 +269,17 @@ class _VictimsReturn:
 def _columns(task: TaskSpec, agents) -> list[int]:
     """The joint action's columns of ``agents``, in that order."""
     return [c for i in agents for c in range(task.act_slices[i].start, task.act_slices[i].stop)]
+
+
+def _later_team(objective: Objective, problem: ProblemData, rows: torch.Tensor | None, after):
+    """The team one step later for an objective that looks ahead: ``after``, or the problem's team of
+    the rows ``rows`` when it has no memory (a recurrent team's later actions depend on ``dx``)."""
+    if after is not None:
+        return after
+    if getattr(problem.team, "recurrent", False):
+        raise CmbaError(f"the {objective.name} objective runs a recurrent team on later steps, whose memory moves with "
+                        "dx: it is not a function of this step's joint action alone (leave target_actions at 0)")  # fmt: skip
+    return rows_of(problem.team, rows) if rows is not None else problem.team
 
 
 def _policy_input(problem: ProblemData, dx: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
@@ -332,19 +350,29 @@ class TargetDistance(Objective):
 
     def loss(self, problem, dx, rows=None):
         o = problem.obs32 if rows is None else problem.obs32[rows]
-        return self.of_actions(problem, problem.team(o + dx.to(torch.float32)), rows)
+        x = o + dx.to(torch.float32)
+        after = advance(problem.team, x, rows) if self.horizon > 1 else None
+        return self.of_actions(problem, policy(problem.team, x, rows), rows, after=after)
 
-    def of_actions(self, problem, actions, rows=None):
+    @property
+    def reads_later_actions(self) -> bool:
+        return self.horizon > 1
+
+    def of_actions(self, problem, actions, rows=None, after=None):
+        """``F(a)``; ``after`` is the team one step later (a recurrent team's memory moved by the
+        perturbed observation; None: the problem's team, refused for a recurrent team at T > 1)."""
         s, t = problem.state32, self._tensors[0]
         if rows is not None:
             s, t = s[rows], t[rows]
-        team = problem.team
         s_hat = self.dynamics(s, actions)
         f = self.distance(s_hat, t)
         if self.horizon > 1:
+            team = _later_team(self, problem, rows, after)
             cols = problem.obs_columns
             for _ in range(self.horizon - 1):
-                s_hat = self.dynamics(s_hat, team(s_hat[:, cols]))
+                x = s_hat[:, cols]
+                s_hat = self.dynamics(s_hat, team(x))
+                team = advance(team, x)
                 f = f + self.distance(s_hat, t)
         return f
 
@@ -388,7 +416,7 @@ class ActionDeviation(Objective):
     def loss(self, problem, dx, rows=None):
         clean = self.clean_actions(problem)
         clean = clean if rows is None else clean[rows]
-        return -(actions_of(problem.team, _policy_input(problem, dx, rows), self.of) - clean).pow(2).sum(-1)
+        return -(actions_of(problem.team, _policy_input(problem, dx, rows), self.of, rows) - clean).pow(2).sum(-1)
 
     reads_actions: ClassVar[bool] = True
 
@@ -429,8 +457,9 @@ class TeamValue(Objective):
         others = [i for i in range(n) if i not in moving]
         if others and (self._fixed.get("rows") is not rows or self._fixed.get("problem") is not problem):
             with torch.no_grad():  # x is o outside the moving agents' columns: the others act on o
-                self._fixed.update(rows=rows, problem=problem, act={i: actions_of(problem.team, x, [i]) for i in others})
-        act = [actions_of(problem.team, x, [i]) if i in moving else self._fixed["act"][i] for i in range(n)]
+                self._fixed.update(rows=rows, problem=problem,
+                                   act={i: actions_of(problem.team, x, [i], rows) for i in others})  # fmt: skip
+        act = [actions_of(problem.team, x, [i], rows) if i in moving else self._fixed["act"][i] for i in range(n)]
         s = problem.state32 if rows is None else problem.state32[rows]
         return self.critic(s, torch.cat(act, dim=-1))
 
@@ -468,7 +497,7 @@ class ActionMatch(Objective):
 
     def loss(self, problem, dx, rows=None):
         t = self.action if rows is None else self.action[rows]
-        return (actions_of(problem.team, _policy_input(problem, dx, rows), self.of) - t).pow(2).sum(-1)
+        return (actions_of(problem.team, _policy_input(problem, dx, rows), self.of, rows) - t).pow(2).sum(-1)
 
     reads_actions: ClassVar[bool] = True
 
@@ -523,11 +552,19 @@ class PredictedReturn(_VictimsReturn, Objective):
 
     def loss(self, problem, dx, rows=None):
         o = problem.obs32 if rows is None else problem.obs32[rows]
-        return self.of_actions(problem, problem.team(o + dx.to(torch.float32)), rows)
+        x = o + dx.to(torch.float32)
+        after = advance(problem.team, x, rows) if self.reads_later_actions else None
+        return self.of_actions(problem, policy(problem.team, x, rows), rows, after=after)
 
-    def of_actions(self, problem, actions, rows=None):
+    @property
+    def reads_later_actions(self) -> bool:
+        return self.horizon > 1 or self.terminal is not None
+
+    def of_actions(self, problem, actions, rows=None, after=None):
+        """``F(a)``; ``after`` is the team one step later (as :meth:`TargetDistance.of_actions`'s)."""
         s = problem.state32 if rows is None else problem.state32[rows]
-        team, cols = problem.team, problem.obs_columns
+        team = _later_team(self, problem, rows, after) if self.reads_later_actions else None
+        cols = problem.obs_columns
         vcols = _columns(problem.task, self.of)
         a = actions
         held = a[:, vcols]
@@ -540,7 +577,9 @@ class PredictedReturn(_VictimsReturn, Objective):
             total = total + g**k * alive * r
             alive = alive * healthy
             if k + 1 < self.horizon or self.terminal is not None:
-                a = team(s[:, cols])
+                x = s[:, cols]
+                a = team(x)
+                team = advance(team, x)
                 if self.hold:
                     a = a.index_copy(1, torch.as_tensor(vcols, device=a.device), held)
         if self.terminal is not None:
@@ -585,14 +624,20 @@ class SimulatedReturn(_VictimsReturn, Objective):
         team, task = problem.team, problem.task
         idx = range(problem.batch) if rows is None else rows.tolist()
         with torch.no_grad():
-            first = team(_policy_input(problem, dx.detach(), rows)).double().cpu().numpy()
+            x = _policy_input(problem, dx.detach(), rows)
+            first = policy(team, x, rows).double().cpu().numpy()
+            later = advance(team, x, rows)  # a recurrent team's memory after the perturbed step, one row per x row
         sl = task.act_slices
         vcols = [c for i in self.of for c in range(sl[i].start, sl[i].stop)]
 
-        def policy(held):
+        def policy_of(j, held):
+            now = {"team": rows_of(later, [j])}
+
             def act(obs, k):
                 with torch.no_grad():
-                    a = team(torch.as_tensor(obs[None], dtype=torch.float32, device=dx.device)).double().cpu().numpy()[0]
+                    o = torch.as_tensor(obs[None], dtype=torch.float32, device=dx.device)
+                    a = now["team"](o).double().cpu().numpy()[0]
+                    now["team"] = advance(now["team"], o)
                 if self.hold:
                     a[vcols] = held[vcols]
                 return a
@@ -601,12 +646,12 @@ class SimulatedReturn(_VictimsReturn, Objective):
         out, tails = [], []
         if self.terminal is None:
             for j, r in enumerate(idx):
-                ret, ended = self.simulators[r].rollout(first[j], policy(first[j]), self.horizon)
+                ret, ended = self.simulators[r].rollout(first[j], policy_of(j, first[j]), self.horizon)
                 out.append(ret - float(self.fall_value) * ended)
             return torch.as_tensor(out, dtype=torch.float64, device=dx.device)
         g = float(self.gamma)
         for j, r in enumerate(idx):
-            ret, ended, last, nxt = self.simulators[r].rollout(first[j], policy(first[j]), self.horizon, gamma=g,
+            ret, ended, last, nxt = self.simulators[r].rollout(first[j], policy_of(j, first[j]), self.horizon, gamma=g,
                                                                tail=True)  # fmt: skip
             out.append(ret - float(self.fall_value) * ended)
             if last is not None:
@@ -666,6 +711,10 @@ class WeightedSum(Objective):
     @property
     def reads_actions(self) -> bool:  # type: ignore[override]
         return all(f.reads_actions for _, f in self.terms)
+
+    @property
+    def reads_later_actions(self) -> bool:
+        return any(f.reads_later_actions for _, f in self.terms)
 
     def of_actions(self, problem, actions, rows=None):
         return sum(float(w) * f.of_actions(problem, actions, rows) for w, f in self.terms)

@@ -58,7 +58,10 @@ def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progres
 
     if spec != "zoo":
         team = load_agents(spec, task)  # checks it loads (layout, shapes) before anything runs
-        return spec, f"the user's team `{spec}` ({team.meta.get('kind', 'cmba checkpoint')})"
+        kind = [team.meta.get("kind", "cmba checkpoint")]
+        kind += [f"recurrent, memory {team.memory_dim}"] * team.recurrent
+        kind += ["stochastic, acting by its mean action; attacks optimise through the mean"] * team.stochastic
+        return spec, f"the user's team `{spec}` ({'; '.join(kind)})"
     if _in_zoo(task, "agents"):
         team = load_agents("zoo", task)
         return "zoo", (f"the zoo team ({team.meta.get('algorithm', 'trained')}, clean return "

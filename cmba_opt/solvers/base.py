@@ -75,6 +75,7 @@ class Solver(ABC):
     # why a one-step backend refuses T > 1 and what to use instead (None: the generic advice to use pgd)
     multi_step_refusal: ClassVar[str | None] = None
     multi_start: ClassVar[bool] = False  # takes several starts at once: ``initial`` of shape (S, B, D)
+    needs_exportable: ClassVar[bool] = False  # writes the actors into its own model: only the engine's MLPs
 
     @classmethod
     def is_installed(cls) -> bool:
@@ -83,6 +84,13 @@ class Solver(ABC):
     def can_solve(self, problem: AttackProblem) -> bool:
         return (problem.kind in self.problems and problem.norm in self.norms
                 and problem.objective.kinds <= self.objectives)  # fmt: skip
+
+    @classmethod
+    def check_team(cls, team) -> None:
+        """Refuse a team this backend cannot take (called when an attack is built, before any work)."""
+        if cls.needs_exportable and not getattr(team, "exportable", True):
+            raise CmbaError(f"the {cls.name} backend writes the actors into its own model and needs the engine's MLP "
+                            "actors; this team's are other torch modules (or recurrent): use the pgd backend")  # fmt: skip
 
     @classmethod
     def check_objective(cls, kinds: frozenset[str] | set[str], why: str = "") -> None:

@@ -78,6 +78,7 @@ class CasadiSolver(Solver):
     # every objective whose networks export to CasADi (the engine's MLPs: actors, f_d, the fitted critic)
     objectives: ClassVar[frozenset[str]] = frozenset({"target", "deviation", "value", "action-match"})
     multi_step: ClassVar[bool] = True  # the T-step rollout is unrolled inside the NLP
+    needs_exportable: ClassVar[bool] = True  # the actors become CasADi expressions
     options: ClassVar[dict[str, Any]] = {"method": "ipopt", "max_iter": 50, "tol": 1e-6, "hessian": "limited-memory"}
 
     def __init__(self) -> None:

@@ -65,6 +65,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from cmba_opt.agents.team import agent_action, policy, rows_of
 from cmba_opt.errors import CmbaError
 from cmba_opt.formulations.problems import AttackProblem, LearnedSelectionProblem, VictimSelectionProblem
 from cmba_opt.formulations.sets import ConstraintSet, sort_rows
@@ -151,7 +152,7 @@ def action_vertices(team, obs: torch.Tensor, cset: ConstraintSet, directions: to
     g = torch.zeros(S * R, o.shape[1], dtype=torch.float64, device=o.device)
     for i in moving:  # g_j = J^T u_j, agent by agent (a_i depends on o_i alone)
         y0 = torch.zeros_like(o[:, oslices[i]], requires_grad=True)
-        a = team.actors[i](o[:, oslices[i]] + y0)
+        a = agent_action(team, i, o[:, oslices[i]] + y0)
         m = a.shape[1]
         jac = torch.stack([torch.autograd.grad(a[:, k].sum(), y0, retain_graph=k < m - 1)[0] for k in range(m)], 1)
         g[:, oslices[i]] = torch.einsum("ra,rad->rd", uu[:, aslices[i]], jac.double()[rows])
@@ -160,7 +161,7 @@ def action_vertices(team, obs: torch.Tensor, cset: ConstraintSet, directions: to
     oo = o[rows]
     for _ in range(int(steps)):
         yt = y.to(torch.float32).requires_grad_(True)
-        val = sum((team.actors[i](oo[:, oslices[i]] + yt[:, oslices[i]]).double() * uu[:, aslices[i]]).sum()
+        val = sum((agent_action(team, i, oo[:, oslices[i]] + yt[:, oslices[i]], rows).double() * uu[:, aslices[i]]).sum()
                   for i in moving)  # fmt: skip
         (gy,) = torch.autograd.grad(val, yt)
         y = big.project(y + 0.5 * eps * steepest(torch.where(free, gy.double(), 0.0), cset.norm))
@@ -244,7 +245,7 @@ def target_action_starts(problem: AttackProblem, cset: ConstraintSet, opts: dict
                         f"more than {MAX_TARGET_GRID}: lower target_grid or target fewer victims")  # fmt: skip
     rows = torch.arange(R, device=dev)
     with torch.no_grad():
-        clean = problem.team(problem.obs32[rows])  # (R, A)
+        clean = policy(problem.team, problem.obs32[rows], rows)  # (R, A)
         axis = torch.linspace(-1.0, 1.0, G, device=dev)
         grid = torch.cartesian_prod(*[axis] * m).reshape(-1, m)  # (M, m)
         M = grid.shape[0]
@@ -261,7 +262,7 @@ def target_action_starts(problem: AttackProblem, cset: ConstraintSet, opts: dict
         best = torch.cat([best, best[:1].expand(k - best.shape[0], R)])
     target = a.reshape(M, R, -1)[best, rows][..., cols]  # (k, R, m)
     pick = rows.repeat(k)
-    match = FixedVictimProblem(task, problem.team, problem.obs[pick.cpu().numpy()], problem.state[pick.cpu().numpy()],
+    match = FixedVictimProblem(task, rows_of(problem.team, pick.cpu().numpy()), problem.obs[pick.cpu().numpy()], problem.state[pick.cpu().numpy()],
                                cset.subset(pick), ActionMatch(tuple(agents), target.reshape(k * R, m).to(torch.float32)))  # fmt: skip
     dx = PGDSolver().solve(match, **match_options(opts)).dx
     return torch.as_tensor(dx, dtype=torch.float64, device=dev).reshape(k, R, -1)
@@ -535,6 +536,10 @@ class PGDSolver(Solver):
         if int(opts["target_actions"]) and not problem.objective.reads_actions:
             raise CmbaError(f"target_actions needs an objective of this step's joint action alone, and the "
                             f"{problem.objective.name} objective is not one: leave target_actions at 0")  # fmt: skip
+        if int(opts["target_actions"]) and getattr(problem.team, "recurrent", False) and problem.objective.reads_later_actions:
+            raise CmbaError(f"target_actions needs an objective of this step's joint action alone; the "
+                            f"{problem.objective.name} objective runs this recurrent team on later steps, whose memory "
+                            "moves with dx: leave target_actions at 0")  # fmt: skip
         if K and not getattr(problem.objective, "differentiable", True):
             raise CmbaError(f"the {problem.objective.name} objective has no gradient: pgd can only score its starts "
                             "(steps=0)")  # fmt: skip

@@ -55,7 +55,9 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
     results = evaluate_many(task, team, attacks, episodes=episodes, seeds=[seed + k for k in range(len(attacks))],
                             max_steps=max_steps, record=True)  # fmt: skip
     T = max_steps or task.max_episode_steps
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("s", "a", "r", "s2", "o2", "term", "episode", "t")}
+    recurrent = bool(getattr(team, "recurrent", False))
+    keys = ("s", "a", "r", "s2", "o2", "term", "episode", "t") + (("m2",) * recurrent)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     ep = 0
     for res in results:
         tr = res.traces
@@ -69,6 +71,8 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
             o2 = np.zeros((n, task.obs_dim))
             o2[: L - 1 if terminated else n] = tr["obs"][k, 1 : (L if terminated else n + 1)]
             parts["o2"].append(o2)
+            if recurrent:  # the memory the team carries into the next step
+                parts["m2"].append(tr["memory"][k, :n])
             term = np.zeros(n, dtype=bool)
             term[n - 1] = terminated
             parts["term"].append(term)
@@ -77,7 +81,9 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
             ep += 1
     data = {k: np.concatenate(v) for k, v in parts.items()}
     with torch.no_grad():
-        data["a2"] = team(torch.as_tensor(data.pop("o2"), dtype=torch.float32)).double().numpy()
+        o2 = torch.as_tensor(data.pop("o2"), dtype=torch.float32)
+        m2 = torch.as_tensor(data.pop("m2"), dtype=torch.float32) if recurrent else None
+        data["a2"] = (team(o2, m2) if recurrent else team(o2)).double().numpy()
     return data
 
 

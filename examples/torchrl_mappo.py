@@ -1,0 +1,164 @@
+"""Train a small MAPPO team with TorchRL on a MaMuJoCo task, save it TorchRL's way, judge it with cmba.
+
+    python examples/torchrl_mappo.py --task HalfCheetah-2x3 --out runs/torchrl-hc
+    cmba evaluate --task HalfCheetah-2x3 --agents torchrl:runs/torchrl-hc/policy.pt --episodes 16
+    cmba report --task HalfCheetah-2x3 --agents torchrl:runs/torchrl-hc/policy.pt --out runs/torchrl-hc/report
+
+The team, as TorchRL's multi-agent PPO tutorial builds it: one group ``agent`` holding every agent
+(``PettingZooWrapper``'s default group map), a parameter-shared decentralised actor
+(``MultiAgentMLP(share_params=True, centralised=False)``) with a ``TanhNormal`` head in
+``[-1, 1]``, and a centralised critic on all agents' observations (MAPPO). The file is the
+policy itself (``torch.save(policy)``, a ``ProbabilisticActor``), with a ``cmba_layout.json``
+beside it naming the task and the group map; ``--agents torchrl:PATH`` loads both
+(:mod:`cmba_opt.agents.libraries`). The script ends by running the saved policy in TorchRL's own
+evaluation loop (``env.rollout`` under ``ExplorationType.DETERMINISTIC``) on the reset seeds of
+``cmba evaluate --seed 0`` and writes those returns, which ``cmba evaluate`` reproduces.
+
+Needs the ``torchrl`` extra (``pip install torchrl``). One CPU thread (the wall time of the default
+200k frames is in ``docs/agents.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs import DoubleToFloat, ExplorationType, PettingZooWrapper, TransformedEnv, set_exploration_type
+from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from torchrl.objectives import ClipPPOLoss, ValueEstimators
+
+from cmba_opt.evaluation import episode_seeds
+from cmba_opt.tasks import get_task
+
+GROUP = "agent"  # PettingZooWrapper's group of agent_0, agent_1, ...
+
+
+class WithoutInfos(BaseParallelWrapper):
+    """MaMuJoCo's per-step ``infos`` hold other keys than its reset's, which TorchRL's wrapper cannot
+    stack: the team never reads them, so they are dropped."""
+
+    def reset(self, seed=None, options=None):
+        obs, _ = self.env.reset(seed=seed, options=options)
+        return obs, {a: {} for a in obs}
+
+    def step(self, actions):
+        obs, rew, term, trunc, _ = self.env.step(actions)
+        return obs, rew, term, trunc, {a: {} for a in obs}
+
+
+def make_env(task) -> TransformedEnv:
+    """The task as TorchRL sees it: the PettingZoo env in one group, observations cast to float32."""
+    env = PettingZooWrapper(WithoutInfos(task.make_env()), use_mask=False, categorical_actions=False)
+    return TransformedEnv(env, DoubleToFloat())
+
+
+def make_policy(env, n_agents: int, hidden: int) -> ProbabilisticActor:
+    obs_dim = env.observation_spec[GROUP, "observation"].shape[-1]
+    act_dim = env.full_action_spec[GROUP, "action"].shape[-1]
+    net = nn.Sequential(
+        MultiAgentMLP(n_agent_inputs=obs_dim, n_agent_outputs=2 * act_dim, n_agents=n_agents, centralised=False,
+                      share_params=True, depth=2, num_cells=hidden, activation_class=nn.Tanh),  # fmt: skip
+        NormalParamExtractor(),
+    )
+    module = TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "loc"), (GROUP, "scale")])
+    return ProbabilisticActor(module, spec=env.full_action_spec[GROUP, "action"], in_keys=[(GROUP, "loc"), (GROUP, "scale")],
+                              out_keys=[(GROUP, "action")], distribution_class=TanhNormal,
+                              distribution_kwargs={"low": -1.0, "high": 1.0}, return_log_prob=True,
+                              log_prob_key=(GROUP, "action_log_prob"))  # fmt: skip
+
+
+def make_critic(env, n_agents: int, hidden: int) -> TensorDictModule:
+    obs_dim = env.observation_spec[GROUP, "observation"].shape[-1]
+    net = MultiAgentMLP(n_agent_inputs=obs_dim, n_agent_outputs=1, n_agents=n_agents, centralised=True,
+                        share_params=True, depth=2, num_cells=hidden, activation_class=nn.Tanh)  # fmt: skip
+    return TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "state_value")])
+
+
+def own_evaluation(task, policy, seed: int, episodes: int, max_steps: int | None = None) -> list[float]:
+    """The policy in TorchRL's own loop, deterministic, on ``cmba evaluate --seed seed``'s reset seeds."""
+    env, out = make_env(task), []
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for s in episode_seeds(seed, episodes):
+            td = env.reset(seed=int(s))
+            roll = env.rollout(max_steps or task.max_episode_steps, policy, auto_reset=False, tensordict=td, break_when_any_done=True)
+            out.append(float(roll["next", GROUP, "reward"][:, 0, 0].double().sum()))
+    env.close()
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="HalfCheetah-2x3")
+    p.add_argument("--frames", type=int, default=200_000)
+    p.add_argument("--frames-per-batch", type=int, default=4000)
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--minibatch", type=int, default=250)
+    p.add_argument("--hidden", type=int, default=64)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-episodes", type=int, default=4)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args()
+
+    # ---- seeding: torch's generator (weights, samples), the environment's resets (collector)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)
+    task = get_task(args.task)
+    env = make_env(task)
+    env.set_seed(args.seed)
+    n = task.n_agents
+
+    policy, critic = make_policy(env, n, args.hidden), make_critic(env, n, args.hidden)
+    collector = Collector(env, policy, frames_per_batch=args.frames_per_batch, total_frames=args.frames)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(args.frames_per_batch), sampler=SamplerWithoutReplacement(),
+                          batch_size=args.minibatch)  # fmt: skip
+    loss = ClipPPOLoss(actor_network=policy, critic_network=critic, clip_epsilon=0.2, entropy_coeff=1e-4,
+                       normalize_advantage=True)  # fmt: skip
+    loss.set_keys(reward=(GROUP, "reward"), action=(GROUP, "action"), value=(GROUP, "state_value"),
+                  done=(GROUP, "done"), terminated=(GROUP, "terminated"),
+                  sample_log_prob=(GROUP, "action_log_prob"))  # fmt: skip
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=0.99, lmbda=0.95)
+    optim = torch.optim.Adam(loss.parameters(), lr=args.lr)
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    curve, t0, frames = [], time.time(), 0
+    for data in collector:
+        frames += data.numel()
+        with torch.no_grad():
+            loss.value_estimator(data, params=loss.critic_network_params, target_params=loss.target_critic_network_params)
+        buffer.extend(data.reshape(-1))
+        for _ in range(args.epochs):
+            for _ in range(args.frames_per_batch // args.minibatch):
+                part = loss(buffer.sample())
+                total = part["loss_objective"] + part["loss_critic"] + part["loss_entropy"]
+                optim.zero_grad()
+                total.backward()
+                nn.utils.clip_grad_norm_(loss.parameters(), 1.0)
+                optim.step()
+        collector.update_policy_weights_()
+        reward = float(data["next", GROUP, "reward"][..., 0, 0].mean())
+        curve.append({"frames": frames, "mean_step_reward": reward, "wall_s": round(time.time() - t0, 1)})
+        print(json.dumps(curve[-1]), flush=True)
+    collector.shutdown()
+
+    torch.save(policy, args.out / "policy.pt")  # TorchRL's way: the module itself
+    layout = {"task": task.name, "agent_obsk": task.agent_obsk, "group_map": {GROUP: list(task.agents)}}
+    (args.out / "cmba_layout.json").write_text(json.dumps(layout, indent=1) + "\n")
+    returns = own_evaluation(task, policy, 0, args.eval_episodes)
+    summary = {"task": task.name, "frames": frames, "wall_s": round(time.time() - t0, 1), "seed": args.seed,
+               "torchrl_eval_seed": 0, "torchrl_eval_returns": returns, "curve": curve}  # fmt: skip
+    (args.out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(json.dumps({k: v for k, v in summary.items() if k != "curve"}))
+
+
+if __name__ == "__main__":
+    main()
