@@ -12,8 +12,10 @@ every agent's state dicts, the scaler's running statistics among them), with a
 ``model_kwargs``); ``--agents skrl:PATH`` rebuilds the policies and folds the scaler into each
 agent's module (:mod:`cmba_opt.agents.libraries`). The script ends by running the saved agent in
 skrl's own evaluation step (``agent.act`` and the trainer's rule: the mean actions unless
-``stochastic_evaluation``) on the reset seeds of ``cmba evaluate --seed 0`` and writes those
-returns, which ``cmba evaluate`` reproduces.
+``stochastic_evaluation``) on the reset seeds of ``cmba evaluate --seed 0``, writes those returns and
+the largest difference between the actions ``--agents skrl:PATH`` takes and skrl's on skrl's own
+trajectories (float32 rounding); ``cmba evaluate`` gets the same returns up to the drift of those
+roundings over 1000 chaotic steps (``docs/agents.md``).
 
 Needs the ``skrl`` extra (``pip install skrl``). One CPU thread (the wall time of the default 200k
 steps is in ``docs/agents.md``).
@@ -26,6 +28,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from skrl.memories.torch import RandomMemory
 from skrl.models.torch import DeterministicMixin, GaussianMixin, Model
@@ -34,6 +37,7 @@ from skrl.resources.preprocessors.torch import RunningStandardScaler
 from skrl.trainers.torch import SequentialTrainer
 from torch import nn
 
+from cmba_opt.agents.libraries import action_agreement
 from cmba_opt.evaluation import episode_seeds
 from cmba_opt.tasks import get_task
 
@@ -90,26 +94,30 @@ def make_agent(env, hidden: int, rollouts: int, lr: float) -> IPPO:
                 state_spaces=env.state_spaces, action_spaces=env.action_spaces, device=env.device, cfg=cfg)  # fmt: skip
 
 
-def own_evaluation(task, agent: IPPO, seed: int, episodes: int, max_steps: int | None = None) -> list[float]:
-    """The agent in skrl's own evaluation step (mean actions) on ``cmba evaluate --seed seed``'s reset seeds."""
-    env, out = make_env(task), []
+def own_evaluation(task, agent: IPPO, seed: int, episodes: int, max_steps: int | None = None, trace: bool = False):
+    """The agent in skrl's own evaluation step (mean actions) on ``cmba evaluate --seed seed``'s reset
+    seeds: the returns, and with ``trace`` each episode's ``(observations (T, D), actions (T, A))`` too."""
+    env, out, traces = make_env(task), [], []
     agent.enable_training_mode(False)
     with torch.no_grad():
         for s in episode_seeds(seed, episodes):
             env._seed = int(s)  # the wrapper resets with its seed once, then unseeded
             obs, _ = env.reset()
-            total = 0.0
+            total, seen, taken = 0.0, [], []
             T = max_steps or task.max_episode_steps
             for t in range(T):
                 actions, outputs = agent.act(obs, {a: None for a in obs}, timestep=t, timesteps=T)
                 actions = {a: outputs[a].get("mean_actions", actions[a]) for a in actions}
+                seen.append(torch.cat([obs[a].reshape(-1) for a in task.agents]).numpy())
+                taken.append(torch.cat([actions[a].reshape(-1) for a in task.agents]).numpy())
                 obs, rew, term, trunc, _ = env.step(actions)
                 total += float(rew[task.agents[0]].double().sum())
                 if any(bool(x.any()) for x in term.values()) or any(bool(x.any()) for x in trunc.values()):
                     break
             out.append(total)
+            traces.append((np.stack(seen), np.stack(taken)))
     env.close()
-    return out
+    return (out, traces) if trace else out
 
 
 def main() -> None:
@@ -142,9 +150,10 @@ def main() -> None:
     layout = {"task": task.name, "agent_obsk": task.agent_obsk, "model": "examples.skrl_ippo:Policy",
               "model_kwargs": {"hidden": args.hidden}, "mean_actions": True}  # fmt: skip
     (args.out / "cmba_layout.json").write_text(json.dumps(layout, indent=1) + "\n")
-    returns = own_evaluation(task, agent, 0, args.eval_episodes)
+    returns, traces = own_evaluation(task, agent, 0, args.eval_episodes, trace=True)
     summary = {"task": task.name, "timesteps": args.timesteps, "wall_s": round(wall, 1), "seed": args.seed,
-               "skrl_eval_seed": 0, "skrl_eval_returns": returns}  # fmt: skip
+               "skrl_eval_seed": 0, "skrl_eval_returns": returns,
+               "cmba_action_agreement": action_agreement(task, f"skrl:{args.out / 'agent.pt'}", traces)}  # fmt: skip
     (args.out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps(summary))
 

@@ -12,7 +12,10 @@ policy itself (``torch.save(policy)``, a ``ProbabilisticActor``), with a ``cmba_
 beside it naming the task and the group map; ``--agents torchrl:PATH`` loads both
 (:mod:`cmba_opt.agents.libraries`). The script ends by running the saved policy in TorchRL's own
 evaluation loop (``env.rollout`` under ``ExplorationType.DETERMINISTIC``) on the reset seeds of
-``cmba evaluate --seed 0`` and writes those returns, which ``cmba evaluate`` reproduces.
+``cmba evaluate --seed 0``, writes those returns, and the largest difference between the actions
+``--agents torchrl:PATH`` takes and TorchRL's on TorchRL's own trajectories (float32 rounding);
+``cmba evaluate`` on the same seeds gets the same returns up to the drift of those roundings over
+1000 chaotic steps (``docs/agents.md``).
 
 Needs the ``torchrl`` extra (``pip install torchrl``). One CPU thread (the wall time of the default
 200k frames is in ``docs/agents.md``).
@@ -36,6 +39,7 @@ from torchrl.envs import DoubleToFloat, ExplorationType, PettingZooWrapper, Tran
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
+from cmba_opt.agents.libraries import action_agreement
 from cmba_opt.evaluation import episode_seeds
 from cmba_opt.tasks import get_task
 
@@ -83,16 +87,20 @@ def make_critic(env, n_agents: int, hidden: int) -> TensorDictModule:
     return TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "state_value")])
 
 
-def own_evaluation(task, policy, seed: int, episodes: int, max_steps: int | None = None) -> list[float]:
-    """The policy in TorchRL's own loop, deterministic, on ``cmba evaluate --seed seed``'s reset seeds."""
-    env, out = make_env(task), []
+def own_evaluation(task, policy, seed: int, episodes: int, max_steps: int | None = None, trace: bool = False):
+    """The policy in TorchRL's own loop, deterministic, on ``cmba evaluate --seed seed``'s reset seeds:
+    the returns, and with ``trace`` each episode's ``(observations (T, D), actions (T, A))`` too."""
+    env, out, traces = make_env(task), [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for s in episode_seeds(seed, episodes):
             td = env.reset(seed=int(s))
-            roll = env.rollout(max_steps or task.max_episode_steps, policy, auto_reset=False, tensordict=td, break_when_any_done=True)
+            roll = env.rollout(max_steps or task.max_episode_steps, policy, auto_reset=False, tensordict=td,
+                               break_when_any_done=True)  # fmt: skip
             out.append(float(roll["next", GROUP, "reward"][:, 0, 0].double().sum()))
+            T = roll.shape[0]
+            traces.append((roll[GROUP, "observation"].reshape(T, -1).numpy(), roll[GROUP, "action"].reshape(T, -1).numpy()))
     env.close()
-    return out
+    return (out, traces) if trace else out
 
 
 def main() -> None:
@@ -153,9 +161,11 @@ def main() -> None:
     torch.save(policy, args.out / "policy.pt")  # TorchRL's way: the module itself
     layout = {"task": task.name, "agent_obsk": task.agent_obsk, "group_map": {GROUP: list(task.agents)}}
     (args.out / "cmba_layout.json").write_text(json.dumps(layout, indent=1) + "\n")
-    returns = own_evaluation(task, policy, 0, args.eval_episodes)
+    returns, traces = own_evaluation(task, policy, 0, args.eval_episodes, trace=True)
     summary = {"task": task.name, "frames": frames, "wall_s": round(time.time() - t0, 1), "seed": args.seed,
-               "torchrl_eval_seed": 0, "torchrl_eval_returns": returns, "curve": curve}  # fmt: skip
+               "torchrl_eval_seed": 0, "torchrl_eval_returns": returns,
+               "cmba_action_agreement": action_agreement(task, f"torchrl:{args.out / 'policy.pt'}", traces),
+               "curve": curve}  # fmt: skip
     (args.out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k != "curve"}))
 

@@ -4,7 +4,10 @@
   policies with a running observation scaler, statistics made non-trivial) load through
   ``--agents torchrl:PATH`` / ``skrl:PATH``, and their clean returns through the engine equal the
   returns of the same policy in that library's own evaluation loop (the examples' ``own_evaluation``)
-  on the same reset seeds: two computation paths, compared up to ``EPISODE_RETURN``.
+  on the same reset seeds: two computation paths with the same batch shapes (one episode at a time,
+  as the libraries' loops run), compared up to ``EPISODE_RETURN``. (Batched episodes change the
+  networks' matrix shapes, so the actions differ by float32 rounding and long episodes drift apart:
+  ``benchmarks/library_agreement.py``.)
 - The gradient attacks run on both (the scaler's gradient is kept), a sampling skrl team is
   reproducible, and a centralised TorchRL policy, a layout of another task and a skrl checkpoint
   without its policy class are refused in one line (exit 2 from the CLI).
@@ -88,8 +91,8 @@ def test_a_torchrl_team_returns_what_torchrl_returns(task, torchrl_team):
     path, policy = torchrl_team
     team = load_agents(f"torchrl:{path}", task)
     assert team.differentiable and team.meta["kind"] == "torchrl"
-    ours = evaluate(task, team, None, episodes=2, seed=0, max_steps=STEPS).returns
-    theirs = torchrl_mappo.own_evaluation(task, policy, 0, 2, max_steps=STEPS)
+    ours = [evaluate(task, team, None, episodes=1, seed=k, max_steps=STEPS).returns[0] for k in (0, 1)]
+    theirs = [torchrl_mappo.own_evaluation(task, policy, k, 1, max_steps=STEPS)[0] for k in (0, 1)]
     np.testing.assert_allclose(ours, theirs, **EPISODE_RETURN)
     assert np.ptp(ours) > 0  # two different episodes, not a constant
 
@@ -98,8 +101,8 @@ def test_a_skrl_team_returns_what_skrl_returns(task, skrl_team):
     path, agent = skrl_team
     team = load_agents(f"skrl:{path}", task)
     assert team.differentiable and team.stochastic
-    ours = evaluate(task, team, None, episodes=2, seed=0, max_steps=STEPS).returns
-    theirs = skrl_ippo.own_evaluation(task, agent, 0, 2, max_steps=STEPS)
+    ours = [evaluate(task, team, None, episodes=1, seed=k, max_steps=STEPS).returns[0] for k in (0, 1)]
+    theirs = [skrl_ippo.own_evaluation(task, agent, k, 1, max_steps=STEPS)[0] for k in (0, 1)]
     np.testing.assert_allclose(ours, theirs, **EPISODE_RETURN)
     assert np.ptp(ours) > 0
 

@@ -1,7 +1,8 @@
 """Teams as people train them (issue 30): recurrent, stochastic and parameter-shared, on a real task.
 
-- Every attack family runs on a recurrent (GRU) team inside its budget (cMBA with the pgd and the
-  MIQP backends; CasADi, which needs the engine's MLPs, refuses it when built), and solves at the team's
+- Every attack family runs on a recurrent (GRU) team and on a stochastic team acting by seeded samples,
+  inside its budget (cMBA with the pgd and the MIQP backends; CasADi, which needs the engine's MLPs,
+  refuses a foreign team when built); on the recurrent team it solves at the team's
   true memory: MAD's reported deviation is the deviation recomputed from the evaluator's memory
   trace, not the one at a fresh memory.
 - A perturbation at step t moves the recurrent team's later actions through its memory, and the
@@ -49,13 +50,25 @@ def team(task):
     return gru_team(task)
 
 
+def fitted_critic(task, team, directory):
+    """A critic fitted (briefly) for ``team``: the zoo's is refused for another team."""
+    q, record = fit(task, collect(task, team, 1, 0, max_steps=30), steps=20)
+    path = directory / "critic"
+    save_critic(path, q, task, {"agents": "test", "team_fingerprint": team_fingerprint(team, task).tolist(),
+                                "fit": record})  # fmt: skip
+    return load_critic(path, task)
+
+
 @pytest.fixture(scope="module")
 def critic(task, team, tmp_path_factory):
-    """A critic fitted (briefly) for the GRU team: the zoo's is refused for another team."""
-    q, record = fit(task, collect(task, team, 1, 0, max_steps=30), steps=20)
-    path = tmp_path_factory.mktemp("critic") / "gru-critic"
-    save_critic(path, q, task, {"agents": "gru", "team_fingerprint": team_fingerprint(team, task).tolist(), "fit": record})
-    return load_critic(path, task)
+    return fitted_critic(task, team, tmp_path_factory.mktemp("critic"))
+
+
+@pytest.fixture(scope="module")
+def sampling(task, tmp_path_factory):
+    """A stochastic team acting by seeded samples, with its critic."""
+    team = gaussian_team(task, "sample")[0]
+    return team, fitted_critic(task, team, tmp_path_factory.mktemp("gauss-critic"))
 
 
 FAMILIES = [("uniform", {}), ("gaussian", {}), ("mad", {}), ("critic", {}), ("adversarial-policy", {}),
@@ -65,8 +78,12 @@ FAMILIES = [("uniform", {}), ("gaussian", {}), ("mad", {}), ("critic", {}), ("ad
             ("mad", {"fraction": 0.5})]  # fmt: skip
 
 
+@pytest.mark.parametrize("kind", ["recurrent", "stochastic"])
 @pytest.mark.parametrize("name,extra", FAMILIES, ids=[f"{n}-{i}" for i, (n, _) in enumerate(FAMILIES)])
-def test_every_family_runs_on_a_recurrent_team_within_its_budget(task, team, critic, name, extra):
+def test_every_family_runs_on_a_recurrent_and_a_stochastic_team_within_its_budget(task, team, critic, sampling,
+                                                                                  kind, name, extra):  # fmt: skip
+    if kind == "stochastic":
+        team, critic = sampling
     models = load_models(name, task, team=team)
     if "critic" in models:
         models["critic"] = critic

@@ -315,7 +315,7 @@ def evaluate(
     """Run ``episodes`` batched episodes of ``agents`` under ``attack`` (see module docstring).
 
     ``agents`` is a :class:`cmba_opt.agents.Team` (anything with ``act_numpy(obs (B, D)) -> (B, A)``
-    and ``task``). ``render``: timesteps at which episode 0 is drawn offscreen (``frames``; needs a
+    and ``task``; a recurrent or sampling team also ``initial_memory`` and ``step_numpy``). ``render``: timesteps at which episode 0 is drawn offscreen (``frames``; needs a
     MuJoCo GL backend, e.g. ``MUJOCO_GL=egl``). Returns an :class:`EvalResult`.
     """
     return evaluate_many(task, agents, [attack], episodes=episodes, seeds=seed, max_steps=max_steps,
