@@ -78,7 +78,7 @@ def main() -> None:
         batched = evaluate(task, team, None, episodes=args.episodes, seed=0).returns
         rows.append({"team": kind, "steps": task.max_episode_steps, "library": theirs, "cmba": ours,
                      "max_rel_diff": float(np.max(np.abs(np.asarray(theirs) - ours) / np.abs(theirs))),
-                     "action_agreement": action_agreement(task, spec, traces),
+                     "action_agreement": action_agreement(team, traces),
                      "batched_library": batched_theirs, "batched_cmba": [float(x) for x in batched],
                      "batched_max_abs_diff": float(np.max(np.abs(np.asarray(batched_theirs) - batched)))})  # fmt: skip
         print(json.dumps(rows[-1]), flush=True)

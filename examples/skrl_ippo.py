@@ -37,6 +37,7 @@ from skrl.resources.preprocessors.torch import RunningStandardScaler
 from skrl.trainers.torch import SequentialTrainer
 from torch import nn
 
+from cmba_opt.agents import load_agents
 from cmba_opt.agents.libraries import action_agreement
 from cmba_opt.evaluation import episode_seeds
 from cmba_opt.tasks import get_task
@@ -153,7 +154,7 @@ def main() -> None:
     returns, traces = own_evaluation(task, agent, 0, args.eval_episodes, trace=True)
     summary = {"task": task.name, "timesteps": args.timesteps, "wall_s": round(wall, 1), "seed": args.seed,
                "skrl_eval_seed": 0, "skrl_eval_returns": returns,
-               "cmba_action_agreement": action_agreement(task, f"skrl:{args.out / 'agent.pt'}", traces)}  # fmt: skip
+               "cmba_action_agreement": action_agreement(load_agents(f"skrl:{args.out / 'agent.pt'}", task), traces)}  # fmt: skip
     (args.out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps(summary))
 

@@ -39,6 +39,7 @@ from torchrl.envs import DoubleToFloat, ExplorationType, PettingZooWrapper, Tran
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
+from cmba_opt.agents import load_agents
 from cmba_opt.agents.libraries import action_agreement
 from cmba_opt.evaluation import episode_seeds
 from cmba_opt.tasks import get_task
@@ -164,7 +165,7 @@ def main() -> None:
     returns, traces = own_evaluation(task, policy, 0, args.eval_episodes, trace=True)
     summary = {"task": task.name, "frames": frames, "wall_s": round(time.time() - t0, 1), "seed": args.seed,
                "torchrl_eval_seed": 0, "torchrl_eval_returns": returns,
-               "cmba_action_agreement": action_agreement(task, f"torchrl:{args.out / 'policy.pt'}", traces),
+               "cmba_action_agreement": action_agreement(load_agents(f"torchrl:{args.out / 'policy.pt'}", task), traces),
                "curve": curve}  # fmt: skip
     (args.out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k != "curve"}))

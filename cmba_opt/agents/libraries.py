@@ -109,16 +109,13 @@ def load_torchrl(path: str, task: TaskSpec) -> Team:
     return Team(task, actors, meta={"kind": "torchrl", "source": str(p), "group_map": group_map})
 
 
-def action_agreement(task: TaskSpec, spec: str, traces) -> float:
-    """``max |a_cmba(o) - a_lib(o)|`` of the team ``--agents spec`` over a library's own evaluation
+def action_agreement(team: Team, traces) -> float:
+    """``max |a_cmba(o) - a_lib(o)|`` of a loaded library ``team`` over the library's own evaluation
     trajectories ``traces`` = ``[(observations (T, D), actions (T, A)), ...]``: the same policy differs
     by float32 rounding only (the batch shapes differ); returns over long episodes drift apart from
     such roundings, as any two float paths through a chaotic simulation do."""
     import numpy as np
 
-    from cmba_opt.agents import load_agents
-
-    team = load_agents(spec, task)
     return float(max(np.abs(team.act_numpy(np.asarray(o, np.float32)) - a).max() for o, a in traces))
 
 
