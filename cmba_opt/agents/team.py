@@ -120,16 +120,18 @@ class Team(nn.Module):
     def step(self, obs: torch.Tensor, memory: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """One step ``(a, h') = pi(o, h)`` for ``obs`` ``(B, D)`` and ``memory`` ``(B, sum h_i)``
         (see module docstring); a feed-forward team returns its memory unchanged (width 0)."""
-        acts, mems = [], []
         memory = self._check_memory(obs, memory)
-        for actor, sl, h, hs in zip(self.actors, self.task.obs_slices, self.memory_dims, self.memory_slices):
-            if h:
-                a, m = actor(obs[..., sl], memory[..., hs])
-                acts.append(a)
-                mems.append(m)
-            else:
-                acts.append(actor(obs[..., sl]))
-        return torch.cat(acts, dim=-1), (torch.cat(mems, dim=-1) if mems else memory)
+        steps = [self.agent_step(i, obs[..., sl], memory) for i, sl in enumerate(self.task.obs_slices)]
+        mems = [m for i, (_, m) in enumerate(steps) if self.memory_dims[i]]
+        return torch.cat([a for a, _ in steps], dim=-1), (torch.cat(mems, dim=-1) if mems else memory)
+
+    def agent_step(self, i: int, obs_i: torch.Tensor, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Agent ``i``'s ``(a_i, h_i')`` on its own observation columns ``obs_i`` and the team's
+        ``memory`` rows (``h_i' = None`` for a feed-forward actor): the one place an actor is called."""
+        actor, h = self.actors[i], self.memory_dims[i]
+        if not h:
+            return actor(obs_i), None
+        return actor(obs_i, memory[..., self.memory_slices[i]])
 
     def forward(self, obs: torch.Tensor, memory: torch.Tensor | None = None) -> torch.Tensor:
         """Joint action ``a = (pi_1(o_1), ..., pi_n(o_n))`` for a batch ``obs`` of shape ``(B, D)``
@@ -145,12 +147,7 @@ class Team(nn.Module):
         if not self.recurrent:
             return torch.cat([self.actors[i](obs[..., sl[i]]) for i in agents], dim=-1)
         memory = self._check_memory(obs, memory)
-        out = []
-        for i in agents:
-            a = self.actors[i]
-            out.append(a(obs[..., sl[i]], memory[..., self.memory_slices[i]])[0] if self.memory_dims[i]
-                       else a(obs[..., sl[i]]))  # fmt: skip
-        return torch.cat(out, dim=-1)
+        return torch.cat([self.agent_step(i, obs[..., sl[i]], memory)[0] for i in agents], dim=-1)
 
     def _check_memory(self, obs: torch.Tensor, memory: torch.Tensor | None) -> torch.Tensor:
         if memory is None:
@@ -179,14 +176,12 @@ class Team(nn.Module):
         ``sample(o_i, z_i)``, the others' deterministic action (``noise`` unread there)."""
         memory = self._check_memory(obs, memory)
         out = []
-        for actor, asl, osl, h, hs in zip(self.actors, self.task.act_slices, self.task.obs_slices, self.memory_dims,
-                                          self.memory_slices):  # fmt: skip
-            mem = (memory[..., hs],) if h else ()
+        for i, (actor, asl, osl) in enumerate(zip(self.actors, self.task.act_slices, self.task.obs_slices)):
             if is_stochastic(actor):
+                mem = (memory[..., self.memory_slices[i]],) if self.memory_dims[i] else ()
                 out.append(actor.sample(obs[..., osl], noise[..., asl], *mem))
             else:
-                a = actor(obs[..., osl], *mem)
-                out.append(a[0] if h else a)
+                out.append(self.agent_step(i, obs[..., osl], memory)[0])
         return torch.cat(out, dim=-1)
 
     @torch.no_grad()
@@ -201,8 +196,6 @@ class Team(nn.Module):
         :meth:`sample`'s."""
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         m = None if memory is None else torch.as_tensor(memory, dtype=torch.float32, device=self.device)
-        if m is None and self.recurrent:
-            self._check_memory(o, None)
         a, m2 = self.step(o, m)
         if self.mode == "sample" and self.stochastic:
             if noise is None:
@@ -314,11 +307,7 @@ def agent_action(team, i: int, obs_i: torch.Tensor, rows: torch.Tensor | None = 
     """``pi_i(o_i)`` of agent ``i`` on its own observation columns ``obs_i`` ``(R, d_i)``; a
     :class:`BoundTeam` reads agent ``i``'s memory of the rows ``rows``."""
     if isinstance(team, BoundTeam):
-        actor, h = team.team.actors[i], team.team.memory_dims[i]
-        if not h:
-            return actor(obs_i)
-        mem = team.memory if rows is None else team.memory[rows]
-        return actor(obs_i, mem[:, team.team.memory_slices[i]])[0]
+        return team.team.agent_step(i, obs_i, team.memory if rows is None else team.memory[rows])[0]
     return team.actors[i](obs_i)
 
 
