@@ -8,7 +8,12 @@
   as the libraries' loops run), compared up to ``EPISODE_RETURN``. (Batched episodes change the
   networks' matrix shapes, so the actions differ by float32 rounding and long episodes drift apart:
   ``benchmarks/library_agreement.py``.)
-- The gradient attacks run on both (the scaler's gradient is kept), a sampling skrl team is
+- A recurrent TorchRL policy (TorchRL's ``GRUModule`` shared by the group's agents, as
+  ``examples/torchrl_mappo.py --actor gru`` trains it, behind its observation normaliser) loads as
+  a recurrent team whose memory is
+  the GRU's state and the episode-start flag; its returns equal TorchRL's own loop's, and a
+  different observation at step 0 changes its action at step 1 through that memory.
+- The gradient attacks run on all three (the scaler's gradient is kept), a sampling skrl team is
   reproducible, and a centralised TorchRL policy, a layout of another task and a skrl checkpoint
   without its policy class are refused in one line (exit 2 from the CLI).
 """
@@ -59,11 +64,24 @@ def torchrl_team(task, tmp_path_factory):
     env = torchrl_mappo.make_env(task)
     policy = torchrl_mappo.make_policy(env, task.n_agents, 32)
     env.close()
-    out = tmp_path_factory.mktemp("torchrl")
+    return _save_torchrl(task, policy, tmp_path_factory.mktemp("torchrl")), policy
+
+
+def _save_torchrl(task, policy, out: Path) -> Path:
     torch.save(policy, out / "policy.pt")
     (out / "cmba_layout.json").write_text(json.dumps({"task": task.name, "agent_obsk": task.agent_obsk,
                                                       "group_map": {"agent": list(task.agents)}}))  # fmt: skip
-    return out / "policy.pt", policy
+    return out / "policy.pt"
+
+
+@pytest.fixture(scope="module")
+def torchrl_modules_team(task, tmp_path_factory):
+    torch.manual_seed(4)
+    env = torchrl_mappo.make_env(task, memory=16)
+    norm = torchrl_mappo.observation_stats(env, 200)  # the normaliser inside the policy, as the example trains it
+    policy = torchrl_mappo.make_policy(env, task.n_agents, 32, memory=16, norm=norm)
+    env.close()
+    return _save_torchrl(task, policy, tmp_path_factory.mktemp("torchrl_modules")), policy
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +115,33 @@ def test_a_torchrl_team_returns_what_torchrl_returns(task, torchrl_team):
     assert np.ptp(ours) > 0  # two different episodes, not a constant
 
 
+def test_a_recurrent_torchrl_team_returns_what_torchrl_returns(task, torchrl_modules_team):
+    path, policy = torchrl_modules_team
+    team = load_agents(f"torchrl:{path}", task)
+    assert team.recurrent and team.memory_dims == (17, 17)  # [is_init, 16 GRU units] per agent
+    assert team.differentiable
+    ours = [evaluate(task, team, None, episodes=1, seed=k, max_steps=STEPS).returns[0] for k in (0, 1)]
+    theirs = [torchrl_mappo.own_evaluation(task, policy, k, 1, max_steps=STEPS)[0] for k in (0, 1)]
+    np.testing.assert_allclose(ours, theirs, **EPISODE_RETURN)
+    assert np.ptp(ours) > 0
+
+
+def test_a_recurrent_torchrl_team_remembers(task, torchrl_modules_team):
+    """The GRU state the team carries is what makes step 1's action: a different observation at step 0
+    (the same at step 1) moves it; the episode-start flag is set at step 0 and cleared after."""
+    team = load_agents(f"torchrl:{torchrl_modules_team[0]}", task)
+    g = torch.Generator().manual_seed(0)
+    o0, o1 = torch.randn(1, task.obs_dim, generator=g), torch.randn(1, task.obs_dim, generator=g)
+    h0 = team.initial_memory(1)
+    assert h0[0, 0] == 1.0 and h0[0, 17] == 1.0 and h0[:, 1:17].abs().max() == 0
+    with torch.no_grad():
+        _, h1 = team.step(o0, h0)
+        _, h1_other = team.step(o0 + 0.5, h0)
+        a1, a1_other = team.step(o1, h1)[0], team.step(o1, h1_other)[0]
+    assert h1[0, 0] == 0.0 and h1[:, 1:17].abs().max() > 0
+    assert (a1 - a1_other).abs().max() > 1e-4
+
+
 def test_a_skrl_team_returns_what_skrl_returns(task, skrl_team):
     path, agent = skrl_team
     team = load_agents(f"skrl:{path}", task)
@@ -107,10 +152,10 @@ def test_a_skrl_team_returns_what_skrl_returns(task, skrl_team):
     assert np.ptp(ours) > 0
 
 
-@pytest.mark.parametrize("kind", ["torchrl", "skrl"])
-def test_gradient_attacks_run_on_library_teams(task, torchrl_team, skrl_team, kind):
-    path = (torchrl_team if kind == "torchrl" else skrl_team)[0]
-    team = load_agents(f"{kind}:{path}", task)
+@pytest.mark.parametrize("kind", ["torchrl", "torchrl-gru", "skrl"])
+def test_gradient_attacks_run_on_library_teams(task, torchrl_team, torchrl_modules_team, skrl_team, kind):
+    path = {"torchrl": torchrl_team, "torchrl-gru": torchrl_modules_team, "skrl": skrl_team}[kind][0]
+    team = load_agents(f"{kind.split('-')[0]}:{path}", task)
     clean = evaluate(task, team, None, episodes=1, seed=0, max_steps=20, record=True)
     res = evaluate(task, team, make_attack("mad", task, team=team, eps=0.1, victims=(0,)), episodes=1, seed=0,
                    max_steps=20, record=True)  # fmt: skip
@@ -131,6 +176,7 @@ def test_a_sampling_skrl_team_is_reproducible(task, skrl_team):
 
 def test_library_teams_refused_in_one_line(task, torchrl_team, skrl_team, tmp_path, capsys):
     from tensordict.nn import TensorDictModule
+    from torch import nn
     from torchrl.modules import MultiAgentMLP
 
     net = MultiAgentMLP(n_agent_inputs=12, n_agent_outputs=3, n_agents=2, centralised=True, share_params=True, depth=1,
@@ -139,6 +185,11 @@ def test_library_teams_refused_in_one_line(task, torchrl_team, skrl_team, tmp_pa
     torch.save(central, tmp_path / "central.pt")
     with pytest.raises(CmbaError, match="centralised"):
         load_agents(f"torchrl:{tmp_path / 'central.pt'}", task)
+    stranger = TensorDictModule(nn.Linear(12, 3), in_keys=[("agent", "observation"), ("agent", "context")],
+                                out_keys=[("agent", "action")])  # fmt: skip
+    torch.save(stranger, tmp_path / "stranger.pt")
+    with pytest.raises(CmbaError, match="neither its groups' observations"):
+        load_agents(f"torchrl:{tmp_path / 'stranger.pt'}", task)
     with pytest.raises(CmbaError, match="trained with task"):
         load_agents(f"torchrl:{torchrl_team[0]}", get_task("Walker2d-2x3"))
     bare = tmp_path / "bare"

@@ -29,6 +29,7 @@ libraries are optional extras (``pip install torchrl`` / ``pip install skrl``).
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -53,22 +54,58 @@ def _need(module: str, extra: str):
 class TorchRLAgent(nn.Module):
     """Agent at position ``index`` of ``group`` (of ``size`` agents, observation width ``obs_dim``)
     through the TorchRL ``policy``: ``a = policy({(group, "observation"): x})[(group, "action")][:, index]``
-    with ``x[:, index] = o`` and the group's other rows zero, under deterministic exploration."""
+    with ``x[:, index] = o`` and the group's other rows zero, under deterministic exploration.
 
-    def __init__(self, policy: nn.Module, group: str, index: int, size: int, obs_dim: int) -> None:
+    A recurrent policy (``states``: its group state keys with their per-agent shapes, e.g.
+    ``{"recurrent_state": (1, 64)}`` of :class:`~cmba_opt.agents.torchrl_modules.GroupGRU` or TorchRL's
+    ``GRUModule``/``LSTMModule``) makes a recurrent actor, ``(o, h) -> (a, h')``, whose memory is
+    ``[is_init, state_1, state_2, ...]`` flattened: ``is_init`` is 1 at an episode's start (what
+    TorchRL's ``InitTracker`` writes at a reset) and 0 after, the states start at zero (what its
+    ``TensorDictPrimer`` writes) and ``h'`` holds the policy's ``("next", group, key)``."""
+
+    def __init__(self, policy: nn.Module, group: str, index: int, size: int, obs_dim: int,
+                 states: dict[str, tuple[int, ...]] | None = None, init_keys: tuple = ()) -> None:  # fmt: skip
         super().__init__()
         self.policy, self.group, self.index, self.size, self.obs_dim = policy, group, int(index), int(size), int(obs_dim)
+        self.states = {k: tuple(int(d) for d in v) for k, v in (states or {}).items()}
+        self.init_keys = tuple(init_keys)
+        self.widths = [math.prod(v) for v in self.states.values()]
+        self.memory_dim = 1 + sum(self.widths) if self.states else 0
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def initial_memory(self, batch: int) -> torch.Tensor:
+        h = torch.zeros(batch, self.memory_dim)
+        h[:, 0] = 1.0
+        return h
+
+    def _inputs(self, obs: torch.Tensor, memory: torch.Tensor | None):
         from tensordict import TensorDict
+
+        B, rows = obs.shape[0], torch.tensor([self.index], device=obs.device)
+        x = obs.new_zeros(B, self.size, self.obs_dim).index_copy(1, rows, obs[:, None])
+        td = TensorDict({(self.group, "observation"): x}, batch_size=[B])
+        if memory is not None:
+            init = memory[:, :1] > 0.5
+            for key in self.init_keys:  # a root flag (B, 1) or the group's (B, size, 1)
+                td.set(key, init if len(key) == 1 else init[:, None].expand(B, self.size, 1))
+            at = 1
+            for (key, shape), w in zip(self.states.items(), self.widths):
+                h = memory[:, at:at + w].reshape(B, 1, *shape)
+                td.set((self.group, key), obs.new_zeros(B, self.size, *shape).index_copy(1, rows, h))
+                at += w
+        return td
+
+    def forward(self, obs: torch.Tensor, memory: torch.Tensor | None = None):
         from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-        x = obs.new_zeros(obs.shape[0], self.size, self.obs_dim)
-        x = x.index_copy(1, torch.tensor([self.index], device=obs.device), obs[:, None])
-        td = TensorDict({(self.group, "observation"): x}, batch_size=[obs.shape[0]])
+        if self.states and memory is None:
+            memory = self.initial_memory(obs.shape[0]).to(obs)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            out = self.policy(td)
-        return out.get((self.group, "action"))[:, self.index]
+            out = self.policy(self._inputs(obs, memory if self.states else None))
+        action = out.get((self.group, "action"))[:, self.index]
+        if not self.states:
+            return action
+        nxt = [out.get(("next", self.group, k))[:, self.index].reshape(obs.shape[0], -1) for k in self.states]
+        return action, torch.cat([obs.new_zeros(obs.shape[0], 1), *nxt], dim=1)
 
 
 def load_torchrl(path: str, task: TaskSpec) -> Team:
@@ -89,10 +126,9 @@ def load_torchrl(path: str, task: TaskSpec) -> Team:
     layout = _layout(p)
     group_map: dict[str, list[str]] = layout.pop("group_map", None) or {"agent": list(task.agents)}
     check_layout(layout, task, str(p))
-    extra = [k for k in in_keys if not (len(k) == 2 and k[1] == "observation" and k[0] in group_map)]
-    if extra:
-        raise CmbaError(f"torchrl:{path}: the policy reads {extra[0]}, not only its groups' observations "
-                        "(a recurrent TorchRL policy is not supported yet: export it as a cmba recurrent actor)")  # fmt: skip
+    states, init_keys = _recurrent_keys(in_keys, out_keys, group_map, path)
+    if states:
+        states = _state_shapes(policy, group_map, task, states, init_keys, path)
     where: dict[str, tuple[str, int, int]] = {}
     for g, names in group_map.items():
         if (g, "action") not in out_keys:
@@ -103,20 +139,78 @@ def load_torchrl(path: str, task: TaskSpec) -> Team:
     if missing:
         raise CmbaError(f"torchrl:{path}: the group map {group_map} has no agent {missing[0]} of {task.name}")
     policy.eval()
-    actors = [TorchRLAgent(policy, *where[a], d) for a, d in zip(task.agents, task.obs_dims)]
+    actors = [TorchRLAgent(policy, *where[a], d, states.get(where[a][0]), init_keys) for a, d in zip(task.agents, task.obs_dims)]
     for i, actor in enumerate(actors):
         _check_decentralised(actor, i, path)
     return Team(task, actors, meta={"kind": "torchrl", "source": str(p), "group_map": group_map})
 
 
+def _recurrent_keys(in_keys, out_keys, group_map, path: str):
+    """The policy's recurrent state keys per group (an input ``(g, k)`` whose ``("next", g, k)`` it
+    writes) and its episode-start flags (inputs ending in ``is_init``); refuses any other input."""
+    states: dict[str, list[str]] = {}
+    init_keys, other = [], []
+    for k in in_keys:
+        if len(k) == 2 and k[1] == "observation" and k[0] in group_map:
+            continue
+        if k[-1] == "is_init":
+            init_keys.append(k)
+        elif len(k) == 2 and k[0] in group_map and ("next", *k) in out_keys:
+            states.setdefault(k[0], []).append(k[1])
+        else:
+            other.append(k)
+    if other:
+        raise CmbaError(f"torchrl:{path}: the policy reads {other[0]}, neither its groups' observations, a recurrent state "
+                        "(g, key) whose (\"next\", g, key) it writes, nor an is_init flag")  # fmt: skip
+    if states and not init_keys:
+        raise CmbaError(f"torchrl:{path}: the policy carries a recurrent state {next(iter(states.items()))} but reads no "
+                        "is_init flag (TorchRL's InitTracker), so its episode start is not defined")  # fmt: skip
+    return states, tuple(init_keys)
+
+
+def _state_shapes(policy, group_map, task: TaskSpec, states, init_keys, path: str) -> dict[str, dict[str, tuple]]:
+    """Each group's recurrent state shapes per agent, read from one step of the policy at an episode's
+    start (states absent, ``is_init`` true: TorchRL's recurrent modules start from zeros then)."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    td = TensorDict({}, batch_size=[1])
+    for g, names in group_map.items():
+        d = task.obs_dims[task.agents.index(names[0])]
+        td.set((g, "observation"), torch.zeros(1, len(names), d))
+    for key in init_keys:
+        g = key[0] if len(key) == 2 else None
+        td.set(key, torch.ones(1, *((len(group_map[g]),) if g else ()), 1, dtype=torch.bool))
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = policy(td)
+        return {g: {k: tuple(out.get(("next", g, k)).shape[2:]) for k in keys} for g, keys in states.items()}
+    except Exception as exc:
+        raise CmbaError(f"torchrl:{path}: one step of the recurrent policy from an episode's start (no state, is_init "
+                        f"true) failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None  # fmt: skip
+
+
 def action_agreement(team: Team, traces) -> float:
     """``max |a_cmba(o) - a_lib(o)|`` of a loaded library ``team`` over the library's own evaluation
-    trajectories ``traces`` = ``[(observations (T, D), actions (T, A)), ...]``: the same policy differs
-    by float32 rounding only (the batch shapes differ); returns over long episodes drift apart from
-    such roundings, as any two float paths through a chaotic simulation do."""
+    trajectories ``traces`` = ``[(observations (T, D), actions (T, A)), ...]`` (a recurrent team's
+    memory carried along each trajectory from its start): the same policy differs by float32
+    rounding only (the batch shapes differ); returns over long episodes drift apart from such
+    roundings, as any two float paths through a chaotic simulation do."""
     import numpy as np
 
-    return float(max(np.abs(team.act_numpy(np.asarray(o, np.float32)) - a).max() for o, a in traces))
+    worst = 0.0
+    for o, a in traces:
+        o = np.asarray(o, np.float32)
+        if team.recurrent:
+            memory, mine = team.initial_memory(1).cpu().numpy(), []
+            for t in range(len(o)):
+                act, memory = team.step_numpy(o[t : t + 1], memory)
+                mine.append(act[0])
+            mine = np.stack(mine)
+        else:
+            mine = team.act_numpy(o)
+        worst = max(worst, float(np.abs(mine - a).max()))
+    return worst
 
 
 def is_library_spec(spec: str) -> bool:
@@ -151,21 +245,28 @@ def _layout(policy_path: Path) -> dict[str, Any]:
 
 
 def _check_decentralised(actor: TorchRLAgent, i: int, path: str) -> None:
-    """Refuse a policy whose action of ``actor``'s agent moves with its group's other observations."""
+    """Refuse a policy whose action (or next state) of ``actor``'s agent moves with its group's other
+    observations or states."""
     if actor.size == 1:
         return
-    from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     g = torch.Generator().manual_seed(0)
-    x = torch.randn(4, actor.size, actor.obs_dim, generator=g)
+    memory = None
+    if actor.states:
+        memory = torch.randn(4, actor.memory_dim, generator=g)
+        memory[:, 0] = 0.0  # mid-episode: the states are read
+    x = actor._inputs(torch.randn(4, actor.obs_dim, generator=g), memory)
     y = x.clone()
     others = [j for j in range(actor.size) if j != actor.index]
-    y[:, others] = torch.randn(4, len(others), actor.obs_dim, generator=g)
+    for key in [(actor.group, "observation")] + [(actor.group, k) for k in actor.states]:
+        v = y.get(key).clone()
+        v[:, others] = torch.randn(v[:, others].shape, generator=g)
+        y.set(key, v)
+    outs = [(actor.group, "action")] + [("next", actor.group, k) for k in actor.states]
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        a = actor.policy(TensorDict({(actor.group, "observation"): x}, batch_size=[4])).get((actor.group, "action"))
-        b = actor.policy(TensorDict({(actor.group, "observation"): y}, batch_size=[4])).get((actor.group, "action"))
-    if not torch.allclose(a[:, actor.index], b[:, actor.index], atol=1e-6):
+        a, b = actor.policy(x), actor.policy(y)
+    if not all(torch.allclose(a.get(k)[:, actor.index], b.get(k)[:, actor.index], atol=1e-6) for k in outs):
         raise CmbaError(f"torchrl:{path}: agent {i}'s action moves with the other agents' observations (a centralised "
                         "policy): the engine attacks decentralised teams, each agent acting on its own observation")  # fmt: skip
 
