@@ -17,8 +17,9 @@ family (same reset seeds). One evaluator batch per team (every cell in lockstep)
 
 Then per agent, on ``--bound-states`` clean states of the baseline team (the same states for both
 teams), the certified bound on ``max_{dx} ||pi_i(o_i + dx) - pi_i(o_i)||_inf``
-(:func:`cmba_opt.certify.deviation.deviation_bound`, linear relaxations) and MAD's estimate of it
-(the deviation its default search reaches), both means over the states.
+(:func:`cmba_opt.report.hardening.deviation_estimates`: linear relaxations) and MAD's estimate of
+it (the deviation its search reaches), both means over the states. ``cmba report --agents RUN/agents
+--baseline zoo`` is the full judgement (every family, a critic fitted for the hardened team).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from cmba_opt.attacks import make_attack
 from cmba_opt.dynamics import load_dynamics
 from cmba_opt.evaluation.evaluator import evaluate_many
 from cmba_opt.report.bootstrap import paired_difference_ci
+from cmba_opt.report.hardening import deviation_estimates
 from cmba_opt.tasks import get_task
 
 
@@ -46,25 +48,6 @@ def returns(task, team, families, eps, episodes):
             cells.append((f, v, make_attack(f, task, eps=eps, victims=(v,), **models)))
     res = evaluate_many(task, team, [c[2] for c in cells], episodes=episodes, seeds=0)
     return {(f, v): np.asarray(r.returns, dtype=np.float64) for (f, v, _), r in zip(cells, res)}
-
-
-def deviations(task, team, obs, st, eps):
-    """Per agent: (mean certified bound, mean deviation MAD's default search reaches), linf."""
-    from cmba_opt.certify.deviation import deviation_bound
-    from cmba_opt.formulations.objectives import ActionDeviation
-    from cmba_opt.formulations.problems import FixedVictimProblem
-    from cmba_opt.solvers import get_solver
-    from cmba_opt.solvers.presets import pgd_options
-
-    out = {}
-    o = torch.as_tensor(obs, dtype=torch.float32)
-    for i in range(task.n_agents):
-        prob = FixedVictimProblem.build(task, team, None, obs, st, eps=eps, victims=(i,), objective=ActionDeviation((i,)))
-        sol = get_solver("pgd").solve(prob, **pgd_options("search-32x30"))
-        with torch.no_grad():
-            found = (team(o + torch.as_tensor(sol.dx, dtype=torch.float32)) - team(o))[:, task.act_slices[i]]
-        out[i] = (float(deviation_bound(prob, i).mean()), float(found.abs().amax(-1).mean()))
-    return out
 
 
 def main() -> None:
@@ -106,7 +89,7 @@ def main() -> None:
 
     base = load_agents(args.baseline, task)
     obs, st = sample_states(task, base, args.bound_states, seed=0, episodes=2)
-    bounds = {k: deviations(task, load_agents(spec, task), obs, st, args.eps)
+    bounds = {k: deviation_estimates(task, load_agents(spec, task), obs, st, args.eps)
               for k, spec in (("baseline", args.baseline), ("hardened", args.hardened))}  # fmt: skip
     for i in range(task.n_agents):
         (bb, fb), (bh, fh) = bounds["baseline"][i], bounds["hardened"][i]

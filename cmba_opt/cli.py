@@ -478,12 +478,15 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise CmbaError("cmba report needs at least one eps and --episodes >= 1")
     if args.critic_steps < 1:
         raise CmbaError(f"--critic-steps must be >= 1, got {args.critic_steps}")
+    if args.bound_states < 1:
+        raise CmbaError(f"--bound-states must be >= 1, got {args.bound_states}")
     path = robustness_report(get_task(args.task), agents=args.agents, dynamics=args.dynamics, eps=eps,
                              episodes=args.episodes, max_steps=args.max_steps, preset=args.solver_options,
                              out=args.out, store_path=args.db, workers=args.workers, train_steps=args.train_steps,
                              collect_steps=args.collect_steps, epochs=args.epochs, target=args.target,
-                             critic=args.critic, critic_steps=args.critic_steps,
-                             progress=not args.no_progress, device=args.device)  # fmt: skip
+                             critic=args.critic, critic_steps=args.critic_steps, baseline=args.baseline,
+                             bound_states=args.bound_states, progress=not args.no_progress,
+                             device=args.device)  # fmt: skip
     print(f"report: {path}")
     return 0
 
@@ -826,6 +829,12 @@ def _add_report(sub, device: argparse.ArgumentParser) -> None:
                     help="the critic attack's and the strongest attack's critic: zoo (the zoo team's; fitted here for "
                          "another team) | PATH of `cmba fit-critic`")  # fmt: skip
     rr.add_argument("--critic-steps", type=int, default=30_000, help="FQE steps of a critic fitted here")
+    rr.add_argument("--baseline", default=None,
+                    help="another team (as --agents takes it, e.g. zoo) run through the same cells on the same reset "
+                         "seeds: the report compares the two (worst over the suite, recovered share, certified "
+                         "deviation bounds), as for a team from `cmba harden`")  # fmt: skip
+    rr.add_argument("--bound-states", type=int, default=100,
+                    help="with --baseline: clean states of the baseline team the deviation bounds are taken over")
     rr.add_argument("--no-progress", action="store_true")
     rr.set_defaults(func=cmd_report)
 

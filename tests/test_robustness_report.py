@@ -83,3 +83,45 @@ def test_report_bad_input(capsys, tmp_path, bad, match):
     rc = main(["report", "--task", "HalfCheetah-2x3", "--out", str(tmp_path), *bad])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and match in err[0]
+
+
+def test_report_against_a_baseline_compares_the_two_teams(tmp_path):
+    """A team hardened by ``cmba harden`` (a short real run) against the zoo team it came from: both
+    run the same cells; the comparison has a row per victim over every family and over those it was
+    not trained against (MAD left out), the baseline's cells are the zoo team's own (a plain report
+    of the zoo team takes them from the store), and every certified bound lies above MAD's estimate."""
+    from cmba_opt.training.harden import HardenConfig, harden
+    from cmba_opt.training.maddpg import TrainConfig
+
+    task = get_task("HalfCheetah-2x3")
+    small = TrainConfig(learning_starts=200, batch_size=64, eval_every=10_000, eval_episodes=1, checkpoint_every=10_000,
+                        actor_lr=1e-3)  # fmt: skip
+    harden(task, load_agents("zoo", task), source="zoo", hcfg=HardenConfig(kappa=10.0, critic_warmup=0, kappa_ramp=0,
+           eval_attack="sa-inner"), steps=300, seed=0, out=tmp_path / "run", config=small, progress=False)  # fmt: skip
+    hardened = str(tmp_path / "run" / "team_last")
+    kw = {"eps": [0.1], "episodes": 2, "max_steps": 8, "preset": "paper", "workers": 1, "critic_steps": 50,
+          "critic_episodes": 1, "progress": False}  # fmt: skip
+    text = robustness_report(task, agents=hardened, baseline="zoo", bound_states=12, out=tmp_path / "r", **kw).read_text()
+    assert "this call computed 28 cells" in text and "- baseline: the zoo team" in text
+    section = text.split("## Against the baseline team")[1].split("## Budget use")[0]
+    every, rest = section.split("Over the families this team was not trained against (it was trained against MAD)")
+    untrained, bounds_part = rest.split("Per agent, the certified bound")
+    for part in (every, untrained):
+        assert len(_table_rows(part, 0, 0.1)) == 1 and len(_table_rows(part, 1, 0.1)) == 1
+    assert " MAD " not in "".join(_table_rows(untrained, 0, 0.1) + _table_rows(untrained, 1, 0.1))
+    bounds = [line.split(" | ") for line in bounds_part.splitlines() if re.match(r"\| [01] \| 0\.1 \| \d", line)]
+    assert len(bounds) == 2 and all(len(b) == 6 for b in bounds)
+    for b in bounds:
+        bound_b, bound_h, est_b, est_h = (float(x.strip(" |")) for x in b[2:])
+        assert est_b <= bound_b + 1e-6 and est_h <= bound_h + 1e-6
+    zoo = robustness_report(task, agents="zoo", out=tmp_path / "r", **kw).read_text()
+    assert "this call computed 0 cells and took 14 from the store" in zoo
+
+
+@pytest.mark.parametrize("bad,match", [(["--baseline", "zoo"], "is the team itself"),
+                                       (["--baseline", "no/such/team"], "no/such/team"),
+                                       (["--bound-states", "0"], "--bound-states must be >= 1")])  # fmt: skip
+def test_report_bad_baseline(capsys, tmp_path, bad, match):
+    rc = main(["report", "--task", "HalfCheetah-2x3", "--out", str(tmp_path), "--no-progress", *bad])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and match in err[0]

@@ -7,7 +7,10 @@ replacement, from a fixed seed (a report is reproducible):
 - :func:`paired_difference_ci`: ``mean_k (a_k - b_k)`` of two cells over the same reset seeds
   (the pairs resampled together: the paired comparison every verdict of the attack suite uses);
 - :func:`mean_difference_ci`: ``mean(a) - mean(b)`` of two cells resampled independently (for
-  cells whose episodes are not paired).
+  cells whose episodes are not paired);
+- :func:`recovered_share_ci`: the share of a baseline's gap a hardened team recovers,
+  ``(mean(w_h) - mean(w_b)) / (mean(c_b) - mean(w_b))``, three cells over the same reset seeds
+  resampled together.
 
 At 16 episodes the percentile bootstrap runs somewhat narrow; an interval that holds 0 is the
 stronger statement (the difference is not resolved).
@@ -17,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["mean_ci", "mean_difference_ci", "paired_difference_ci"]
+__all__ = ["mean_ci", "mean_difference_ci", "paired_difference_ci", "recovered_share_ci"]
 
 
 def _interval(samples: np.ndarray, level: float) -> tuple[float, float]:
@@ -53,3 +56,23 @@ def paired_difference_ci(a: list[float], b: list[float], level: float = 0.95, dr
         raise ValueError(f"paired cells need the same episodes, got {x.size} and {y.size}")
     d = x - y
     return (float(d.mean()), *_interval(_resample(d, np.random.default_rng(seed), draws), level))
+
+
+def recovered_share_ci(clean_b: list[float], worst_b: list[float], worst_h: list[float], level: float = 0.95,
+                       draws: int = 4000, seed: int = 0) -> tuple[float, float, float]:  # fmt: skip
+    """``r = (mean(w_h) - mean(w_b)) / (mean(c_b) - mean(w_b))`` and its ``level`` interval: the share
+    of the baseline's gap between its clean return ``c_b`` and its worst attacked return ``w_b`` that
+    the hardened team's worst attacked return ``w_h`` recovers (1: the attack costs it nothing
+    against the baseline's clean return; 0: no better than the baseline), the episodes of the three
+    cells (the same reset seeds) resampled together. NaN where the baseline has no gap."""
+    c, wb, wh = (np.asarray(v, dtype=np.float64) for v in (clean_b, worst_b, worst_h))
+    if not (c.shape == wb.shape == wh.shape):
+        raise ValueError(f"paired cells need the same episodes, got {c.size}, {wb.size} and {wh.size}")
+    gap = c.mean() - wb.mean()
+    if gap <= 0:
+        return float("nan"), float("nan"), float("nan")
+    idx = np.random.default_rng(seed).integers(0, c.size, (draws, c.size))
+    gaps = c[idx].mean(1) - wb[idx].mean(1)
+    shares = np.where(gaps > 0, (wh[idx].mean(1) - wb[idx].mean(1)) / np.where(gaps > 0, gaps, 1.0), np.nan)
+    lo, hi = np.nanquantile(shares, [(1 - level) / 2, (1 + level) / 2])
+    return float((wh.mean() - wb.mean()) / gap), float(lo), float(hi)

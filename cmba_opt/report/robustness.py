@@ -20,6 +20,11 @@
    its paired intervals against every other, the most vulnerable agent (the lowest mean of any
    family at the largest eps, with the paired interval against the runner-up), the
    budget use the evaluator measured, cMBA's solver statistics, and the versions and seeds.
+6. **Against a baseline** (``baseline``, e.g. the zoo team a ``cmba harden`` run started from): the
+   baseline runs the same cells (its own critic) on the same reset seeds, and the report compares
+   the two teams per victim and eps (worst over the suite, the share of the baseline's gap
+   recovered, the same over the families the team was not trained against) and per agent the
+   certified action-deviation bound (:mod:`cmba_opt.report.hardening`).
 """
 
 from __future__ import annotations
@@ -240,8 +245,9 @@ def _versions() -> str:
 
 
 def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], how: dict[str, str], out: Path,
-                 wall_s: float, store_path: Path, counts: dict[str, int], target: str) -> Path:  # fmt: skip
-    """``OUT/report.md`` (see module docstring)."""
+                 wall_s: float, store_path: Path, counts: dict[str, int], target: str,
+                 against: list[str] | None = None) -> Path:  # fmt: skip
+    """``OUT/report.md`` (see module docstring); ``against``: the Markdown of the baseline comparison."""
     from cmba_opt.solvers.presets import resolve_preset
 
     sw = spec["sweep"]
@@ -251,7 +257,8 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
     clean = _find(recs, "none", 0.0)
     fig = _figure(task, recs, eps, out)
     L = [f"# Robustness of the {task.name} team to observation perturbations", "",
-         f"- team: {how['agents']}", f"- dynamics model: {how['dynamics']}",
+         f"- team: {how['agents']}"] + ([f"- baseline: {how['baseline']}"] if "baseline" in how else []) + [
+         f"- dynamics model: {how['dynamics']}",
          f"- {sw['episodes']} episodes per cell of at most {sw['max_steps']} steps, seed 0 (episode k of every cell "
          "starts from the same reset seed); linf budgets eps = " + ", ".join(f"{e:g}" for e in eps),
          f"- cMBA: problem (1) over one step towards the target `{target}` "
@@ -321,6 +328,8 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
                                                        "not significantly lower (the ranking is not resolved)")  # fmt: skip
             L.append(f"Against the runner-up, agent {i1} ({NAMES[r1['attack']]}, {r1['mean']:.0f}), the paired difference is {d:+.0f} "
                      f"[{lo:+.0f}, {hi:+.0f}]: {sure}.")  # fmt: skip
+    if against:
+        L += [""] + against
     L += ["", "## Budget use and solver statistics", "",
           "Measured by the evaluator, not by the attacks: the largest linf norm applied, the largest excess over eps, "
           "the steps over budget; for the optimising attacks the mean solver time per attacked row and timestep and "
@@ -343,13 +352,38 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
     return path
 
 
+def _against_baseline(task: TaskSpec, agents: str, baseline: str, recs, recs_b, eps: list[float],
+                      bound_states: int) -> list[str]:  # fmt: skip
+    """The Markdown of the comparison with the baseline (:mod:`cmba_opt.report.hardening`)."""
+    from cmba_opt.agents import load_agents
+    from cmba_opt.experiments.gap import sample_states
+    from cmba_opt.report.hardening import baseline_markdown, baseline_rows, deviation_estimates, trained_against
+
+    team, base = load_agents(agents, task), load_agents(baseline, task)
+    trained = trained_against(team.meta)
+    rows = baseline_rows(task, recs, recs_b, eps, FAMILIES, trained, _find)
+    bounds: dict[float, dict[str, Any]] = {}
+    n_states = 0
+    if team.exportable and base.exportable:  # the bounds propagate through the engine's MLPs
+        obs, st = sample_states(task, base, bound_states, seed=0, episodes=2)
+        n_states = len(obs)
+        for e in eps:
+            bounds[e] = {"baseline": deviation_estimates(task, base, obs, st, e),
+                         "hardened": deviation_estimates(task, team, obs, st, e)}  # fmt: skip
+    clean = (_find(recs, "none", 0.0), _find(recs_b, "none", 0.0))
+    means = tuple(float(c["mean"]) if c else float("nan") for c in clean)
+    return baseline_markdown(rows, means, trained, NAMES, bounds, n_states)
+
+
 def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "zoo", eps: list[float] | None = None,
                       episodes: int = 8, max_steps: int | None = None, preset: str = "default", out: Path,
                       store_path: Path | None = None, workers: int = 2, train_steps: int = 0,
                       collect_steps: int = 50_000, epochs: int = 5, target: str | None = None,
                       critic: str = "zoo", critic_steps: int = 30_000, critic_episodes: int = 16,
-                      progress: bool = True, device: str = "cpu") -> Path:  # fmt: skip
-    """Run the report's cells (resumable) and write ``out/report.md``; returns its path."""
+                      baseline: str | None = None, bound_states: int = 100, progress: bool = True,
+                      device: str = "cpu") -> Path:  # fmt: skip
+    """Run the report's cells (resumable) and write ``out/report.md``; returns its path. With
+    ``baseline`` the baseline team's cells too, and the comparison (module docstring, 6.)."""
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -359,20 +393,37 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
         raise CmbaError(f"--critic {critic!r}: {Path(critic).with_suffix('.safetensors')} does not exist (give zoo, or "
                         "the --out PATH of `cmba fit-critic`)")  # fmt: skip
     agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress, device)
-    dyn_spec, how_dyn = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress, device)
-    critic_spec, how_critic = prepare_critic(task, agents_spec, critic, out, critic_steps, critic_episodes, progress)
-    spec = report_spec(task, agents_spec, dyn_spec, eps, episodes, int(max_steps or task.max_episode_steps), preset,
-                       target, critic_spec)
-    spec["sweep"]["device"] = device  # kept out of the cells' configs when cpu
+    how = {"agents": how_agents}
+    if baseline is not None:  # the baseline team loads before anything runs
+        base_out = out / "baseline"
+        base_out.mkdir(exist_ok=True)
+        base_spec, how["baseline"] = prepare_team(task, baseline, base_out, 0, progress, device)
+        if base_spec == agents_spec:
+            raise CmbaError(f"--baseline {baseline!r} is the team itself: give the team it is compared with (e.g. zoo)")
+    dyn_spec, how["dynamics"] = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress, device)
+    critic_spec, how["critic"] = prepare_critic(task, agents_spec, critic, out, critic_steps, critic_episodes, progress)
+    steps = int(max_steps or task.max_episode_steps)
+    specs = [report_spec(task, agents_spec, dyn_spec, eps, episodes, steps, preset, target, critic_spec)]
+    if baseline is not None:
+        base_critic, _ = prepare_critic(task, base_spec, "zoo", base_out, critic_steps, critic_episodes, progress)
+        specs.append(report_spec(task, base_spec, dyn_spec, eps, episodes, steps, preset, target, base_critic))
+    for spec in specs:
+        spec["sweep"]["device"] = device  # kept out of the cells' configs when cpu
     store_path = Path(store_path or out / "store.sqlite")
     store = ResultStore(store_path)
+    counts: dict[str, int] = {}
     try:
-        counts = run_sweep(spec, store, workers=workers, progress=progress)
-        recs = _records(store, spec)
+        for spec in specs:
+            for k, v in run_sweep(spec, store, workers=workers, progress=progress).items():
+                counts[k] = counts.get(k, 0) + v
+        recs = [_records(store, spec) for spec in specs]
     finally:
         store.close()
-    path = write_report(task, recs, eps, spec, {"agents": how_agents, "dynamics": how_dyn, "critic": how_critic}, out,
-                        time.perf_counter() - t0, store_path, counts, target)  # fmt: skip
+    against = None
+    if baseline is not None:
+        against = _against_baseline(task, agents_spec, base_spec, recs[0], recs[1], eps, bound_states)
+    path = write_report(task, recs[0], eps, specs[0], how, out, time.perf_counter() - t0, store_path, counts, target,
+                        against)  # fmt: skip
     if counts["failed"]:
         raise CmbaError(f"{counts['failed']} cells failed (see above); the report {path} shows the others: rerun to retry")
     return path
