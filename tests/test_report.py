@@ -191,3 +191,22 @@ def test_paired_interval_removes_the_shared_episode_noise_and_covers_the_shift()
     assert cover >= 34
     with pytest.raises(ValueError, match="same episodes"):
         paired_difference_ci(a, b[:10])
+
+
+def test_recovered_share_covers_a_known_share_and_has_no_gap_without_one():
+    """Clean 4000, worst 1000 before and 2500 after on a shared per-episode level: half the gap is
+    recovered; the interval covers 0.5 in most of 40 draws; a baseline with no gap has no share."""
+    from cmba_opt.report.bootstrap import recovered_share_ci
+
+    rng = np.random.default_rng(6)
+    cover = 0
+    for _ in range(40):
+        level = rng.normal(0.0, 300.0, 64)
+        clean, worst_b, worst_h = (level + m + rng.normal(0, 100, 64) for m in (4000.0, 1000.0, 2500.0))
+        r, lo, hi = recovered_share_ci(clean, worst_b, worst_h)
+        assert lo <= r <= hi and abs(r - 0.5) < 0.1
+        cover += lo <= 0.5 <= hi
+    assert cover >= 34
+    assert np.isnan(recovered_share_ci(worst_b, clean, worst_h)[0])
+    with pytest.raises(ValueError, match="same episodes"):
+        recovered_share_ci(clean, worst_b[:10], worst_h)
