@@ -139,6 +139,9 @@ def load_torchrl(path: str, task: TaskSpec) -> Team:
     if missing:
         raise CmbaError(f"torchrl:{path}: the group map {group_map} has no agent {missing[0]} of {task.name}")
     policy.eval()
+    for m in policy.modules():  # the engine reads actions only: no log-probability per call (20% of a call)
+        if hasattr(m, "return_log_prob"):
+            m.return_log_prob = False
     actors = [TorchRLAgent(policy, *where[a], d, states.get(where[a][0]), init_keys) for a, d in zip(task.agents, task.obs_dims)]
     for i, actor in enumerate(actors):
         _check_decentralised(actor, i, path)
