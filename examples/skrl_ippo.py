@@ -2,7 +2,9 @@
 
     python examples/skrl_ippo.py --task HalfCheetah-2x3 --out runs/skrl-hc
     cmba evaluate --task HalfCheetah-2x3 --agents skrl:runs/skrl-hc/agent.pt --episodes 16
-    cmba report --task HalfCheetah-2x3 --agents skrl:runs/skrl-hc/agent.pt --out runs/skrl-hc/report
+    cmba report --task HalfCheetah-2x3 --agents skrl:runs/skrl-hc/agent.pt --eps 0.1 --out runs/skrl-hc/report
+
+(``--report runs/skrl-hc/report`` runs that report at the end of the script.)
 
 The team, as skrl's multi-agent examples build it: per agent a Gaussian policy (an MLP mean, a
 state-independent ``log_std``; :class:`Policy`) and a value network, skrl's IPPO with a running
@@ -131,7 +133,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-episodes", type=int, default=4)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--report", type=Path, default=None,
+                   help="then run `cmba report` on the saved team into this directory (eps 0.1, --report-episodes "
+                        "per cell; it fits a critic for the team first: hours on 2 cores, docs/agents.md)")  # fmt: skip
+    p.add_argument("--report-episodes", type=int, default=8)
     args = p.parse_args()
+    if args.report is not None and args.report_episodes < 1:
+        p.error(f"--report-episodes must be >= 1, got {args.report_episodes}")
 
     # ---- seeding: skrl's global seed (torch, numpy, the environment's first reset)
     from skrl.utils import set_seed
@@ -157,6 +165,11 @@ def main() -> None:
                "cmba_action_agreement": action_agreement(load_agents(f"skrl:{args.out / 'agent.pt'}", task), traces)}  # fmt: skip
     (args.out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps(summary))
+    if args.report is not None:
+        from cmba_opt.report.robustness import robustness_report
+
+        print(robustness_report(task, agents=f"skrl:{args.out / 'agent.pt'}", eps=[0.1], episodes=args.report_episodes,
+                                out=args.report, workers=1))  # fmt: skip
 
 
 if __name__ == "__main__":

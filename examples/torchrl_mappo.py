@@ -2,7 +2,10 @@
 
     python examples/torchrl_mappo.py --task HalfCheetah-2x3 --out runs/torchrl-hc
     cmba evaluate --task HalfCheetah-2x3 --agents torchrl:runs/torchrl-hc/policy.pt --episodes 16
-    cmba report --task HalfCheetah-2x3 --agents torchrl:runs/torchrl-hc/policy.pt --out runs/torchrl-hc/report
+    cmba report --task HalfCheetah-2x3 --agents torchrl:runs/torchrl-hc/policy.pt --eps 0.1 --out runs/torchrl-hc/report
+
+(``--report runs/torchrl-hc/report`` runs that report at the end of the script; ``--actor gru`` trains
+the recurrent team.)
 
 The team, as TorchRL's multi-agent PPO tutorial builds it: one group ``agent`` holding every agent
 (``PettingZooWrapper``'s default group map), a parameter-shared decentralised actor
@@ -185,7 +188,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-episodes", type=int, default=4)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--report", type=Path, default=None,
+                   help="then run `cmba report` on the saved team into this directory (eps 0.1, --report-episodes "
+                        "per cell; it fits a critic for the team first: hours on 2 cores, docs/agents.md)")  # fmt: skip
+    p.add_argument("--report-episodes", type=int, default=8)
     args = p.parse_args()
+    if args.report is not None and args.report_episodes < 1:
+        p.error(f"--report-episodes must be >= 1, got {args.report_episodes}")
 
     # ---- seeding: torch's generator (weights, samples), the environment's resets (collector)
     torch.manual_seed(args.seed)
@@ -246,6 +255,11 @@ def main() -> None:
                "curve": curve}  # fmt: skip
     (args.out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k != "curve"}))
+    if args.report is not None:
+        from cmba_opt.report.robustness import robustness_report
+
+        print(robustness_report(task, agents=f"torchrl:{args.out / 'policy.pt'}", eps=[0.1], episodes=args.report_episodes,
+                                out=args.report, workers=1))  # fmt: skip
 
 
 if __name__ == "__main__":
