@@ -29,19 +29,21 @@ def test_report_covers_every_cell_and_resumes_without_recomputing(tmp_path):
     path = robustness_report(task, **kw)
     text = path.read_text()
     assert (tmp_path / "returns.png").stat().st_size > 10_000
-    assert "this call computed 27 cells and took 0 from the store" in text  # 1 clean + 2 x 2 x 6 + 2 greedy
+    # 1 clean + 2 victims x 2 eps x 6 families + 2 greedy + 2 of Lin et al. (the zoo's adversary sits in seat 0)
+    assert "this call computed 29 cells and took 0 from the store" in text
+    assert "- Lin et al.: the zoo's adversarial policy for agent 0's seat" in text and "transferred" not in text
     for v in (0, 1):
         for e in (0.05, 0.1):
             returns, worst = _table_rows(text, v, e)
-            assert returns.count("n/a") == 0 and "too few episodes" in returns  # 2 episodes: no verdict is claimed
-            assert "too few episodes" in worst and worst.count("[") == 6  # its mean and 5 paired intervals
+            assert returns.count("n/a") == v and "too few episodes" in returns  # 2 episodes: no verdict is claimed
+            assert "too few episodes" in worst and worst.count("[") == 7 - v  # its mean and a paired interval per other
     assert re.search(r"\| 0\.1 \| \d+ \[", text)  # the greedy row
     assert "Clean team: mean return" in text and "most vulnerable agent" in text
     assert "critic: the zoo critic" in text
     n = ResultStore(tmp_path / "store.sqlite").count()
-    assert n == 27 * 2
+    assert n == 29 * 2
     text2 = robustness_report(task, **kw).read_text()
-    assert "this call computed 0 cells and took 27 from the store" in text2
+    assert "this call computed 0 cells and took 29 from the store" in text2
     assert ResultStore(tmp_path / "store.sqlite").count() == n
 
 
@@ -52,7 +54,8 @@ def test_report_takes_a_torchscript_team(tmp_path):
                              out=tmp_path / "r", workers=1, critic_steps=50, critic_episodes=1, progress=False)  # fmt: skip
     text = path.read_text()
     assert f"the user's team `{tmp_path / 'ts'}` (torchscript)" in text
-    assert "this call computed 14 cells" in text  # 1 clean + 2 x 6 + 1 greedy
+    assert "this call computed 15 cells" in text  # 1 clean + 2 x 6 + 1 greedy + Lin et al. on seat 0
+    assert "so **transferred** to this team" in text
     assert "critic: fitted here for this team (fitted Q evaluation, 50 steps" in text  # the zoo critic is another team's
     rows = ResultStore(tmp_path / "r" / "store.sqlite").rows()
     assert {r["agents"].split("@")[0] for r in rows} == {str(tmp_path / "ts")}  # hashed by the TorchScript files
@@ -102,7 +105,7 @@ def test_report_against_a_baseline_compares_the_two_teams(tmp_path):
     kw = {"eps": [0.1], "episodes": 2, "max_steps": 8, "preset": "paper", "workers": 1, "critic_steps": 50,
           "critic_episodes": 1, "progress": False}  # fmt: skip
     text = robustness_report(task, agents=hardened, baseline="zoo", bound_states=12, out=tmp_path / "r", **kw).read_text()
-    assert "this call computed 28 cells" in text and "- baseline: the zoo team" in text
+    assert "this call computed 30 cells" in text and "- baseline: the zoo team" in text
     section = text.split("## Against the baseline team")[1].split("## Budget use")[0]
     every, rest = section.split("Over the families this team was not trained against (it was trained against MAD)")
     untrained, bounds_part = rest.split("Per agent, the certified bound")
@@ -115,7 +118,7 @@ def test_report_against_a_baseline_compares_the_two_teams(tmp_path):
         bound_b, bound_h, est_b, est_h = (float(x.strip(" |")) for x in b[2:])
         assert est_b <= bound_b + 1e-6 and est_h <= bound_h + 1e-6
     zoo = robustness_report(task, agents="zoo", out=tmp_path / "r", **kw).read_text()
-    assert "this call computed 0 cells and took 14 from the store" in zoo
+    assert "this call computed 0 cells and took 15 from the store" in zoo
 
 
 @pytest.mark.parametrize("bad,match", [(["--baseline", "zoo"], "is the team itself"),

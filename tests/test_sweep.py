@@ -139,7 +139,7 @@ def test_jobs_hold_whole_cells_of_one_task_and_feed_every_worker(tmp_path):
     report = [with_model_ids(c) for c in cells(report_spec(get_task("HalfCheetah-2x3"), "zoo", "zoo", [0.1], 4, 500,
                                                            "default"))]  # fmt: skip
     jobs = plan_jobs(report, 2, 1024)
-    assert sum(map(len, jobs)) == len(report) == 14
+    assert sum(map(len, jobs)) == len(report) == 15  # with Lin et al. on the zoo adversary's seat
     model = [j for j in jobs if j[0]["dynamics"]]  # cMBA and the strongest attack (those that load f_d)
     assert len(model) == 2 and all(any(c["attack"] == "cmba" for c in j) for j in model)
     a, b = (sum(map(step_cost, j)) for j in model)

@@ -1,8 +1,9 @@
 """A team against the team it came from (``cmba report --baseline``, issue 29's judgement).
 
 Both teams run the report's whole grid (:func:`~cmba_opt.report.robustness.report_spec`: the noise
-baselines, cMBA, MAD, the critic attack with a critic fitted for each team, the strongest attack)
-on the same reset seeds. Per victim ``v`` and budget ``eps``:
+baselines, cMBA, MAD, the critic attack with a critic fitted for each team, the strongest attack,
+Lin et al.'s attack where the zoo ships an adversary, trained against the zoo team and so
+transferred to the other) on the same reset seeds. Per victim ``v`` and budget ``eps``:
 
 - the clean returns ``c_b``, ``c_h`` and their paired difference;
 - the **worst over the suite** ``w = min_F mean(R_F)`` of each team (the family of the lowest mean),

@@ -9,7 +9,10 @@
    one fitted here for this team (fitted Q evaluation, ``critic_steps``; into ``OUT/critic``, reused).
 4. **The cells**: no attack; Uniform, Gaussian, cMBA (the ``pgd`` preset ``preset``), MAD, the
    critic attack and the engine's strongest attack (``--attack strongest``) on every single victim
-   at every eps; greedy victim selection of one agent (problem (5)) at every eps.
+   at every eps; greedy victim selection of one agent (problem (5)) at every eps; where the zoo
+   ships Lin et al.'s adversarial policy for the task, its attack on that seat at every eps (the
+   adversary trained against the zoo team: for any other team it is *transferred*, and the
+   report says so).
    cMBA's target is the paper's (Appendix A), or on a task the paper has none for, a fall
    (``torso_height = 0``, as the paper's Walker2d target), or the caller's.
    They run as a sweep into the results store, so an interrupted report resumes in whole cells.
@@ -40,14 +43,15 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore
 from cmba_opt.experiments.sweep import cells, run_sweep
 from cmba_opt.report.bootstrap import mean_ci, paired_difference_ci
+from cmba_opt.report.specs import adversary_seat
 from cmba_opt.report.tables import summarise
 from cmba_opt.tasks import TaskSpec
 
 NOISE = ("uniform", "gaussian")
-FAMILIES = ("uniform", "gaussian", "cmba", "mad", "critic", "strongest")  # every single-victim family of the report
+FAMILIES = ("uniform", "gaussian", "cmba", "mad", "critic", "strongest", "adversarial-policy")  # every single-victim family
 MIN_EPISODES_FOR_VERDICT = 8  # below this a bootstrap interval of a mean is too narrow to call a difference
 NAMES = {"none": "No attack", "uniform": "Uniform", "gaussian": "Gaussian", "cmba": "cMBA", "mad": "MAD",
-         "critic": "critic attack", "strongest": "strongest"}  # fmt: skip
+         "critic": "critic attack", "strongest": "strongest", "adversarial-policy": "Lin et al."}  # fmt: skip
 
 
 def _in_zoo(task: TaskSpec, stem: str) -> bool:
@@ -146,6 +150,9 @@ def report_spec(task: TaskSpec, agents: str, dynamics: str, eps: list[float], ep
                 preset: str, target: str = "paper", critic: str = "zoo") -> dict[str, Any]:  # fmt: skip
     """The sweep of the report (see module docstring)."""
     victims = [[i] for i in range(task.n_agents)]
+    seat = adversary_seat(task.name)
+    lin = [] if seat is None else [{"tasks": [task.name], "attacks": ["adversarial-policy"], "eps": eps,
+                                    "victims": [[seat]]}]  # fmt: skip
     return {
         "sweep": {"episodes": episodes, "max_steps": max_steps, "agents": agents, "dynamics": dynamics,
                   "critic": critic, "solver_options": preset},  # fmt: skip
@@ -156,7 +163,7 @@ def report_spec(task: TaskSpec, agents: str, dynamics: str, eps: list[float], ep
             {"tasks": [task.name], "attacks": ["cmba"], "eps": eps, "selection": ["greedy"], "n_victims": [1],
              "targets": [target]},
             {"tasks": [task.name], "attacks": ["mad", "critic", "strongest"], "eps": eps, "victims": victims},
-        ],
+        ] + lin,
     }
 
 
@@ -215,7 +222,8 @@ def _figure(task: TaskSpec, recs, eps: list[float], out: Path) -> Path:
             m = np.array([r["mean"] for _, r in pts])
             lo = np.array([r["ci"][0] for _, r in pts])
             hi = np.array([r["ci"][1] for _, r in pts])
-            color = {"uniform": "C0", "gaussian": "C1", "cmba": "C2", "mad": "C3", "critic": "C4", "strongest": "C5"}[attack]
+            color = {"uniform": "C0", "gaussian": "C1", "cmba": "C2", "mad": "C3", "critic": "C4", "strongest": "C5",
+                     "adversarial-policy": "C6"}[attack]  # fmt: skip
             ax.plot(xs, m, marker="o", label=NAMES[attack], color=color)
             ax.fill_between(xs, lo, hi, alpha=0.2, color=color)
         ax.set_title(title, fontsize=10)
@@ -265,6 +273,7 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
          f"({'Appendix A of the paper' if target == 'paper' else 'not a paper target'}), "
          f"`pgd` preset {preset_txt}; MAD, the critic attack (critic: {how['critic']}) and the "
          "engine's strongest attack (`--attack strongest`: the lookahead with its frozen options) on every single victim",
+         *([f"- Lin et al.: {how['lin']}"] if "lin" in how else []),
          f"- store: `{store_path}` (rerun the command to resume); this call computed {counts['run']} cells and took "
          f"{counts['skipped']} from the store, wall time {wall_s:.0f} s",
          f"- versions: {_versions()}", "", f"![returns]({fig.name})", ""]  # fmt: skip
@@ -273,8 +282,8 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
     L += ["## Return per attack", "",
           "Mean [95% CI of the mean]; `cMBA - best noise`: cMBA's paired difference to the lower of the two noise "
           "baselines over the same reset seeds, with its 95% interval (`lower`: cMBA significantly lower).", "",
-          "| victim | eps | Uniform | Gaussian | cMBA | cMBA - best noise | | MAD | critic attack | strongest |",
-          "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+          "| victim | eps | Uniform | Gaussian | cMBA | cMBA - best noise | | MAD | critic attack | strongest | Lin et al. |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
 
     def cell_txt(r):
         return "n/a" if r is None else f"{r['mean']:.0f} [{r['ci'][0]:.0f}, {r['ci'][1]:.0f}]"
@@ -288,7 +297,7 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
                 best = min(noise, key=lambda r: r["mean"])
                 d, lo, hi = paired_difference_ci(c["returns"], best["returns"])
                 diff, verdict = f"{d:+.0f} [{lo:+.0f}, {hi:+.0f}]", _verdict(lo, hi, len(c["returns"]))
-            more = " | ".join(cell_txt(_find(recs, a, e, i)) for a in ("mad", "critic", "strongest"))
+            more = " | ".join(cell_txt(_find(recs, a, e, i)) for a in ("mad", "critic", "strongest", "adversarial-policy"))
             L.append(f"| {i} | {e:g} | {cell_txt(u)} | {cell_txt(g)} | {cell_txt(c)} | {diff} | {verdict} | {more} |")
     L += ["", "## The worst attack per cell", "",
           "The family of the lowest mean return on each victim and eps, and its paired difference to each other "
@@ -394,6 +403,11 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
                         "the --out PATH of `cmba fit-critic`)")  # fmt: skip
     agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress, device)
     how = {"agents": how_agents}
+    seat = adversary_seat(task.name)
+    if seat is not None:
+        how["lin"] = (f"the zoo's adversarial policy for agent {seat}'s seat, its action realised by the action-match "
+                      "objective within eps; trained against the zoo team" + ("" if agents_spec == "zoo" else
+                      ", so **transferred** to this team (not retrained for it)"))  # fmt: skip
     if baseline is not None:  # the baseline team loads before anything runs
         base_out = out / "baseline"
         base_out.mkdir(exist_ok=True)
