@@ -4,8 +4,8 @@ HalfCheetah-2x3 with the zoo team, dynamics model and critic: no attack; Uniform
 noise, cMBA (the engine's ``default`` pgd preset), MAD, the critic attack and the strongest attack
 on each agent; cMBA with greedy victim selection; Lin et al.'s attack on agent 0 (the zoo's
 adversary); at linf eps 0.1, 4 episodes of 500 steps per cell, seed 0 (one eps and half-length
-episodes keep it well under 10 minutes on 2 cores: 3 min 21 s here before Lin et al.'s cell was
-added; the same cells over 1000 steps took 9 min 49 s). Writes ``out/report/report.md`` and
+episodes keep it under 10 minutes on 2 cores: 8 min 36 s here on 2026-12-22, nothing else running).
+Writes ``out/report/report.md`` and
 ``out/report/returns.png`` (:mod:`cmba_opt.report.robustness`); a second run reuses the store.
 """
 
