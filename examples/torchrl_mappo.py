@@ -202,7 +202,7 @@ def main() -> None:
     task = get_task(args.task)
     memory = args.memory if args.actor == "gru" else 0
     if memory and args.frames_per_batch % args.chunk:
-        raise SystemExit(f"--frames-per-batch {args.frames_per_batch} must be a multiple of --chunk {args.chunk}")
+        p.error(f"--frames-per-batch {args.frames_per_batch} must be a multiple of --chunk {args.chunk}")
     env = make_env(task, memory)
     env.set_seed(args.seed)
     n = task.n_agents

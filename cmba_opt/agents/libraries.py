@@ -97,8 +97,6 @@ class TorchRLAgent(nn.Module):
     def forward(self, obs: torch.Tensor, memory: torch.Tensor | None = None):
         from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-        if self.states and memory is None:
-            memory = self.initial_memory(obs.shape[0]).to(obs)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             out = self.policy(self._inputs(obs, memory if self.states else None))
         action = out.get((self.group, "action"))[:, self.index]

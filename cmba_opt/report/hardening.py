@@ -122,7 +122,10 @@ def baseline_markdown(rows: list[dict], clean: tuple[float, float], trained: tup
                      f"{w['baseline'][1]:.0f} | {names[w['hardened'][0]]} {w['hardened'][1]:.0f} | "
                      f"{dd:+.0f} [{dlo:+.0f}, {dhi:+.0f}] | {share} |")  # fmt: skip
         L.append("")
-    if bounds:
+    if not bounds:
+        L += ["No certified deviation bounds: they propagate through the engine's own MLP actors, and one of the "
+              "two teams is another kind of module.", ""]
+    else:
         L += [f"Per agent, the certified bound on `max ||pi_i(o_i + dx) - pi_i(o_i)||_inf` over the linf ball "
               f"(linear relaxations) and the deviation MAD's search reaches, means over {n_states} clean states of "
               "the baseline team (the same states for both teams):", "",

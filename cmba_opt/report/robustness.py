@@ -436,6 +436,10 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     against = None
     if baseline is not None:
         against = _against_baseline(task, agents_spec, base_spec, recs[0], recs[1], eps, bound_states)
+        missing_b = len(cells(specs[1])) - len(recs[1])
+        if missing_b:
+            against += [f"**{missing_b} of the baseline's cells are not in the store yet**: the comparison leaves their "
+                        "rows out; rerun to complete.", ""]
     path = write_report(task, recs[0], eps, specs[0], how, out, time.perf_counter() - t0, store_path, counts, target,
                         against)  # fmt: skip
     if counts["failed"]:
