@@ -71,6 +71,7 @@ def main() -> None:
     ap.add_argument("--label", default=None)
     ap.add_argument("--out", default=None, help="append one JSON line per cell here")
     ap.add_argument("--db", default="docs/results/store.sqlite")
+    ap.add_argument("--adversary", default="zoo", help="the adversary of the adversarial-policy family: zoo | PATH")
     args = ap.parse_args()
     torch.set_num_threads(1)
     opts = json.loads(args.options) if args.options else None
@@ -84,7 +85,7 @@ def main() -> None:
         task, v, eps = get_task(tname), int(v), float(eps)
         team = load_agents("zoo", task)
         kw = {} if opts is None else {"attack_options": opts}
-        attack = make_attack(args.family, task, **load_models(args.family, task, team=team, victims=(v,)), eps=eps,
+        attack = make_attack(args.family, task, **load_models(args.family, task, team=team, victims=(v,), adversary=args.adversary), eps=eps,
                              victims=(v,), **kw)  # fmt: skip
         t0 = time.perf_counter()
         ret = np.asarray(evaluate(task, team, attack, episodes=args.episodes, seed=0).returns, dtype=float)

@@ -200,7 +200,7 @@ def cmd_train_agents(args: argparse.Namespace) -> int:
 
 def cmd_train_adversary(args: argparse.Namespace) -> int:
     from cmba_opt.tasks import get_task
-    from cmba_opt.training.adversary import ship, train
+    from cmba_opt.training.adversary import Budget, ship, train
     from cmba_opt.training.maddpg import TrainConfig, plot_curve
 
     task = get_task(args.task, agent_obsk=args.obsk)
@@ -210,10 +210,19 @@ def cmd_train_adversary(args: argparse.Namespace) -> int:
         title = f"{task.name}: adversary in agent {run['agent']}'s seat (seed {run['seed']}), team return"
         print(plot_curve(out / "curve.csv", args.plot, title=title, label="evaluation, team return"))
         return 0
+    budget = None if args.eps is None else Budget(args.eps, args.norm, args.realise)
+    if budget is None and (args.norm != "inf" or args.realise != "action-match-5"):
+        raise CmbaError("--norm and --realise set the budget-aware adversary's budget: give --eps too")
+    if budget is not None and (args.ship or args.ship_only):
+        raise CmbaError("--ship writes the zoo's Lin et al. adversary (no budget); a budget-aware adversary is "
+                        "used from its run: --attack adversarial-policy --adversary OUT/adversary")  # fmt: skip
+    if args.critic_warmup < 0:
+        raise CmbaError(f"--critic-warmup must be >= 0, got {args.critic_warmup}")
     if not args.ship_only:
         path = train(task, agent=args.agent, steps=args.steps, seed=args.seed, out=out, resume=args.resume,
                      config=_config_from_args(args, TrainConfig), team=args.team, progress=not args.no_progress,
-                     time_limit_s=args.time_limit, device=args.device)  # fmt: skip
+                     time_limit_s=args.time_limit, device=args.device, budget=budget, init=args.init,
+                     critic_warmup=args.critic_warmup)  # fmt: skip
         print(f"best adversary: {path}")
     if args.ship or args.ship_only:
         print(json.dumps(ship(task, out), indent=1))
@@ -663,6 +672,12 @@ def _add_train_adversary(sub, device: argparse.ArgumentParser) -> None:
     ta = sub.add_parser("train-adversary", parents=[device], help="train an adversarial policy for one agent's seat (Lin et al. 2020)")
     ta.add_argument("--agent", type=int, default=0, help="the seat the adversary takes (default 0)")
     ta.add_argument("--team", default="zoo", help="the frozen team: zoo | PATH (default zoo)")
+    ta.add_argument("--eps", type=float, default=None,
+                    help="train a budget-aware adversary: its targets realised within this budget (default: none, Lin et al.'s)")
+    ta.add_argument("--norm", default="inf", help="the budget's norm (with --eps; default inf)")
+    ta.add_argument("--realise", default="action-match-5", help="the pgd preset that realises its targets (with --eps)")
+    ta.add_argument("--init", default=None, help="start the actor from this adversary of the same seat: zoo | PATH")
+    ta.add_argument("--critic-warmup", type=int, default=5000, help="critic-only updates first (with --init; default 5000)")
     _add_train_flags(ta, "adversary")
     ta.set_defaults(func=cmd_train_adversary)
 

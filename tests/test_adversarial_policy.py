@@ -279,3 +279,102 @@ def test_trained_adversary_in_the_seat_lowers_the_team_return(name):
     clean = evaluate(task, team, None, episodes=4, seed=5)
     seat = evaluate(task, AdversaryInSeat(team, load_adversary("zoo", task)), None, episodes=4, seed=5)
     assert seat.mean_return < 0.5 * clean.mean_return
+
+
+# ---------------------------------------------------------------------------- the budget-aware adversary
+def test_realise_is_feasible_and_never_farther_from_the_target(ant):
+    """``realise`` solves Lin et al.'s step (2) for any target: within the budget, only the victim
+    moved, and the victim's action is at least as close to the target as without the perturbation;
+    a target the clean action already meets is realised by ``dx = 0``."""
+    task, team = ant
+    obs = _states(task, team, n_steps=6, episodes=1)[:6]
+    state = np.zeros((obs.shape[0], task.state_dim))
+    attack = _attack(task, team, eps=0.05, attack_options="action-match-5")
+    sl, m = task.obs_slices[0], task.act_dims[0]
+    target = np.random.default_rng(3).uniform(-1, 1, size=(obs.shape[0], m)).astype(np.float32)
+    step = attack.realise(obs, state, target, np.random.default_rng(0))
+    assert np.abs(step.dx).max() <= 0.05 + 1e-9
+    assert not step.dx[:, [j for j in range(task.obs_dim) if j not in range(sl.start, sl.stop)]].any()
+    act = lambda o: team.act_numpy(o)[:, task.act_slices[0]]  # noqa: E731
+    before = np.linalg.norm(act(obs) - target, axis=1)
+    after = np.linalg.norm(act(obs + step.dx) - target, axis=1)
+    assert (after <= before + 1e-5).all() and (after < before - 1e-3).any()
+    clean = act(obs).astype(np.float32)
+    assert not attack.realise(obs, state, clean, np.random.default_rng(0)).dx.any()
+    with pytest.raises(CmbaError, match="target actions must be"):
+        attack.realise(obs, state, target[:, :1], np.random.default_rng(0))
+
+
+def test_budget_aware_role_acts_through_the_realisation():
+    """The environment step of a budget-aware run: the victim acts on its observation perturbed
+    toward the adversary's target within the budget, every other agent on its clean observation."""
+    from cmba_opt.training.adversary import AdversaryRole, Budget
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    role = AdversaryRole(task, 0, team, budget=Budget(0.1))
+    env = task.make_env()
+    env.reset(seed=4)
+    state = np.asarray(env.state(), dtype=np.float32)
+    obs = state[np.concatenate([np.asarray(i) for i in task.obs_index])][None].astype(np.float64)
+    clean = team.act_numpy(obs)[0]
+    target = -np.sign(clean[task.act_slices[0]]).astype(np.float32)  # the far corner of the action box
+    joint = role.env_action(target, state)
+    a0, a1 = task.act_slices
+    np.testing.assert_array_equal(joint[a1], clean[a1])
+    assert np.linalg.norm(joint[a0] - target) < np.linalg.norm(clean[a0] - target) - 1e-3
+    # the same as the attack's own answer, applied the evaluator's way
+    step = role.attack.realise(obs, state[None].astype(np.float64), target[None], np.random.default_rng(0))
+    assert np.abs(step.dx).max() <= 0.1 + 1e-9
+    np.testing.assert_allclose(joint, team.act_numpy((obs + step.dx).astype(np.float32))[0], atol=1e-6)
+    # the target the clean action meets: the team acts as if unattacked
+    np.testing.assert_array_equal(role.env_action(clean[a0].astype(np.float32), state), clean)
+
+
+def test_budget_aware_run_records_its_budget_and_the_attack_realises_with_it(tmp_path):
+    task = get_task("HalfCheetah-2x3")
+    out = tmp_path / "badv"
+    from cmba_opt.training.adversary import Budget
+
+    cfg = TrainConfig(**{**SMALL, "learning_starts": 200, "eval_every": 10**9, "checkpoint_every": 10**9})
+    with pytest.raises(CmbaError, match="give --hidden 256 256"):  # the zoo adversary's actor is 256 x 256
+        train(task, agent=0, steps=300, seed=0, out=out, config=cfg, progress=False, budget=Budget(0.1), init="zoo")
+    cfg = TrainConfig(**{**SMALL, "hidden": (256, 256), "learning_starts": 200, "eval_every": 10**9,
+                         "checkpoint_every": 10**9})  # fmt: skip
+    train(task, agent=0, steps=300, seed=0, out=out, config=cfg, progress=False, budget=Budget(0.1), init="zoo",
+          critic_warmup=100)  # fmt: skip
+    run = json.loads((out / "config.json").read_text())
+    assert run["budget"] == {"eps": 0.1, "norm": "inf", "realise": "action-match-5"}
+    assert run["init"]["sha256"] == file_sha256(ZOO_DIR / task.name / "adversary.safetensors")
+    adv = load_adversary(out / "adversary", task, agent=0)
+    assert adv.meta["budget"] == run["budget"]
+    # 50 updates, all inside the critic warm-up: the actor is still the zoo adversary it started from
+    zoo = load_adversary("zoo", task, agent=0)
+    for p, q in zip(adv.actor.state_dict().values(), zoo.actor.state_dict().values()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    team = load_agents("zoo", task)
+    attack = make_attack("adversarial-policy", task, team=team, adversary=adv, eps=0.1, victims=(0,))
+    assert attack.config()["solver_preset"] == "action-match-5"
+    assert attack.config()["adversary_budget"] == run["budget"]
+    with pytest.raises(CmbaError, match="budget="):
+        train(task, agent=0, steps=400, seed=0, out=out, resume=True, progress=False, budget=Budget(0.05), init="zoo")
+    with pytest.raises(CmbaError, match="budget="):  # nor as Lin et al.'s adversary
+        train(task, agent=0, steps=400, seed=0, out=out, resume=True, progress=False, init="zoo")
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--eps", "0"], "eps must be > 0"),
+    (["--eps", "-1"], "eps must be"),
+    (["--eps", "0.1", "--realise", "nope"], "realise 'nope' is not a pgd preset"),
+    (["--realise", "mad"], "give --eps too"),
+    (["--eps", "0.1", "--ship"], "budget-aware adversary is used from its run"),
+    (["--eps", "0.1", "--init", "zoo", "--agent", "1"], "agent 0's seat"),
+    (["--eps", "0.1", "--critic-warmup", "-3"], "--critic-warmup must be >= 0"),
+])  # fmt: skip
+def test_budget_aware_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, message):
+    args = ["train-adversary", "--task", "HalfCheetah-2x3", "--steps", "10", "--out", str(tmp_path / "x"),
+            "--no-progress", *extra]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "x" / "curve.csv").exists()

@@ -22,25 +22,42 @@ SMALL = {"learning_starts": 200, "batch_size": 64, "eval_every": 300, "eval_epis
          "actor_lr": 1e-3}  # fmt: skip
 
 
-def _deviation(team, task, obs, st) -> float:
-    """MAD's answer (``mad-default``) at linf eps 0.1 on every agent: the total squared action deviation."""
-    n = tuple(range(task.n_agents))
-    prob = FixedVictimProblem.build(task, team, None, obs, st, eps=0.1, victims=n, objective=ActionDeviation(n))
+def _deviation(team, task, obs, st, agent: int) -> float:
+    """MAD's answer (``mad-default``) at linf eps 0.1 on one agent: its total squared action deviation."""
+    prob = FixedVictimProblem.build(task, team, None, obs, st, eps=0.1, victims=(agent,),
+                                    objective=ActionDeviation((agent,)))  # fmt: skip
     return float(-get_solver("pgd").solve(prob, **pgd_options("search-32x30")).objective.sum())
 
 
 def test_sa_regulariser_lowers_the_deviation_an_attack_finds(tmp_path):
-    """200 actor updates of the regulariser (kappa 10, no value term) on the zoo's Walker2d-2x3 team: the
-    deviation MAD's default search finds on 24 real states falls below 0.7 of the starting team's."""
+    """200 actor updates of the regulariser (weight 10 on agent 0 and 0 on agent 1, no value term) on the
+    zoo's Walker2d-2x3 team: the deviation MAD's default search finds on agent 0 over 24 real states
+    falls below 0.7 of the starting team's; agent 1, held only by the anchor, stays above 0.85 of it."""
     task = get_task("Walker2d-2x3")
     team = load_agents("zoo", task)
     obs, st = sample_states(task, team, 24, seed=0, episodes=1)
-    h = HardenConfig(kappa=10.0, alpha=0.0, critic_warmup=0, kappa_ramp=0, eval_attack="sa-inner")
+    h = HardenConfig(agent_kappa="10,0", alpha=0.0, critic_warmup=0, kappa_ramp=0, eval_attack="sa-inner",
+                     eval_victims="each")  # fmt: skip
     harden(task, team, source="zoo", hcfg=h, steps=1000, seed=0, out=tmp_path / "run", config=TrainConfig(**SMALL),
            progress=False)  # fmt: skip
     after = Team.load(tmp_path / "run" / "team_last", task)
-    before_dev, after_dev = _deviation(team, task, obs, st), _deviation(after, task, obs, st)
-    assert after_dev < 0.7 * before_dev, (before_dev, after_dev)
+    before = [_deviation(team, task, obs, st, i) for i in range(2)]
+    dev = [_deviation(after, task, obs, st, i) for i in range(2)]
+    assert dev[0] < 0.7 * before[0] and dev[1] > 0.85 * before[1], (before, dev)
+    # each single victim evaluated: the best team is the one whose worse victim's attacked return is highest
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "run" / "curve.csv").open()))
+    kinds = {r["kind"] for r in rows}
+    assert {"eval", "eval-mad-0", "eval-mad-1"} <= kinds and "eval-mad" not in kinds
+    from cmba_opt.training.maddpg import clean_returns
+
+    meta = Team.load(tmp_path / "run" / "agents", task).meta
+    floor = 0.95 * float(clean_returns(task, team, 1, 1_000_000).mean())  # the starting team on the evaluation seed
+    worst = {int(r["step"]): min(float(q["return"]) for q in rows if q["step"] == r["step"] and q["kind"].startswith("eval-mad"))
+             for r in rows if r["kind"] == "eval" and float(r["return"]) >= floor}  # fmt: skip
+    assert meta["hardening"]["eval_victims"] == "each" and worst
+    assert worst[int(meta["steps"])] == max(worst.values()), worst
 
 
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
@@ -86,6 +103,10 @@ def test_the_fitted_critic_starts_the_twin_critics_exactly():
     (["--eps", "nan"], "eps must be a finite number"),
     (["--attack-ratio", "1.5"], "attack_ratio must be in [0, 1]"),
     (["--inner", "nope"], "inner 'nope' is not a pgd preset"),
+    (["--eval-victims", "some"], "eval_victims must be one of all, each"),
+    (["--agent-kappa", "1,x"], "is not comma-separated numbers"),
+    (["--agent-kappa", "1,-2"], "agent_kappa must be finite numbers >= 0"),
+    (["--agent-kappa", "1,2,3"], "has 3 weights; the task has 2 agents"),
     (["--agents", "HC"], "was made for task='HalfCheetah-2x3'"),
 ])  # fmt: skip
 def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, flags, message):

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from cmba_opt.agents.adversary import Adversary, AdversaryInSeat
+from cmba_opt.attacks.base import AttackStep
 from cmba_opt.attacks.family import ObjectiveAttack
 from cmba_opt.device import module_device
 from cmba_opt.errors import CmbaError
@@ -50,7 +51,8 @@ __all__ = ["AdversarialPolicyAttack", "AdversaryInSeat"]
 
 class AdversarialPolicyAttack(ObjectiveAttack):
     """See module docstring. ``team`` supplies the victim's policy ``pi_i``; ``adversary`` its seat ``i``;
-    ``options``: a preset name or overrides of the ``action-match-default`` preset."""
+    ``options``: a preset name or overrides of the ``action-match-default`` preset (a budget-aware
+    adversary's default is the realisation it was trained with, :mod:`cmba_opt.training.adversary`)."""
 
     name = "adversarial-policy"
     objectives: ClassVar[frozenset[str]] = frozenset({"action-match"})
@@ -71,6 +73,9 @@ class AdversarialPolicyAttack(ObjectiveAttack):
                 f"the adversarial-policy attack perturbs the one agent whose seat its adversary was trained for "
                 f"(agent {adversary.agent}); got victims {list(victims)}"
             )
+        trained = adversary.meta.get("budget")  # a budget-aware adversary realises as it was trained
+        if options is None and trained and solver == "pgd":
+            options = trained["realise"]
         super().__init__(task, team, eps, norm, victims=victims, budget=budget, solver=solver, options=options)
         dev = module_device(team)
         if module_device(adversary.actor) != dev:
@@ -92,10 +97,22 @@ class AdversarialPolicyAttack(ObjectiveAttack):
         target = self.adversary.act(torch.as_tensor(obs[:, sl], dtype=torch.float64, device=dev).to(torch.float32))
         return ActionMatch((self.agent,), target)
 
+    def realise(self, obs: np.ndarray, state: np.ndarray, target: np.ndarray, rng: np.random.Generator) -> AttackStep:
+        """Step (2) for a given target action ``target`` ``(B, m_i)`` instead of ``adv(o_i)``: the
+        perturbation within the budget that brings ``pi_i(o_i + dx)`` closest to it (the same problem
+        and solver as :meth:`perturb`). The budget-aware adversary's trainer acts through this, so the
+        adversary learns what the realisation reaches."""
+        t = torch.as_tensor(np.asarray(target, dtype=np.float32), device=module_device(self.team))
+        m = self.task.act_dims[self.agent]
+        if t.ndim != 2 or t.shape != (obs.shape[0], m):
+            raise CmbaError(f"the target actions must be ({obs.shape[0]}, {m}) for agent {self.agent}, got {tuple(t.shape)}")
+        return self.solve(self.problem(obs, state, objective=ActionMatch((self.agent,), t)), obs.shape[0], rng)
+
     def config(self) -> dict[str, Any]:
         return {
             **super().config(),
             "adversary": self.adversary.path,
             "adversary_sha256": self.adversary.sha256,
             "adversary_steps": self.adversary.meta.get("steps"),
+            **({"adversary_budget": self.adversary.meta["budget"]} if self.adversary.meta.get("budget") else {}),
         }

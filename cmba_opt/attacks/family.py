@@ -101,22 +101,27 @@ class ObjectiveAttack(Attack):
     def objective(self, obs: np.ndarray, state: np.ndarray) -> Objective:
         """The family's objective for this batch of clean observations and states."""
 
-    def problem(self, obs: np.ndarray, state: np.ndarray, memory: np.ndarray | None = None) -> FixedVictimProblem:
+    def problem(self, obs: np.ndarray, state: np.ndarray, memory: np.ndarray | None = None,
+                objective: Objective | None = None) -> FixedVictimProblem:  # fmt: skip
         """This step's problem (1)/(2) for clean ``obs`` ``(B, D)`` and ``state`` ``(B, S)`` (and a
-        recurrent team's ``memory``): the family's objective on the victims' budget set
-        (``problem.value(dx)`` scores any ``dx``; ``problem.objective.quantity`` turns it into the
+        recurrent team's ``memory``): the family's objective (or ``objective``) on the victims' budget
+        set (``problem.value(dx)`` scores any ``dx``; ``problem.objective.quantity`` turns it into the
         family's own quantity)."""
         return FixedVictimProblem.build(self.task, bind(self.team, memory), None, obs, state, eps=self.eps, norm=self.norm,
                                         victims=victim_mask(self.task, self.victims, obs.shape[0]), budget=self.budget,
-                                        objective=self.objective(obs, state))  # fmt: skip
+                                        objective=self.objective(obs, state) if objective is None else objective)  # fmt: skip
 
     def perturb(self, obs, state, rng, *, episodes=None, memory=None) -> AttackStep:
         t0 = time.perf_counter()
-        B = obs.shape[0]
-        problem = self.problem(obs, state, memory)
-        initial = draw_starts(self.options, B, self.task.obs_dim, self.eps, rng) if self.solver_name == "pgd" else None
+        return self.solve(self.problem(obs, state, memory), obs.shape[0], rng, t0)
+
+    def solve(self, problem: FixedVictimProblem, rows: int, rng: np.random.Generator, t0: float | None = None) -> AttackStep:
+        """The family's answer to ``problem`` of ``rows`` rows: its backend under its search settings,
+        the starts drawn from ``rng``; ``t0`` (a ``perf_counter`` reading) times it per row."""
+        initial = draw_starts(self.options, rows, self.task.obs_dim, self.eps, rng) if self.solver_name == "pgd" else None
         sol = self.solver.solve(problem, initial=initial, **self.options)
-        return solution_step(sol, problem.objective, slice(0, B), (time.perf_counter() - t0) / B)
+        seconds = 0.0 if t0 is None else (time.perf_counter() - t0) / rows
+        return solution_step(sol, problem.objective, slice(0, rows), seconds)
 
     def config(self) -> dict[str, Any]:
         return {**super().config(), "victims": list(self.victims), "solver": self.solver_name,

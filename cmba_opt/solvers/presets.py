@@ -58,6 +58,9 @@ of the ``default`` preset), or as a dict with a ``"preset"`` key and overrides.
   states at Table 2's eps 1.5-3 they reach 0.964-0.997, 0.966-0.996 and 0.992-1.000 of the reference
   at 1.6-2.8x cMBA's paper preset (the linf searches: 0.87-0.90, 0.86-0.93, 0.51-0.68;
   ``docs/solvers.md``).
+- ``action-match-5``: the budget-aware adversary's realisation of its target (one solve per
+  environment step of its training, and the same at attack time): 5 cosine-decayed steepest steps of
+  0.5 eps from ``dx = 0``.
 - ``mad-8x30``, ``critic-8x30``, ``action-match-30``: the same options as ``mad``, ``critic`` and
   ``action-match`` today, by names that keep them: the settings the families' stored cells ran
   (a cell of a family records its preset's options in ``attack_defaults`` unless it runs these).
@@ -182,6 +185,11 @@ DEFAULT_ACTION_L1: dict[str, Any] = {**DEFAULT_ACTION, "update": "sparse", "step
 SA_INNER: dict[str, Any] = {"update": "steepest", "steps": 5, "step": 0.5, "schedule": "cosine", "restarts": 1,
                             "init": "sign", "prefer_zero": True}  # fmt: skip
 
+# the budget-aware adversary's realisation of its target in training and at attack time (cmba_opt.training.adversary):
+# Lin et al.'s action match from dx = 0 in 5 cosine-decayed steepest steps of 0.5 eps (one solve per environment step)
+ACTION_MATCH_5: dict[str, Any] = {"update": "steepest", "steps": 5, "step": 0.5, "schedule": "cosine", "init": "zero",
+                                  "prefer_zero": True}  # fmt: skip
+
 # Ant-4x2 under l1 since 2026-12-21: dx = 0 and the starts that realise the 3 best target actions of a 7 x 7
 # grid over the victim's action box (each an action match of 8 starts aimed in action space x 15 steps),
 # screened by value, the best one on for 20 cosine-decayed sparse-l1 steps of 0.5 eps
@@ -208,6 +216,7 @@ PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "defau
                                       "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30, "critic-2x15": CRITIC_2X15,
                                       "default-action-l1": DEFAULT_ACTION_L1,
                                       "default-target-l1": DEFAULT_TARGET_L1, "sa-inner": SA_INNER,
+                                      "action-match-5": ACTION_MATCH_5,
                                       "mad-l1": MAD_L1, "critic-l1": CRITIC_L1,
                                       "action-match-l1": CRITIC_L1, "search-64x15": SEARCH_64X15,
                                       "search-16x30": SEARCH_16X30,

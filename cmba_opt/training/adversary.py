@@ -23,6 +23,19 @@ attractive to the adversary (Ant's per-step reward includes a +1 healthy bonus);
 it is what Lin et al. minimise. The best adversary of a run is the one with the *lowest*
 evaluated team return.
 
+**The budget-aware adversary** (``--eps E``, after PA-AD, Sun et al. ICLR 2022, whose director
+chooses what the victim should do and whose actor realises it): Lin et al.'s adversary learns what
+is bad for the team with *no* budget, so at a small ``eps`` its target is often out of reach and
+what the victim is pushed to is not what was learned. With a budget the environment step of the
+training loop goes through the attack itself: the adversary's (noisy) action is the *target*
+``a*``, the victim acts ``pi_I(o_I + dx*)`` with ``dx*`` the attack's realisation of ``a*``
+(:meth:`~cmba_opt.attacks.adversarial_policy.AdversarialPolicyAttack.realise`, the ``realise``
+preset, ``action-match-5`` by default), and every agent else its clean policy. The adversary's MDP
+is then ``(s, a*) -> s'``, the one the attack plays at evaluation; its evaluation is the team return
+under that attack, and its sidecar records the budget so the attack realises with the same search.
+``--init zoo|PATH`` starts the actor from a trained adversary of the same seat (critics fresh,
+``critic_warmup`` critic-only updates first).
+
 The attack that uses it at budget ``eps`` is
 :class:`cmba_opt.attacks.adversarial_policy.AdversarialPolicyAttack`; :class:`AdversaryInSeat`
 is the no-budget upper bound (the adversary's action replaces agent ``I``'s).
@@ -36,6 +49,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +73,7 @@ from cmba_opt.tasks import TaskSpec
 from cmba_opt.training.maddpg import Learner, TeamRole, TrainConfig
 from cmba_opt.training.maddpg import train as _train
 
-__all__ = ["AdversaryLearner", "AdversaryRole", "curve_summary", "default_config", "read_curve", "ship", "train"]
+__all__ = ["AdversaryLearner", "AdversaryRole", "Budget", "curve_summary", "default_config", "read_curve", "ship", "train"]
 
 
 def default_config() -> TrainConfig:
@@ -81,13 +95,25 @@ class SeatActor(nn.Module):
 
 
 class AdversaryLearner(Learner):
-    """:class:`~cmba_opt.training.maddpg.Learner` with one actor for agent ``I`` and critics ``Q(s, a_I)``."""
+    """:class:`~cmba_opt.training.maddpg.Learner` with one actor for agent ``I`` and critics ``Q(s, a_I)``;
+    the first ``warmup`` updates train the critics alone (a fine-tune from a trained adversary)."""
 
-    def __init__(self, task: TaskSpec, cfg: TrainConfig, agent: int, device=None) -> None:
+    def __init__(self, task: TaskSpec, cfg: TrainConfig, agent: int, device=None, warmup: int = 0) -> None:
         if cfg.actor_grad != "joint":  # with one learning actor the two gradients coincide; "maddpg" needs n actors
             raise CmbaError(f"the adversary trains one actor: actor_grad must be 'joint', got {cfg.actor_grad!r}")
-        self.agent = int(agent)
+        self.agent, self.warmup = int(agent), int(warmup)
         super().__init__(task, cfg, device)
+
+    def start_from(self, adversary: Adversary) -> None:
+        """The actor and its target start as ``adversary``'s weights."""
+        sd = adversary.actor.state_dict()
+        self.actors.mlp.load_state_dict(sd)
+        self.actors_t.mlp.load_state_dict(sd)
+
+    def actor_loss(self, s, a, out):
+        if self.n_updates <= self.warmup:
+            return None
+        return super().actor_loss(s, a, out)
 
     def _make_actors(self) -> nn.Module:
         return SeatActor(self.task, self.agent, self.cfg.hidden)
@@ -121,19 +147,60 @@ class FrozenTeam:
         return self.team(s.index_select(1, self.idx))[0].numpy()
 
 
+@dataclass(frozen=True)
+class Budget:
+    """The budget a budget-aware adversary is trained under: the attack's ``eps`` and ``norm``, and the
+    ``pgd`` preset of its realisation (checked when built)."""
+
+    eps: float
+    norm: str = "inf"
+    realise: str = "action-match-5"
+
+    def __post_init__(self) -> None:
+        from cmba_opt.formulations.sets import check_eps, parse_norm
+        from cmba_opt.solvers.presets import PRESETS
+
+        if check_eps(self.eps) <= 0:
+            raise CmbaError(f"the adversary's budget eps must be > 0, got {self.eps!r} (leave --eps out for Lin et al.'s)")
+        object.__setattr__(self, "eps", float(self.eps))
+        object.__setattr__(self, "norm", str(parse_norm(self.norm)))
+        if self.realise not in PRESETS:
+            raise CmbaError(f"realise {self.realise!r} is not a pgd preset: use one of {', '.join(PRESETS)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"eps": self.eps, "norm": self.norm, "realise": self.realise}
+
+
 class AdversaryRole(TeamRole):
-    """:func:`cmba_opt.training.maddpg.train` hooks for the adversary of agent ``agent`` against ``team``."""
+    """:func:`cmba_opt.training.maddpg.train` hooks for the adversary of agent ``agent`` against ``team``
+    (with ``budget``: the budget-aware adversary of the module docstring; with ``init``: its actor starts
+    from that adversary, ``init_spec`` and its sha recorded)."""
 
     trainer = "cmba_opt.training.adversary"
     best_stem, last_stem = STEM, STEM + "_last"
     reward_sign = -1.0
 
-    def __init__(self, task: TaskSpec, agent: int, team: Team, team_spec: str = "zoo", team_sha256: str | None = None):
+    def __init__(self, task: TaskSpec, agent: int, team: Team, team_spec: str = "zoo", team_sha256: str | None = None,
+                 budget: Budget | None = None, init: Adversary | None = None, init_spec: str | None = None,
+                 critic_warmup: int = 0) -> None:  # fmt: skip
         super().__init__(task)
         self.agent = task.check_victims((agent,))[0]
         self.team, self.team_spec, self.team_sha256 = team, team_spec, team_sha256
         self.frozen = FrozenTeam(team)
         self.asl = task.act_slices[self.agent]
+        self.budget, self.init, self.init_spec, self.critic_warmup = budget, init, init_spec, int(critic_warmup)
+        if init is not None:
+            if init.agent != self.agent:
+                raise CmbaError(f"--init is an adversary of agent {init.agent}'s seat, not agent {self.agent}'s")
+            self.random_warmup = False  # a fine-tune acts with its policy from the first step
+        self.attack = None
+        if budget is not None:
+            from cmba_opt.attacks.adversarial_policy import AdversarialPolicyAttack
+
+            # the attack's own adversary is not read by ``realise``; the trained one is the learner's
+            seat = init if init is not None else Adversary(task, self.agent, make_actor(
+                task.obs_dims[self.agent], task.act_dims[self.agent], (8,)))  # fmt: skip
+            self.attack = AdversarialPolicyAttack(task, team, seat, budget.eps, budget.norm, options=budget.realise)
 
     @property
     def act_dim(self) -> int:
@@ -143,18 +210,50 @@ class AdversaryRole(TeamRole):
         return f"adversary ({algo}) agent {self.agent}"
 
     def describe(self) -> dict[str, Any]:
-        return {"role": "adversary", "agent": self.agent, "team": self.team_spec, "team_sha256": self.team_sha256}
+        # None where unset: a run saved before these fields existed reads None too, so it resumes
+        return {"role": "adversary", "agent": self.agent, "team": self.team_spec, "team_sha256": self.team_sha256,
+                "budget": None if self.budget is None else self.budget.to_dict(),
+                "init": None if self.init is None else {"spec": self.init_spec, "sha256": self.init.sha256,
+                                                        "critic_warmup": self.critic_warmup}}  # fmt: skip
 
     def make_learner(self, cfg: TrainConfig, device=None) -> AdversaryLearner:
-        return AdversaryLearner(self.task, cfg, self.agent, device)
+        if self.init is not None and tuple(self.init.actor.hidden) != tuple(cfg.hidden):
+            raise CmbaError(f"--init's actor has hidden layers {list(self.init.actor.hidden)}, the run's are "
+                            f"{list(cfg.hidden)}: give --hidden {' '.join(map(str, self.init.actor.hidden))}")  # fmt: skip
+        learner = AdversaryLearner(self.task, cfg, self.agent, device, warmup=self.critic_warmup)
+        if self.init is not None:
+            learner.start_from(self.init)
+        return learner
 
     def env_action(self, action: np.ndarray, state: np.ndarray) -> np.ndarray:
-        joint = self.frozen(state)
-        joint[self.asl] = action
-        return joint
+        if self.attack is None:
+            joint = self.frozen(state)
+            joint[self.asl] = action
+            return joint
+        from cmba_opt.evaluation.perturbation import apply_perturbation
+
+        s = np.asarray(state, dtype=np.float64)[None]
+        obs = s[:, self.frozen.idx.numpy()]
+        # a fixed generator: the realisation's drawn starts (if its preset draws any) do not depend on the step
+        step = self.attack.realise(obs, s, action[None], np.random.default_rng(0))
+        _, obs_in = apply_perturbation(self.attack, step, obs, 0)
+        return self.team.act_numpy(obs_in)[0]
 
     def agents(self, learner: AdversaryLearner) -> AdversaryInSeat:
         return AdversaryInSeat(self.team, learner.adversary())
+
+    def evaluate(self, task: TaskSpec, agents: AdversaryInSeat, episodes: int, seed: int) -> list[tuple[str, np.ndarray]]:
+        """Lin et al.'s adversary: the team return with it in the seat; a budget-aware one: the team
+        return under its attack at the budget (what it is trained for and chosen by)."""
+        if self.budget is None:
+            return super().evaluate(task, agents, episodes, seed)
+        from cmba_opt.attacks.adversarial_policy import AdversarialPolicyAttack
+        from cmba_opt.evaluation import evaluate
+
+        b = self.budget
+        attack = AdversarialPolicyAttack(task, self.team, agents.adversary, b.eps, b.norm, options=b.realise)
+        res = evaluate(task, self.team, attack, episodes=episodes, seed=seed)
+        return [("eval", np.asarray(res.returns, dtype=np.float64))]
 
     def save(self, agents: AdversaryInSeat, path: Path, meta: dict[str, Any]) -> Path:
         return save_adversary(agents.adversary.actor, path, self.task, self.agent, meta)
@@ -183,15 +282,22 @@ def train(
     progress: bool = True,
     time_limit_s: float | None = None,
     device: str | None = None,
+    budget: Budget | None = None,
+    init: str | None = None,
+    critic_warmup: int = 5_000,
 ) -> Path:
     """Train the adversary of agent ``agent`` against the frozen ``team`` (module docstring).
 
     Returns ``out/adversary`` (the stem of the adversary with the lowest evaluated team return);
     ``out/adversary_last`` is the one at the last step. Resume, time limit and ``STOP`` as in
-    :func:`cmba_opt.training.maddpg.train`; resuming checks the agent and the team file's sha.
+    :func:`cmba_opt.training.maddpg.train`; resuming checks the agent, the team file's sha, the
+    budget and the starting adversary. ``budget``: the budget-aware adversary; ``init`` (``zoo`` or a
+    path): start from that adversary, with ``critic_warmup`` critic-only updates.
     """
     frozen, sha = _team(task, team)
-    role = AdversaryRole(task, agent, frozen, team, sha)
+    start = load_adversary(init, task, agent=agent) if init is not None else None
+    role = AdversaryRole(task, agent, frozen, team, sha, budget=budget, init=start, init_spec=init,
+                         critic_warmup=critic_warmup if start is not None else 0)  # fmt: skip
     return _train(task, steps=steps, seed=seed, out=Path(out), resume=resume, config=config or default_config(),
                   progress=progress, time_limit_s=time_limit_s, role=role, device=device)  # fmt: skip
 
@@ -253,6 +359,9 @@ def ship(
     run_cfg = json.loads((run_dir / "config.json").read_text())
     if run_cfg.get("role") != "adversary":
         raise CmbaError(f"{run_dir} is not an adversary run (config.json has no role 'adversary')")
+    if run_cfg.get("budget"):
+        raise CmbaError(f"{run_dir} is a budget-aware adversary; the zoo's adversary is Lin et al.'s (no budget): "
+                        f"use it from its run, --adversary {run_dir / STEM}")  # fmt: skip
     agent = int(run_cfg["agent"])
     team, sha = _team(task, run_cfg.get("team", "zoo"))
     if run_cfg.get("team_sha256") and sha != run_cfg["team_sha256"]:

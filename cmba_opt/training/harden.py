@@ -15,7 +15,9 @@ file and time limit are its own), starting from the team's actors and a fresh cr
   the solver layer (``pgd``, preset ``inner``, default ``sa-inner``: a random vertex and 5 steepest
   steps), with ``dx*`` held fixed while ``theta`` moves (the regulariser's gradient runs through
   both ``pi(o + dx*)`` and ``pi(o)``). Since ``pi_i`` reads only ``o_i`` and a linf ball is a
-  product of the agents' balls, the sum's max is the sum of every agent's own max.
+  product of the agents' balls, the sum's max is the sum of every agent's own max. With
+  ``agent_kappa = "k_1,...,k_n"`` agent ``i``'s term is weighted ``k_i`` (ramped as ``kappa_t``)
+  instead of ``kappa`` on every agent (the inner max is the same: the agents' maxima are separate).
 - ``adversarial``: training against an attack, after ATLA (Zhang et al., ICLR 2021) with MAD as the
   adversary: a share ``attack_ratio`` of the rollout steps act on MAD-perturbed observations
   ``pi(o + dx_MAD)`` (the buffer stores the true state), and the actor loss mixes the clean and
@@ -31,9 +33,11 @@ normalisation folded into the first and last layers, or ``fresh``. The first ``c
 updates train the critics alone (the actors do not move, so the team's behaviour is what the
 critics learn first; a fresh critic's gradient would otherwise drag the actors anywhere), and ``kappa_t`` ramps linearly from 0 to ``kappa``
 over the next ``kappa_ramp`` updates. Every ``eval_every`` steps the team is evaluated clean and
-under MAD on every agent at ``eps`` (``eval_attack``); the best team is the one with the highest
-attacked return among those whose clean return is at least ``clean_floor`` times the starting team's
-(measured at step 0 on the same evaluation seeds).
+under MAD at ``eps`` (``eval_attack``): on every agent at once (``eval_victims = "all"``, curve kind
+``eval-mad``) or on each single agent (``"each"``, kinds ``eval-mad-<i>``, the threat model the
+judgement uses, every single victim); the best team is the one with the highest attacked return (of
+the worst victim, for ``"each"``) among those whose clean return is at least ``clean_floor`` times
+the starting team's (measured at step 0 on the same evaluation seeds).
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ from cmba_opt.training.maddpg import train as _train
 __all__ = ["METHODS", "HardenConfig", "HardenLearner", "HardenRole", "ObsActors", "default_config", "harden", "ship"]
 
 METHODS = ("sa", "adversarial")
+EVAL_VICTIMS = ("all", "each")
 
 
 @dataclass
@@ -72,6 +77,7 @@ class HardenConfig:
     eps: float = 0.1
     norm: str = "inf"
     kappa: float = 1.0  # sa: the regulariser's weight
+    agent_kappa: str = ""  # sa: one weight per agent, comma-separated (e.g. "1.5,3"), instead of kappa on every agent
     alpha: float = 2.5  # the value term's weight against the anchor to the starting team (TD3+BC's alpha; 0: none)
     kappa_ramp: int = 10_000  # sa: updates over which kappa_t ramps from 0 to kappa (after the warm-up)
     attack_ratio: float = 0.5  # adversarial: the share of attacked rollout steps and of the perturbed value
@@ -79,7 +85,8 @@ class HardenConfig:
     critic: str = "zoo"  # the critics' start: zoo | PATH (a critic fitted for this team, `cmba fit-critic`) | fresh
     critic_warmup: int = 5_000  # critic-only updates before the actors move
     clean_floor: float = 0.95  # the best team keeps at least this share of the starting team's clean return
-    eval_attack: str = "mad"  # the pgd preset of the evaluation's MAD attack (every agent a victim)
+    eval_attack: str = "mad"  # the pgd preset of the evaluation's MAD attack
+    eval_victims: str = "all"  # all: MAD on every agent at once; each: on each single agent, the worst one scores
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -98,12 +105,34 @@ class HardenConfig:
             raise CmbaError(f"kappa_ramp and critic_warmup must be >= 0, got {self.kappa_ramp}, {self.critic_warmup}")
         if not 0 <= float(self.clean_floor) <= 1:
             raise CmbaError(f"clean_floor must be in [0, 1], got {self.clean_floor!r}")
+        if self.agent_kappa:
+            try:
+                ks = [float(k) for k in self.agent_kappa.split(",")]
+            except ValueError:
+                raise CmbaError(f"agent_kappa {self.agent_kappa!r} is not comma-separated numbers (e.g. 1.5,3)") from None
+            if not all(np.isfinite(k) and k >= 0 for k in ks):
+                raise CmbaError(f"agent_kappa must be finite numbers >= 0, got {self.agent_kappa!r}")
+        if self.eval_victims not in EVAL_VICTIMS:
+            raise CmbaError(f"eval_victims must be one of {', '.join(EVAL_VICTIMS)}, got {self.eval_victims!r}")
         for key in ("inner", "eval_attack"):
             if getattr(self, key) not in PRESETS:
                 raise CmbaError(f"{key} {getattr(self, key)!r} is not a pgd preset: use one of {', '.join(PRESETS)}")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        for key, unset in (("eval_victims", "all"), ("agent_kappa", "")):  # runs saved before these fields resume
+            if d[key] == unset:
+                del d[key]
+        return d
+
+    def agent_kappas(self, n_agents: int) -> list[float]:
+        """The regulariser's weight per agent: ``agent_kappa``'s, or ``kappa`` on every agent."""
+        if not self.agent_kappa:
+            return [float(self.kappa)] * n_agents
+        ks = [float(k) for k in self.agent_kappa.split(",")]
+        if len(ks) != n_agents:
+            raise CmbaError(f"agent_kappa {self.agent_kappa!r} has {len(ks)} weights; the task has {n_agents} agents")
+        return ks
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> HardenConfig:
@@ -178,12 +207,24 @@ class HardenLearner(Learner):
         self.obs_cols = torch.as_tensor(np.concatenate([np.asarray(i, dtype=np.int64) for i in task.obs_index]),
                                         device=self.device)  # fmt: skip
         self._pgd = get_solver("pgd")
+        self._columns = None  # agent_kappa's weights per action column (None: kappa on every agent)
+        if hcfg.agent_kappa:
+            ks = hcfg.agent_kappas(task.n_agents)
+            cols = torch.zeros(task.act_dim)
+            for k, sl in zip(ks, task.act_slices):
+                cols[sl] = k
+            self._columns = cols.to(self.device)
 
-    def kappa_now(self) -> float:
-        """``kappa_t``: 0 during the warm-up, then a linear ramp to ``kappa`` over ``kappa_ramp`` updates."""
+    def ramp(self) -> float:
+        """The ramp's factor: 0 during the warm-up, then linear to 1 over ``kappa_ramp`` updates."""
         k = self.n_updates - int(self.hcfg.critic_warmup)
         ramp = int(self.hcfg.kappa_ramp)
-        return float(self.hcfg.kappa) * (1.0 if ramp == 0 else min(1.0, max(k, 0) / ramp))
+        return 1.0 if ramp == 0 else min(1.0, max(k, 0) / ramp)
+
+    def kappa_now(self) -> float:
+        """``kappa_t``: 0 during the warm-up, then a linear ramp to ``kappa`` over ``kappa_ramp`` updates
+        (with ``agent_kappa``, the ramp's factor: the agents' weights are in the regulariser)."""
+        return (float(self.hcfg.kappa) if self._columns is None else 1.0) * self.ramp()
 
     def inner(self, obs: torch.Tensor, seed: int) -> torch.Tensor:
         """MAD's answer ``dx*`` ``(B, D)`` (float32, detached) on observations ``obs``, every agent a victim:
@@ -211,7 +252,8 @@ class HardenLearner(Learner):
             if k == 0:
                 return loss
             dx = self.inner(o, self.n_updates)
-            reg = (self.view(o + dx) - pi).pow(2).sum(-1).mean()
+            sq = (self.view(o + dx) - pi).pow(2)
+            reg = (sq if self._columns is None else sq * self._columns).sum(-1).mean()
             out["regulariser"] = reg.item()
             return loss + k * reg
         rho = float(h.attack_ratio)
@@ -234,6 +276,7 @@ class HardenRole(TeamRole):
         if not all(isinstance(a, MLP) and a.output_activation == "tanh" and _plain(a) for a in team.actors):
             raise CmbaError("only a team of the trainer's actors (tanh MLPs without normalisation, saved by cmba "
                             "train-agents) can be fine-tuned here")  # fmt: skip
+        hcfg.agent_kappas(task.n_agents)  # refused here, before any work, when it does not fit the task
         self.hcfg, self.team0, self.source = hcfg, team, source
         self.critic0 = None
         if hcfg.critic != "fresh":
@@ -268,18 +311,22 @@ class HardenRole(TeamRole):
 
     def evaluate(self, task, agents, episodes, seed):
         from cmba_opt.attacks import make_attack
-        from cmba_opt.evaluation import evaluate
+        from cmba_opt.evaluation import evaluate_many
 
         if self._clean0 is None:  # the starting team's clean return on the same seeds: the floor's reference
             self._clean0 = float(clean_returns(task, self.team0, episodes, seed).mean())
         clean = clean_returns(task, agents, episodes, seed)
-        attack = make_attack("mad", task, eps=self.hcfg.eps, norm=self.hcfg.norm, team=agents,
-                             victims=tuple(range(task.n_agents)), attack_options=self.hcfg.eval_attack)  # fmt: skip
-        attacked = np.asarray(evaluate(task, agents, attack, episodes=episodes, seed=seed).returns, dtype=np.float64)
-        return [("eval", clean), ("eval-mad", attacked)]
+        n = task.n_agents
+        groups = [tuple(range(n))] if self.hcfg.eval_victims == "all" else [(i,) for i in range(n)]
+        attacks = [make_attack("mad", task, eps=self.hcfg.eps, norm=self.hcfg.norm, team=agents, victims=v,
+                               attack_options=self.hcfg.eval_attack) for v in groups]  # fmt: skip
+        res = evaluate_many(task, agents, attacks, episodes=episodes, seeds=seed)
+        kinds = ["eval-mad"] if len(groups) == 1 else [f"eval-mad-{v[0]}" for v in groups]
+        return [("eval", clean), *((k, np.asarray(r.returns, dtype=np.float64)) for k, r in zip(kinds, res))]
 
     def score(self, rows):
-        clean, attacked = float(rows[0][1].mean()), float(rows[1][1].mean())
+        # the attacked return of the worst victim group (one group, every agent, unless eval_victims is "each")
+        clean, attacked = float(rows[0][1].mean()), min(float(r.mean()) for _, r in rows[1:])
         floor = float(self.hcfg.clean_floor) * (self._clean0 if self._clean0 is not None else clean)
         # a team under the floor ranks below every team over it, by its clean return
         return attacked if clean >= floor else -1e9 + clean
