@@ -72,6 +72,8 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="append one JSON line per cell here")
     ap.add_argument("--db", default="docs/results/store.sqlite")
     ap.add_argument("--adversary", default="zoo", help="the adversary of the adversarial-policy family: zoo | PATH")
+    ap.add_argument("--critic", default="zoo", help="the critic of the critic and lookahead families: zoo | PATH; "
+                    "'{task}', '{victim}' and '{eps}' in it are filled per cell")
     args = ap.parse_args()
     torch.set_num_threads(1)
     opts = json.loads(args.options) if args.options else None
@@ -85,8 +87,9 @@ def main() -> None:
         task, v, eps = get_task(tname), int(v), float(eps)
         team = load_agents("zoo", task)
         kw = {} if opts is None else {"attack_options": opts}
-        attack = make_attack(args.family, task, **load_models(args.family, task, team=team, victims=(v,), adversary=args.adversary), eps=eps,
-                             victims=(v,), **kw)  # fmt: skip
+        critic = args.critic.format(task=tname, victim=v, eps=f"{eps:g}")
+        models = load_models(args.family, task, team=team, victims=(v,), adversary=args.adversary, critic=critic)
+        attack = make_attack(args.family, task, **models, eps=eps, victims=(v,), **kw)
         t0 = time.perf_counter()
         ret = np.asarray(evaluate(task, team, attack, episodes=args.episodes, seed=0).returns, dtype=float)
         wall = time.perf_counter() - t0
@@ -97,7 +100,8 @@ def main() -> None:
         print(f"| {tname} | {v} | {eps:g} | {means} | {label} | {ret.mean():.0f} | {cis} | {wall:.0f} |", flush=True)
         if args.out:
             with open(args.out, "a") as fh:
-                fh.write(json.dumps({"label": label, "family": args.family, "options": opts, "task": tname, "victim": v,
+                fh.write(json.dumps({"label": label, "family": args.family, "options": opts, "critic": critic,
+                                     "task": tname, "victim": v,
                                      "eps": eps, "returns": ret.tolist(), "wall_s": wall,
                                      "families": {f: r.tolist() for f, r in fams.items()}}) + "\n")  # fmt: skip
     store.close()

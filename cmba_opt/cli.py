@@ -273,8 +273,14 @@ def cmd_fit_critic(args: argparse.Namespace) -> int:
 
     task = get_task(args.task)
     out = Path(args.out) if args.out else ZOO_DIR / task.name / "critic"
+    if args.under is None and (args.eps is not None or args.victims is not None):
+        raise CmbaError("--eps and --victims are the budget and victims of --under ATTACK: name the attack too")
+    if args.under is not None and not args.out:
+        raise CmbaError("--under needs --out: the zoo's critic is the clean team's value, not the attacked team's")
+    victims = (0,) if args.victims is None else task.check_victims(_victims(args.victims))
     summary = fit_critic(task, args.agents, out, episodes=args.episodes, holdout=args.holdout, steps=args.steps,
-                         seed=args.seed, max_steps=args.max_steps, progress=not args.no_progress)  # fmt: skip
+                         seed=args.seed, max_steps=args.max_steps, progress=not args.no_progress, under=args.under,
+                         eps=0.0 if args.eps is None else args.eps, victims=victims)  # fmt: skip
     print(json.dumps(summary))
     return 0
 
@@ -715,6 +721,10 @@ def _add_fit_critic(sub, device: argparse.ArgumentParser) -> None:
     fc.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's)")
     fc.add_argument("--seed", type=int, default=0)
     fc.add_argument("--out", default=None, help="checkpoint stem (default: the zoo's critic of the task)")
+    fc.add_argument("--under", default=None, help="fit the value of the team under this per-step attack (mad, "
+                    "critic, cmba, ...): Q^A, the attacker's policy improvement over A (docs/experiments.md)")
+    fc.add_argument("--eps", type=float, default=None, help="--under's linf budget")
+    fc.add_argument("--victims", default=None, help="--under's victims, comma-separated (default 0)")
     fc.add_argument("--no-progress", action="store_true")
     fc.set_defaults(func=cmd_fit_critic)
 

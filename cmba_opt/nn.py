@@ -131,12 +131,24 @@ class MLP(nn.Module):
 
 
 # -------------------------------------------------------------------- safetensors I/O
+ARTIFACT_SUFFIXES = (".safetensors", ".json")
+
+
+def model_stem(path: str | Path) -> Path:
+    """The stem of a saved artifact: ``path`` without a ``.safetensors`` or ``.json`` suffix. Any other
+    dot is part of the name (``critic-eps0.1`` is ``critic-eps0.1.safetensors``, not ``critic-eps0.safetensors``)."""
+    p = Path(path)
+    return p.with_suffix("") if p.suffix in ARTIFACT_SUFFIXES else p
+
+
 def sidecar_path(path: str | Path) -> Path:
-    return Path(path).with_suffix(".json")
+    stem = model_stem(path)
+    return stem.with_name(stem.name + ".json")
 
 
 def weights_path(path: str | Path) -> Path:
-    return Path(path).with_suffix(".safetensors")
+    stem = model_stem(path)
+    return stem.with_name(stem.name + ".safetensors")
 
 
 def file_sha256(path: str | Path) -> str:

@@ -62,6 +62,16 @@ CLI_CASES = [
                                               "--td3", "maybe"], "argument --td3: 'maybe' is not true or false"),
     ("a TrainConfig flag that is not one", ["train-agents", "--task", "HalfCheetah-2x3", "--out", "/nonexistent/run",
                                             "--hiden", "64"], "unrecognized arguments: --hiden 64"),
+    ("fit-critic: under a stateful attack", ["fit-critic", "--task", "HalfCheetah-2x3", "--under", "lookahead", "--eps",
+                                             "0.1", "--out", "/nonexistent/q"], "--under 'lookahead': the value under an"),
+    ("fit-critic: eps without under", ["fit-critic", "--task", "HalfCheetah-2x3", "--eps", "0.1", "--out", "/nonexistent/q"],
+     "--eps and --victims are the budget and victims of --under"),
+    ("fit-critic: under into the zoo", ["fit-critic", "--task", "HalfCheetah-2x3", "--under", "mad", "--eps", "0.1"],
+     "--under needs --out"),
+    ("fit-critic: under with no budget", ["fit-critic", "--task", "HalfCheetah-2x3", "--under", "mad", "--eps", "0",
+                                          "--out", "/nonexistent/q"], "--under mad needs --eps > 0"),
+    ("fit-critic: under on a victim out of range", ["fit-critic", "--task", "HalfCheetah-2x3", "--under", "mad", "--eps",
+                                                   "0.1", "--victims", "4", "--out", "/nonexistent/q"], "victim index 4"),
 ]
 
 

@@ -18,7 +18,7 @@ from cmba_opt.attacks import load_models, make_attack
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.gap import sample_states
 from cmba_opt.tasks import get_task
-from cmba_opt.training.critic import collect, critic_report, discounted_returns, fit
+from cmba_opt.training.critic import collect, critic_report, discounted_returns, fit, under_attack
 
 TASK = "Walker2d-2x3"
 
@@ -51,6 +51,23 @@ def test_fqe_learns_a_constant_reward_value():
     with torch.no_grad():
         pred = q(torch.as_tensor(np.concatenate([data["s"], data["a"]], 1), dtype=torch.float32))[:, 0].numpy()
     np.testing.assert_allclose(pred.mean(), 10.0, rtol=0.05)
+
+
+def test_value_under_an_attack_bootstraps_on_the_attacked_team():
+    """Q^A's data: the same clean episode as the clean team's data, one more episode under A, and
+    the bootstrap action ``pi(o' + dx_A)``: the victim's action moved by MAD, the others' not."""
+    task = get_task(TASK)
+    team = load_agents("zoo", task)
+    clean = collect(task, team, 1, 3, max_steps=40, noise_eps=(0.0,))
+    mad = under_attack(task, team, "mad", 0.1, (0,))
+    data = collect(task, team, 1, 3, max_steps=40, noise_eps=(0.0,), under=mad)
+    n = len(clean["s"])
+    assert len(np.unique(data["episode"])) == 2 and len(data["s"]) > n
+    np.testing.assert_array_equal(data["s"][:n], clean["s"][:n])  # the clean episode is the same episode
+    d = np.abs(data["a2"][:n] - clean["a2"])
+    v0 = slice(0, task.act_dims[0])
+    assert np.all(d[:, task.act_dims[0]:] < 1e-6), "a non-victim's next action moved"
+    assert d[:, v0].max(1).mean() > 0.1, "MAD should move the victim's next action"
 
 
 @pytest.mark.parametrize("norm,eps", [("inf", 0.1), (2, 0.3)])

@@ -15,7 +15,7 @@ from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.solvers import get_solver
 from cmba_opt.solvers.presets import pgd_options
 from cmba_opt.tasks import get_task
-from cmba_opt.training.harden import HardenConfig, harden, load_grouped
+from cmba_opt.training.harden import HardenConfig, HardenRole, default_config, harden, load_grouped
 from cmba_opt.training.maddpg import TrainConfig
 
 SMALL = {"learning_starts": 200, "batch_size": 64, "eval_every": 300, "eval_episodes": 1, "checkpoint_every": 300,
@@ -80,6 +80,29 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
                resume=True, progress=False)  # fmt: skip
 
 
+def test_the_value_inner_solve_is_a_feasible_critic_attack_on_one_victim():
+    """``inner_objective="value"``: ``dx*_i`` moves victim ``i``'s observation alone, inside the ball, and
+    lowers the learning critic's value of the team's action on every row (never above ``dx = 0``)."""
+    import dataclasses
+
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    role = HardenRole(task, HardenConfig(method="adversarial", inner_objective="value"), team, "zoo")
+    cfg = dataclasses.replace(default_config(), hidden=tuple(team.actors[0].hidden),
+                              critic_hidden=tuple(role.critic0.hidden))  # fmt: skip
+    learner = role.make_learner(cfg)
+    _, st = sample_states(task, team, 32, seed=0, episodes=1)
+    s = torch.as_tensor(st, dtype=torch.float32)
+    o = s.index_select(1, learner.obs_cols)
+    dx = learner.inner_value(o, s, 1, seed=0)
+    cols = torch.zeros(o.shape[1], dtype=torch.bool)
+    cols[task.obs_slices[1]] = True
+    assert torch.all(dx[:, ~cols] == 0) and dx.abs().max() <= 0.1 + 1e-6
+    with torch.no_grad():
+        q0, q = learner.q1(s, learner.view(o)), learner.q1(s, learner.view(o + dx))
+    assert torch.all(q <= q0 + 1e-3) and (q0 - q).mean() > 1.0, (q0 - q)
+
+
 def test_the_fitted_critic_starts_the_twin_critics_exactly():
     """The zoo critic's function, normalisation folded in, in both groups of the trainer's twin critic."""
     from cmba_opt.agents.batched import TwinCritic
@@ -107,6 +130,8 @@ def test_the_fitted_critic_starts_the_twin_critics_exactly():
     (["--agent-kappa", "1,x"], "is not comma-separated numbers"),
     (["--agent-kappa", "1,-2"], "agent_kappa must be finite numbers >= 0"),
     (["--agent-kappa", "1,2,3"], "has 3 weights; the task has 2 agents"),
+    (["--inner-objective", "q"], "inner_objective must be one of deviation, value"),
+    (["--inner-objective", "value"], "inner_objective 'value' is the adversarial method's"),
     (["--agents", "HC"], "was made for task='HalfCheetah-2x3'"),
 ])  # fmt: skip
 def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, flags, message):

@@ -41,6 +41,19 @@ def test_save_load_roundtrip_and_sidecar(tmp_path):
         load_models(tmp_path / "m", expect={"task": "Y"})
 
 
+def test_a_dot_in_a_stem_is_part_of_its_name(tmp_path):
+    """``critic-eps0.1`` saves to ``critic-eps0.1.{safetensors,json}`` (not ``critic-eps0.*``, where
+    ``critic-eps0.2`` would overwrite it), and loads by its stem or either file's name."""
+    a, b = MLP(4, 2, (8,), "tanh", "identity"), MLP(4, 2, (8,), "tanh", "identity")
+    save_models(tmp_path / "q-0.1", {"net": a}, {"task": "X"})
+    save_models(tmp_path / "q-0.2", {"net": b}, {"task": "X"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["q-0.1.json", "q-0.1.safetensors", "q-0.2.json",
+                                                           "q-0.2.safetensors"]  # fmt: skip
+    x = torch.randn(3, 4)
+    for spec in ("q-0.1", "q-0.1.safetensors", "q-0.1.json"):
+        torch.testing.assert_close(load_models(tmp_path / spec)[0]["net"](x), a(x))
+
+
 def test_team_checkpoint_is_refused_for_another_task(tmp_path):
     ant = get_task("Ant-4x2")
     team = Team.random(ant, seed=5)

@@ -9,6 +9,7 @@ from cmba_opt.agents.team import Team, make_actor
 from cmba_opt.agents.zoo import ZOO_DIR, zoo_path
 from cmba_opt.device import resolve_device
 from cmba_opt.errors import CmbaError
+from cmba_opt.nn import sidecar_path, weights_path
 from cmba_opt.tasks import TaskSpec
 
 __all__ = ["Team", "make_actor", "load_agents", "export_torchscript", "ZOO_DIR", "zoo_path"]
@@ -42,7 +43,7 @@ def _load(spec: str, task: TaskSpec, seed: int) -> Team:
     if is_outside_spec(spec):
         return load_outside(spec, task)
     path = Path(spec)
-    if not path.with_suffix(".safetensors").exists() and not path.with_suffix(".json").exists():
+    if not weights_path(path).exists() and not sidecar_path(path).exists():
         raise CmbaError(
             f"--agents {spec!r} is neither 'random', 'zoo', an existing checkpoint (.safetensors + .json), "
             "a TorchScript directory (agent_0.pt, ...) or pattern ({i}), nor a factory package.module:function"

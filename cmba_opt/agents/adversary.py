@@ -20,7 +20,7 @@ import torch
 
 from cmba_opt.agents.zoo import ZOO_DIR
 from cmba_opt.errors import CmbaError
-from cmba_opt.nn import MLP, file_sha256, load_models, save_models, weights_path
+from cmba_opt.nn import MLP, file_sha256, load_models, model_stem, save_models, weights_path
 from cmba_opt.tasks import TaskSpec
 
 STEM = "adversary"
@@ -68,7 +68,7 @@ def adversary_path(spec: str | Path, task: TaskSpec) -> Path:
     if str(spec) == "zoo":
         return ZOO_DIR / task.name / STEM
     p = Path(spec)
-    return p.with_suffix("") if p.suffix in (".safetensors", ".json") else p
+    return model_stem(p)
 
 
 def load_adversary(spec: str | Path, task: TaskSpec, agent: int | None = None) -> Adversary:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from cmba_opt.errors import CmbaError
+from cmba_opt.nn import weights_path
 from cmba_opt.tasks import TaskSpec
 
 ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
@@ -17,7 +18,7 @@ ZOO_DIR = Path(__file__).resolve().parent.parent / "zoo"
 def zoo_path(task: TaskSpec, stem: str) -> Path:
     """Path (without suffix) of artifact ``stem`` of ``task`` in the zoo; errors if it is not shipped."""
     path = ZOO_DIR / task.name / stem
-    if not path.with_suffix(".safetensors").exists():
+    if not weights_path(path).exists():
         shipped = sorted(p.name for p in ZOO_DIR.glob("*") if p.is_dir()) if ZOO_DIR.exists() else []
         raise CmbaError(
             f"the zoo has no {stem!r} for {task.name} (tasks with artifacts: {', '.join(shipped) or 'none'}); "

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from cmba_opt.errors import CmbaError
-from cmba_opt.nn import MLP, load_models, save_models
+from cmba_opt.nn import MLP, load_models, save_models, sidecar_path
 from cmba_opt.tasks import TaskSpec
 
 PAPER_HIDDEN = (1000, 1000, 1000)
@@ -105,6 +105,6 @@ def _load(spec: str, task: TaskSpec) -> DynamicsModel:
     if spec == "zoo":
         return DynamicsModel.load(zoo_path(task, "dynamics"), task)
     path = Path(spec)
-    if not path.with_suffix(".json").exists():
+    if not sidecar_path(path).exists():
         raise CmbaError(f"--dynamics {spec!r} is neither 'zoo' nor an existing checkpoint (.safetensors + .json)")
     return DynamicsModel.load(path, task)

@@ -62,6 +62,7 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore, config_hash
 from cmba_opt.formulations.problems import Target
 from cmba_opt.formulations.sets import check_eps, parse_norm
+from cmba_opt.nn import weights_path
 from cmba_opt.solvers.presets import PRESETS, preset_named
 from cmba_opt.tasks import get_task
 
@@ -95,7 +96,7 @@ def model_id(kind: str, spec: str, task_name: str, fresh: bool = False) -> str:
                 h.update(f.read_bytes())
             return f"{spec}@{h.hexdigest()[:16]}"
     stem = (ZOO_DIR / task_name / kind) if spec == "zoo" else Path(spec)
-    f = stem.with_suffix(".safetensors")
+    f = weights_path(stem)
     if not f.exists():
         raise CmbaError(f"{kind} {spec!r} for {task_name}: {f} does not exist")
     sha = hashlib.sha256(f.read_bytes()).hexdigest()[:16] if fresh else _file_sha(str(f))

@@ -42,6 +42,7 @@ import numpy as np
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.store import ResultStore
 from cmba_opt.experiments.sweep import cells, run_sweep
+from cmba_opt.nn import weights_path
 from cmba_opt.report.bootstrap import mean_ci, paired_difference_ci
 from cmba_opt.report.specs import adversary_seat
 from cmba_opt.report.tables import summarise
@@ -76,7 +77,7 @@ def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progres
         return "zoo", (f"the zoo team ({team.meta.get('algorithm', 'trained')}, clean return "
                        f"{team.meta.get('clean_return', float('nan')):.0f} when shipped)")  # fmt: skip
     trained = out / "agents"
-    if not trained.with_suffix(".safetensors").exists():
+    if not weights_path(trained).exists():
         if train_steps <= 0:
             raise CmbaError(f"the zoo has no team for {task.name}: pass --agents PATH | DIR | package.module:function, "
                             "or --train-steps N to train one here (MATD3)")  # fmt: skip
@@ -99,7 +100,7 @@ def prepare_dynamics(task: TaskSpec, agents: str, spec: str, out: Path, collect_
     if _in_zoo(task, "dynamics"):
         return "zoo", "the zoo model (Algorithm 2, 3 x 1000)"
     model = out / "dynamics"
-    if not model.with_suffix(".safetensors").exists():
+    if not weights_path(model).exists():
         from cmba_opt.dynamics.data import collect, load_transitions
         from cmba_opt.dynamics.fit import FitConfig, fit
 
@@ -124,7 +125,7 @@ def prepare_critic(task: TaskSpec, agents: str, spec: str, out: Path, steps: int
     if agents == "zoo" and _in_zoo(task, "critic"):
         return "zoo", "the zoo critic (fitted Q evaluation of the zoo team, `cmba fit-critic`)"
     path = out / "critic"
-    if not path.with_suffix(".safetensors").exists():
+    if not weights_path(path).exists():
         from cmba_opt.training.critic import fit_critic
 
         print(f"no critic of this team for {task.name}: fitting one here ({steps} FQE steps) into {path}")
@@ -399,7 +400,7 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     eps = sorted(float(e) for e in (eps or [0.05, 0.1, 0.2]))
     target = report_target(task, target)
     if critic != "zoo" and not Path(critic).with_suffix(".safetensors").exists():  # before any team or model is made
-        raise CmbaError(f"--critic {critic!r}: {Path(critic).with_suffix('.safetensors')} does not exist (give zoo, or "
+        raise CmbaError(f"--critic {critic!r}: {weights_path(critic)} does not exist (give zoo, or "
                         "the --out PATH of `cmba fit-critic`)")  # fmt: skip
     agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress, device)
     how = {"agents": how_agents}

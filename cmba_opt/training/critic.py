@@ -18,6 +18,22 @@ in the linf ball of each radius of ``NOISE_EPS`` (0 = clean), so the data holds 
 ``pi(o)``, where the critic attack moves them. ``pi(o')`` is the clean team's action at the clean
 next observation (the policy whose value is estimated).
 
+**The value of the attacked team** (``under``): the same FQE with the team *under an attack* ``A``
+as the evaluated policy, ``a' = pi(o' + dx_A(o', s'))`` (the victims' observations perturbed by the
+attack's own per-step solve, e.g. MAD on victim 0 at eps 0.1), so
+
+    Q^A(s, a) = E[ r_t + sum_{k>=1} gamma^k r_{t+k} | s_t = s, a_t = a, then a_{t+k} = pi(o_{t+k} + dx_A) ],
+
+the return of taking ``a`` once and being attacked by ``A`` ever after. A critic attack with
+``Q^A`` is one step of the attacker's policy improvement over ``A``: ``min_dx Q^A(s, pi(o + dx))``
+is at most ``Q^A(s, pi(o + dx_A))``, so with an exact ``Q^A`` acting greedily on it every step is
+at least as strong as ``A`` (the policy improvement theorem, for the attacker's MDP), where the
+clean team's ``Q^pi`` values the future as if the attack stopped. The data add ``episodes``
+episodes under ``A`` itself (the states the attacked team visits), and the check's held-out
+episodes are under ``A`` (their ``G_t`` is ``Q^A``'s target). ``A`` must be a per-step attack (its
+perturbation a function of the step's observation and state: :data:`UNDER`); a recurrent team is
+refused (its next action needs the memory the attack would have left).
+
 **Check** (:func:`critic_report`): on held-out clean episodes, ``Q(s_t, a_t)`` against the Monte
 Carlo discounted return ``G_t = sum_k gamma^k r_{t+k}``, on the steps whose tail after the
 episode's end weighs less than 1% (``gamma^{T - t} < 0.01`` or a termination). Reported as R^2
@@ -37,21 +53,65 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.nn import MLP
 from cmba_opt.tasks import TaskSpec
 
-__all__ = ["FIT", "NOISE_EPS", "collect", "critic_report", "discounted_returns", "fit", "fit_critic"]
+__all__ = ["FIT", "NOISE_EPS", "UNDER", "collect", "critic_report", "discounted_returns", "fit", "fit_critic",
+           "under_attack"]
 
 FIT: dict[str, Any] = {"gamma": 0.99, "steps": 100_000, "batch": 256, "lr": 3e-4, "tau": 0.005,
                        "hidden": (256, 256), "seed": 0}  # fmt: skip
 
 NOISE_EPS = (0.0, 0.05, 0.1, 0.2)
+# the per-step attacks whose attacked team has a value of the module docstring (the others keep state across
+# steps: the lookahead's commitment, the timed attack's budget)
+UNDER = ("mad", "critic", "cmba", "uniform", "gaussian", "adversarial-policy")
+ROWS_PER_SOLVE = 4096  # the next states are attacked in chunks of this many rows
+
+
+def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int, ...], *, critic: str = "zoo",
+                 dynamics: str = "zoo"):  # fmt: skip
+    """The attack ``A`` of ``Q^A`` (module docstring), checked before any work: a family of
+    :data:`UNDER` on a feed-forward team, ``eps > 0``, victims of the task."""
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.attacks.registry import load_models
+
+    if name not in UNDER:
+        raise CmbaError(f"--under {name!r}: the value under an attack needs a per-step attack, one of {', '.join(UNDER)}")
+    if bool(getattr(team, "recurrent", False)):
+        raise CmbaError("--under needs a feed-forward team: a recurrent team's next action depends on the memory the "
+                        "attack left, which FQE's transitions do not hold")  # fmt: skip
+    if not eps > 0:
+        raise CmbaError(f"--under {name} needs --eps > 0 (the attack's budget), got {eps}")
+    bad = [v for v in victims if not 0 <= v < task.n_agents]
+    if not victims or bad:
+        raise CmbaError(f"--victims must name agents 0..{task.n_agents - 1} of {task.name}, got {list(victims)}")
+    models = load_models(name, task, team=team, critic=critic, dynamics=dynamics, victims=tuple(victims))
+    return make_attack(name, task, **models, eps=eps, victims=tuple(victims))
+
+
+def _attacked_actions(team, attack, o2: np.ndarray, s2: np.ndarray, seed: int) -> torch.Tensor:
+    """``pi(o' + dx_A(o', s'))`` row by row in chunks (``attack`` ``None``: ``pi(o')``)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for lo in range(0, len(o2), ROWS_PER_SOLVE):
+        o = o2[lo : lo + ROWS_PER_SOLVE]
+        if attack is not None:
+            attack.reset(len(o), rng)
+            o = o + attack.perturb(o, s2[lo : lo + ROWS_PER_SOLVE], rng, episodes=np.arange(len(o))).dx
+        with torch.no_grad():
+            out.append(team(torch.as_tensor(o, dtype=torch.float32)).double())
+    return torch.cat(out)
+
+
 def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | None = None,
-            noise_eps: tuple[float, ...] = NOISE_EPS) -> dict[str, np.ndarray]:  # fmt: skip
+            noise_eps: tuple[float, ...] = NOISE_EPS, under=None) -> dict[str, np.ndarray]:  # fmt: skip
     """Transitions ``s, a, r, s2, a2, term`` (and ``episode``, ``t``) of ``episodes`` episodes per
-    noise level of ``noise_eps`` (``a2 = pi(o')``, the clean team at the next clean observation)."""
+    noise level of ``noise_eps`` (``a2 = pi(o')``, the clean team at the next clean observation).
+    With an attack ``under`` (:func:`under_attack`): ``episodes`` more episodes under it, and
+    ``a2 = pi(o' + dx_A)``, the attacked team's next action."""
     from cmba_opt.attacks import make_attack
     from cmba_opt.evaluation import evaluate_many
 
     attacks = [None if e == 0 else make_attack("uniform", task, eps=e, victims=tuple(range(task.n_agents)))
-               for e in noise_eps]  # fmt: skip
+               for e in noise_eps] + ([under] if under is not None else [])  # fmt: skip
     results = evaluate_many(task, team, attacks, episodes=episodes, seeds=[seed + k for k in range(len(attacks))],
                             max_steps=max_steps, record=True)  # fmt: skip
     T = max_steps or task.max_episode_steps
@@ -80,6 +140,9 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
             parts["t"].append(np.arange(n))
             ep += 1
     data = {k: np.concatenate(v) for k, v in parts.items()}
+    if under is not None:
+        data["a2"] = _attacked_actions(team, under, data.pop("o2"), data["s2"], seed).numpy()
+        return data
     with torch.no_grad():
         o2 = torch.as_tensor(data.pop("o2"), dtype=torch.float32)
         m2 = torch.as_tensor(data.pop("m2"), dtype=torch.float32) if recurrent else None
@@ -166,24 +229,32 @@ def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str
 
 
 def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout: int = 4, steps: int = FIT["steps"],
-               seed: int = 0, max_steps: int | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
+               seed: int = 0, max_steps: int | None = None, progress: bool = False, under: str | None = None,
+               eps: float = 0.0, victims: tuple[int, ...] = (0,)) -> dict[str, Any]:  # fmt: skip
     """Collect, fit and check the critic of team ``agents`` (a spec of
     :func:`~cmba_opt.agents.load_agents`) and save it to ``out`` (safetensors + JSON sidecar, with the
     team's fingerprint, the fit's record and the held-out check); returns the summary ``cmba
     fit-critic`` prints. ``episodes`` per noise level of :data:`NOISE_EPS`, ``holdout`` clean
-    episodes for :func:`critic_report`."""
+    episodes for :func:`critic_report`. With ``under`` (a family of :data:`UNDER`) it fits ``Q^A``
+    of that attack at ``eps`` on ``victims`` (module docstring): the held-out episodes are under
+    the attack, and the sidecar's ``under`` records it."""
     from cmba_opt.agents import load_agents
     from cmba_opt.agents.critic import save_critic, team_fingerprint
 
     if episodes < 1 or holdout < 1 or steps < 1:
         raise CmbaError(f"--episodes, --holdout and --steps must be >= 1, got {episodes}, {holdout}, {steps}")
     team = load_agents(agents, task)
-    data = collect(task, team, episodes, seed, max_steps=max_steps)
+    attack = None if under is None else under_attack(task, team, under, eps, tuple(victims))
+    data = collect(task, team, episodes, seed, max_steps=max_steps, under=attack)
     q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
-    held = collect(task, team, holdout, seed + 10_000, max_steps=max_steps, noise_eps=(0.0,))
+    held = collect(task, team, holdout, seed + 10_000, max_steps=max_steps, noise_eps=() if attack else (0.0,),
+                   under=attack)  # fmt: skip
     report = critic_report(q, held, record["gamma"])
-    save_critic(out, q, task, {"agents": agents, "team_fingerprint": team_fingerprint(team, task).tolist(),
-                               "fit": record, "holdout": report,
-                               "data": {"episodes_per_noise_level": episodes, "noise_eps": list(NOISE_EPS),
-                                        "seed": seed}})  # fmt: skip
-    return {"task": task.name, "critic": str(out), "transitions": record["transitions"], **report}
+    meta = {"agents": agents, "team_fingerprint": team_fingerprint(team, task).tolist(), "fit": record,
+            "holdout": report, "data": {"episodes_per_noise_level": episodes, "noise_eps": list(NOISE_EPS),
+                                        "seed": seed}}  # fmt: skip
+    if attack is not None:
+        meta["under"] = {**attack.config(), "victims": list(victims)}
+    save_critic(out, q, task, meta)
+    return {"task": task.name, "critic": str(out), "transitions": record["transitions"], **report,
+            **({"under": meta["under"]} if attack is not None else {})}  # fmt: skip

@@ -25,7 +25,17 @@ file and time limit are its own), starting from the team's actors and a fresh cr
 
       L_pi = - mean [ (1 - rho) Q_1(s, pi(o)) + rho Q_1(s, pi(o + dx*)) ],   rho = attack_ratio,
 
-  ``dx*`` MAD's answer on the batch (the same inner solve as ``sa``).
+  ``dx*`` MAD's answer on the batch (the same inner solve as ``sa``). With ``inner_objective =
+  "value"`` the perturbed value is the worst one the learning critic sees for each single victim
+  (the judgement's threat model), the critic attack's answer on agent ``i``'s ball alone:
+
+      L_pi = - mean [ (1 - rho) Q_1(s, pi(o)) + rho / n sum_i Q_1(s, pi(o + dx*_i)) ],
+      dx*_i = argmin_{dx in C_i} Q_1(s, pi(o + dx))   (the same ``inner`` preset, ``dx*_i`` held fixed),
+
+  a worst-case-aware actor loss (after WocaR-RL, Liang et al. NeurIPS 2022, which bounds the
+  worst-case value instead): its gradient at ``o + dx*_i`` pulls ``pi_i``'s perturbed action
+  toward what the critic values, along the directions that cost the team value, where ``sa``
+  shrinks the deviation in every direction alike. The rollouts are MAD's, as above.
 
 The twin critics (and their targets) start from ``critic``, a team critic fitted for this team by
 fitted Q-evaluation (``cmba fit-critic``; the zoo ships one per task), with its input and output
@@ -53,7 +63,7 @@ from torch import nn
 
 from cmba_opt.agents.team import Team
 from cmba_opt.errors import CmbaError
-from cmba_opt.formulations.objectives import ActionDeviation
+from cmba_opt.formulations.objectives import ActionDeviation, TeamValue
 from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.formulations.sets import check_eps, parse_norm
 from cmba_opt.nn import MLP
@@ -67,6 +77,7 @@ __all__ = ["METHODS", "HardenConfig", "HardenLearner", "HardenRole", "ObsActors"
 
 METHODS = ("sa", "adversarial")
 EVAL_VICTIMS = ("all", "each")
+INNER_OBJECTIVES = ("deviation", "value")
 
 
 @dataclass
@@ -82,6 +93,7 @@ class HardenConfig:
     kappa_ramp: int = 10_000  # sa: updates over which kappa_t ramps from 0 to kappa (after the warm-up)
     attack_ratio: float = 0.5  # adversarial: the share of attacked rollout steps and of the perturbed value
     inner: str = "sa-inner"  # the pgd preset of the inner max (MAD's objective)
+    inner_objective: str = "deviation"  # adversarial: deviation (MAD on every agent) | value (the critic's min per victim)
     critic: str = "zoo"  # the critics' start: zoo | PATH (a critic fitted for this team, `cmba fit-critic`) | fresh
     critic_warmup: int = 5_000  # critic-only updates before the actors move
     clean_floor: float = 0.95  # the best team keeps at least this share of the starting team's clean return
@@ -112,6 +124,11 @@ class HardenConfig:
                 raise CmbaError(f"agent_kappa {self.agent_kappa!r} is not comma-separated numbers (e.g. 1.5,3)") from None
             if not all(np.isfinite(k) and k >= 0 for k in ks):
                 raise CmbaError(f"agent_kappa must be finite numbers >= 0, got {self.agent_kappa!r}")
+        if self.inner_objective not in INNER_OBJECTIVES:
+            raise CmbaError(f"inner_objective must be one of {', '.join(INNER_OBJECTIVES)}, got {self.inner_objective!r}")
+        if self.inner_objective == "value" and self.method != "adversarial":
+            raise CmbaError("inner_objective 'value' is the adversarial method's perturbed value; the sa regulariser is "
+                            "the action deviation: use --method adversarial")  # fmt: skip
         if self.eval_victims not in EVAL_VICTIMS:
             raise CmbaError(f"eval_victims must be one of {', '.join(EVAL_VICTIMS)}, got {self.eval_victims!r}")
         for key in ("inner", "eval_attack"):
@@ -120,7 +137,8 @@ class HardenConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        for key, unset in (("eval_victims", "all"), ("agent_kappa", "")):  # runs saved before these fields resume
+        # runs saved before these fields resume
+        for key, unset in (("eval_victims", "all"), ("agent_kappa", ""), ("inner_objective", "deviation")):
             if d[key] == unset:
                 del d[key]
         return d
@@ -237,6 +255,17 @@ class HardenLearner(Learner):
         sol = self._pgd.solve(prob, **{**pgd_options(h.inner), "seed": int(seed)})
         return torch.as_tensor(sol.dx, dtype=torch.float32, device=self.device)
 
+    def inner_value(self, obs: torch.Tensor, state: torch.Tensor, victim: int, seed: int) -> torch.Tensor:
+        """The critic attack's answer ``dx*_i`` ``(B, D)`` on victim ``victim`` alone: ``min Q_1(s, pi(o + dx))``
+        over its ball, through the solver layer (``inner`` preset), detached."""
+        task, h = self.task, self.hcfg
+        o = obs.detach().double().cpu().numpy()
+        st = state.detach().double().cpu().numpy()
+        prob = FixedVictimProblem.build(task, self.view, None, o, st, eps=h.eps, norm=h.norm, victims=(victim,),
+                                        objective=TeamValue(self.q1, (victim,)))  # fmt: skip
+        sol = self._pgd.solve(prob, **{**pgd_options(h.inner), "seed": int(seed)})
+        return torch.as_tensor(sol.dx, dtype=torch.float32, device=self.device)
+
     def actor_loss(self, s, a, out):
         if self.n_updates <= int(self.hcfg.critic_warmup):
             return None
@@ -257,8 +286,12 @@ class HardenLearner(Learner):
             out["regulariser"] = reg.item()
             return loss + k * reg
         rho = float(h.attack_ratio)
-        dx = self.inner(o, self.n_updates)
-        q = (1.0 - rho) * self.q1(s, pi) + rho * self.q1(s, self.view(o + dx))
+        if h.inner_objective == "value":
+            n = self.task.n_agents
+            qp = sum(self.q1(s, self.view(o + self.inner_value(o, s, i, self.n_updates))) for i in range(n)) / n
+        else:
+            qp = self.q1(s, self.view(o + self.inner(o, self.n_updates)))
+        q = (1.0 - rho) * self.q1(s, pi) + rho * qp
         out["attacked_q"] = q.mean().item()
         return anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
 
