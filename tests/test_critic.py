@@ -70,6 +70,22 @@ def test_value_under_an_attack_bootstraps_on_the_attacked_team():
     assert d[:, v0].max(1).mean() > 0.1, "MAD should move the victim's next action"
 
 
+def test_fit_critic_under_mad_end_to_end(tmp_path):
+    """``cmba fit-critic --under mad``: the sidecar records the attack, the check ran on episodes under it,
+    and the critic attack with it records which attacked team's value it descends."""
+    out = tmp_path / "q-mad-0.1"
+    cmd = [sys.executable, "-m", "cmba_opt.cli", "fit-critic", "--task", "HalfCheetah-2x3", "--under", "mad", "--eps",
+           "0.1", "--victims", "1", "--episodes", "1", "--holdout", "1", "--steps", "50", "--max-steps", "470",
+           "--out", str(out), "--no-progress"]  # fmt: skip
+    summary = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
+    assert summary["under"]["attack"] == "mad" and summary["under"]["victims"] == [1] and summary["steps_checked"] > 0
+    task = get_task("HalfCheetah-2x3")
+    critic = load_critic(str(out), task)
+    assert critic.meta["under"]["eps"] == 0.1
+    attack = make_attack("critic", task, eps=0.1, victims=(1,), team=load_agents("zoo", task), critic=critic)
+    assert attack.config()["critic_under"]["attack"] == "mad"
+
+
 @pytest.mark.parametrize("norm,eps", [("inf", 0.1), (2, 0.3)])
 def test_critic_attack_is_feasible_and_lowers_q_more_than_noise(norm, eps):
     task = get_task(TASK)

@@ -16,6 +16,9 @@ decayed by a cosine, the best iterate kept and never worse than ``dx = 0`` (the 
 cells ran ``critic-8x30``: 8 starts from ``dx = 0`` x 30 steps of 0.2 eps). Unlike cMBA it needs no
 dynamics model and no target state, but its strength is the critic's: a critic that ranks the
 perturbed actions wrongly makes a weak attack. The step's ``objective`` is ``Q`` at the answer.
+With ``Q^A``, the value of the team under attack ``A`` (``cmba fit-critic --under``,
+:mod:`cmba_opt.training.critic`), the attack is one step of the attacker's policy improvement over
+``A``; the config records the critic's ``under``.
 The other agents act on their clean observations, so the objective computes their actions once per
 set of active rows and runs (and differentiates) only the victims' actors.
 """
@@ -62,4 +65,6 @@ class CriticAttack(ObjectiveAttack):
         return TeamValue(self.critic, self.victims)
 
     def config(self) -> dict[str, Any]:
-        return {**super().config(), "critic": self.critic.path, "critic_sha256": self.critic.sha256}
+        under = self.critic.meta.get("under")  # a critic of the attacked team (fit-critic --under): which attack
+        return {**super().config(), "critic": self.critic.path, "critic_sha256": self.critic.sha256,
+                **({"critic_under": under} if under is not None else {})}  # fmt: skip
