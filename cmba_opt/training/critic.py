@@ -80,22 +80,19 @@ def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int
                         "attack left, which FQE's transitions do not hold")  # fmt: skip
     if not eps > 0:
         raise CmbaError(f"--under {name} needs --eps > 0 (the attack's budget), got {eps}")
-    bad = [v for v in victims if not 0 <= v < task.n_agents]
-    if not victims or bad:
-        raise CmbaError(f"--victims must name agents 0..{task.n_agents - 1} of {task.name}, got {list(victims)}")
+    victims = task.check_victims(tuple(victims))
     models = load_models(name, task, team=team, critic=critic, dynamics=dynamics, victims=tuple(victims))
     return make_attack(name, task, **models, eps=eps, victims=tuple(victims))
 
 
 def _attacked_actions(team, attack, o2: np.ndarray, s2: np.ndarray, seed: int) -> torch.Tensor:
-    """``pi(o' + dx_A(o', s'))`` row by row in chunks (``attack`` ``None``: ``pi(o')``)."""
+    """``pi(o' + dx_A(o', s'))``, the attack's own per-step solve on chunks of rows."""
     rng = np.random.default_rng(seed)
     out = []
     for lo in range(0, len(o2), ROWS_PER_SOLVE):
         o = o2[lo : lo + ROWS_PER_SOLVE]
-        if attack is not None:
-            attack.reset(len(o), rng)
-            o = o + attack.perturb(o, s2[lo : lo + ROWS_PER_SOLVE], rng, episodes=np.arange(len(o))).dx
+        attack.reset(len(o), rng)
+        o = o + attack.perturb(o, s2[lo : lo + ROWS_PER_SOLVE], rng, episodes=np.arange(len(o))).dx
         with torch.no_grad():
             out.append(team(torch.as_tensor(o, dtype=torch.float32)).double())
     return torch.cat(out)

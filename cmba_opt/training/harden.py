@@ -244,27 +244,26 @@ class HardenLearner(Learner):
         (with ``agent_kappa``, the ramp's factor: the agents' weights are in the regulariser)."""
         return (float(self.hcfg.kappa) if self._columns is None else 1.0) * self.ramp()
 
-    def inner(self, obs: torch.Tensor, seed: int) -> torch.Tensor:
-        """MAD's answer ``dx*`` ``(B, D)`` (float32, detached) on observations ``obs``, every agent a victim:
-        the action-deviation objective through the solver layer (``inner`` preset; starts drawn from ``seed``)."""
+    def _solve(self, obs: torch.Tensor, state: torch.Tensor | None, victims: tuple[int, ...], objective,
+               seed: int) -> torch.Tensor:  # fmt: skip
+        """``dx*`` ``(B, D)`` (float32, detached) of ``objective`` on ``victims``' balls, through the solver
+        layer (``inner`` preset; starts drawn from ``seed``)."""
         task, h = self.task, self.hcfg
         o = obs.detach().double().cpu().numpy()
-        prob = FixedVictimProblem.build(task, self.view, None, o, np.zeros((o.shape[0], task.state_dim)), eps=h.eps,
-                                        norm=h.norm, victims=tuple(range(task.n_agents)),
-                                        objective=ActionDeviation(tuple(range(task.n_agents))))  # fmt: skip
+        st = np.zeros((o.shape[0], task.state_dim)) if state is None else state.detach().double().cpu().numpy()
+        prob = FixedVictimProblem.build(task, self.view, None, o, st, eps=h.eps, norm=h.norm, victims=victims,
+                                        objective=objective)  # fmt: skip
         sol = self._pgd.solve(prob, **{**pgd_options(h.inner), "seed": int(seed)})
         return torch.as_tensor(sol.dx, dtype=torch.float32, device=self.device)
 
+    def inner(self, obs: torch.Tensor, seed: int) -> torch.Tensor:
+        """MAD's answer ``dx*`` on observations ``obs``, every agent a victim (the action-deviation objective)."""
+        every = tuple(range(self.task.n_agents))
+        return self._solve(obs, None, every, ActionDeviation(every), seed)
+
     def inner_value(self, obs: torch.Tensor, state: torch.Tensor, victim: int, seed: int) -> torch.Tensor:
-        """The critic attack's answer ``dx*_i`` ``(B, D)`` on victim ``victim`` alone: ``min Q_1(s, pi(o + dx))``
-        over its ball, through the solver layer (``inner`` preset), detached."""
-        task, h = self.task, self.hcfg
-        o = obs.detach().double().cpu().numpy()
-        st = state.detach().double().cpu().numpy()
-        prob = FixedVictimProblem.build(task, self.view, None, o, st, eps=h.eps, norm=h.norm, victims=(victim,),
-                                        objective=TeamValue(self.q1, (victim,)))  # fmt: skip
-        sol = self._pgd.solve(prob, **{**pgd_options(h.inner), "seed": int(seed)})
-        return torch.as_tensor(sol.dx, dtype=torch.float32, device=self.device)
+        """The critic attack's answer ``dx*_i`` on victim ``victim`` alone: ``min Q_1(s, pi(o + dx))`` over its ball."""
+        return self._solve(obs, state, (victim,), TeamValue(self.q1, (victim,)), seed)
 
     def actor_loss(self, s, a, out):
         if self.n_updates <= int(self.hcfg.critic_warmup):
