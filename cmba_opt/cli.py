@@ -273,14 +273,28 @@ def cmd_fit_critic(args: argparse.Namespace) -> int:
 
     task = get_task(args.task)
     out = Path(args.out) if args.out else ZOO_DIR / task.name / "critic"
-    if args.under is None and (args.eps is not None or args.victims is not None):
-        raise CmbaError("--eps and --victims are the budget and victims of --under ATTACK: name the attack too")
+    if args.under is None and (args.eps is not None or args.victims is not None or args.under_options is not None):
+        raise CmbaError("--eps, --victims and --under-options belong to --under ATTACK: name the attack too")
     if args.under is not None and not args.out:
         raise CmbaError("--under needs --out: the zoo's critic is the clean team's value, not the attacked team's")
-    victims = (0,) if args.victims is None else task.check_victims(_victims(args.victims))
+    try:
+        eps = [0.0] if args.eps is None else [float(e) for e in args.eps.split(",")]
+    except ValueError:
+        raise CmbaError(f"--eps {args.eps!r} is not a comma-separated list of budgets (e.g. 0.05,0.1,0.2)") from None
+    if args.victims == "each":  # every single victim: one cell per agent and eps
+        sets = [(i,) for i in range(task.n_agents)]
+    else:
+        sets = [(0,) if args.victims is None else task.check_victims(_victims(args.victims))]
+    cells = [(v, e) for v in sets for e in eps]
+    options = args.under_options
+    if options is not None and options.lstrip().startswith("{"):
+        try:
+            options = json.loads(options)
+        except json.JSONDecodeError as exc:
+            raise CmbaError(f"--under-options is not JSON ({exc.msg}): give a pgd preset name or a JSON object") from None
     summary = fit_critic(task, args.agents, out, episodes=args.episodes, holdout=args.holdout, steps=args.steps,
                          seed=args.seed, max_steps=args.max_steps, progress=not args.no_progress, under=args.under,
-                         eps=0.0 if args.eps is None else args.eps, victims=victims)  # fmt: skip
+                         cells=cells, under_options=options, copies=args.cell_copies)  # fmt: skip
     print(json.dumps(summary))
     return 0
 
@@ -378,6 +392,9 @@ def cmd_gap(args: argparse.Namespace) -> int:
 
         critic = load_critic(args.critic, task)
         check_critic_team(critic, team)
+        if critic.cells is not None:
+            raise CmbaError(f"--critic {args.critic} is conditioned on attack cells; the gap's value objective takes a "
+                            "critic of (s, a) alone (the zoo's, or one fitted on one cell)")  # fmt: skip
     if args.objective == "action-match":
         from cmba_opt.agents.adversary import load_adversary
         from cmba_opt.experiments.gap import parse_victims
@@ -723,8 +740,14 @@ def _add_fit_critic(sub, device: argparse.ArgumentParser) -> None:
     fc.add_argument("--out", default=None, help="checkpoint stem (default: the zoo's critic of the task)")
     fc.add_argument("--under", default=None, help="fit the value of the team under this per-step attack (mad, "
                     "critic, cmba, ...): Q^A, the attacker's policy improvement over A (docs/experiments.md)")
-    fc.add_argument("--eps", type=float, default=None, help="--under's linf budget")
-    fc.add_argument("--victims", default=None, help="--under's victims, comma-separated (default 0)")
+    fc.add_argument("--eps", default=None, help="--under's linf budget; several, comma-separated, fit one critic "
+                    "conditioned on the cell (victims, eps)")
+    fc.add_argument("--victims", default=None, help="--under's victims, comma-separated (default 0); 'each': every "
+                    "single victim, one cell each")
+    fc.add_argument("--under-options", default=None, help="--under's attack options (a pgd preset name or JSON; "
+                    "default: the family's)")
+    fc.add_argument("--cell-copies", type=int, default=1, help="with several cells: the cells each noise transition "
+                    "is bootstrapped for (default 1)")
     fc.add_argument("--no-progress", action="store_true")
     fc.set_defaults(func=cmd_fit_critic)
 

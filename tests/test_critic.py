@@ -134,3 +134,47 @@ def test_critic_of_another_team_is_refused():
     task = get_task(TASK)
     with pytest.raises(CmbaError, match="fitted for another team"):
         make_attack("critic", task, eps=0.1, team=load_agents("random", task), critic=load_critic("zoo", task))
+
+
+def test_value_over_several_cells_bootstraps_each_row_on_its_cells_attack(tmp_path):
+    """A conditioned ``Q^A(s, a; c)``: every row's next action is moved by its own cell's MAD (its
+    victim's action only), each noise row is there once per copy with distinct cells, the condition is
+    the cell's features; the saved critic binds to a fitted cell (the same function as its MLP on
+    ``(s, a, features)``) and refuses another cell, or an unbound call, in one line."""
+    from cmba_opt.agents.critic import cell_features, save_critic, team_fingerprint
+
+    task = get_task(TASK)
+    team = load_agents("zoo", task)
+    cells = [((0,), 0.1), ((1,), 0.2)]
+    clean = collect(task, team, 1, 3, max_steps=40, noise_eps=(0.0,))
+    mads = [under_attack(task, team, "mad", e, v, options="mad-8x30") for v, e in cells]
+    data = collect(task, team, 1, 3, max_steps=40, noise_eps=(0.0,), under=mads, cells=cells, under_episodes=1, copies=2)
+    n = len(clean["s"])
+    for c, (v, e) in enumerate(cells):
+        mine = np.flatnonzero(data["cell"] == c)
+        np.testing.assert_array_equal(data["cond"][mine], np.tile(cell_features(task, v, e), (len(mine), 1)))
+        noise = mine[data["episode"][mine] == 0]  # the clean episode's rows bootstrapped for this cell
+        noise = noise[np.argsort(data["t"][noise])]
+        assert len(noise) == n, "with copies = cells every noise row is there once per cell"
+        d = np.abs(data["a2"][noise] - clean["a2"])
+        moved = slice(task.act_slices[v[0]].start, task.act_slices[v[0]].stop)
+        still = [j for j in range(task.act_dim) if not moved.start <= j < moved.stop]
+        assert np.all(d[:, still] < 1e-6), "a non-victim's next action moved"
+        assert d[:, moved].max(1).mean() > 0.05, "the cell's MAD should move its victim's next action"
+    assert set(np.unique(data["episode"][data["cell"] == 1])) == {0, 2}  # the clean one, then cell 1's own
+    q, record = fit(task, data, steps=20, hidden=(32, 32))
+    assert q.in_dim == task.state_dim + task.act_dim + task.n_agents + 1
+    under = {"attack": "mad", "norm": "inf", "cells": [[list(v), e] for v, e in cells]}
+    save_critic(tmp_path / "qc", q, task, {"fit": record, "under": under,
+                                          "team_fingerprint": team_fingerprint(team, task).tolist()})
+    critic = load_critic(str(tmp_path / "qc"), task)
+    bound = critic.at((1,), 0.2)
+    s, a = torch.as_tensor(data["s"][:5], dtype=torch.float32), torch.as_tensor(data["a"][:5], dtype=torch.float32)
+    want = q(torch.cat([s, a, torch.as_tensor(np.tile(cell_features(task, (1,), 0.2), (5, 1)), dtype=torch.float32)], 1))
+    np.testing.assert_allclose(bound(s, a).numpy(), want[:, 0].numpy(), rtol=1e-6)
+    with pytest.raises(CmbaError, match=r"not on victims \[0\] eps 0.2"):
+        critic.at((0,), 0.2)
+    with pytest.raises(CmbaError, match="not on victims"):
+        make_attack("critic", task, eps=0.05, victims=(0,), team=team, critic=critic)
+    with pytest.raises(CmbaError, match="bind it with critic.at"):
+        critic(s, a)

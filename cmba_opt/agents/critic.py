@@ -1,6 +1,12 @@
 """The team critic of the critic attack as data: ``Q(s, a)`` of the frozen team, its files, and the
 check that it was fitted for the team it is used with. The fit (fitted Q-evaluation on episodes of
 the team) is :mod:`cmba_opt.training.critic` (``cmba fit-critic``).
+
+A critic of the attacked team fitted over several cells (``cmba fit-critic --under mad --eps
+0.05,0.1,0.2 --victims each``) is *conditioned*: ``Q^A(s, a; c)`` with the cell ``c = (V, eps)``
+entering as :func:`cell_features` (the victims' 0/1 mask over the agents, then ``eps``) after ``s``
+and ``a``. An attack binds it to its own cell once, when it is built (:meth:`Critic.at`), and is
+refused there when the critic was not fitted on that cell.
 """
 
 from __future__ import annotations
@@ -38,15 +44,56 @@ def check_critic_team(critic: Critic, team) -> None:
                         "--out PATH` and pass --critic PATH")  # fmt: skip
 
 
-class Critic:
-    """A fitted team critic ``Q(s, a)`` with where it came from (``path``, ``sha256``, ``meta``)."""
+def cell_features(task: TaskSpec, victims: tuple[int, ...], eps: float) -> np.ndarray:
+    """The condition of a conditioned critic for the cell ``(victims, eps)``: the victims' 0/1 mask
+    over the task's agents, then ``eps``, ``(n_agents + 1,)``."""
+    mask = np.zeros(task.n_agents + 1)
+    mask[list(victims)] = 1.0
+    mask[-1] = float(eps)
+    return mask
 
-    def __init__(self, q: MLP, task: TaskSpec, path: str, sha256: str, meta: dict[str, Any]) -> None:
+
+class Critic:
+    """A fitted team critic ``Q(s, a)`` with where it came from (``path``, ``sha256``, ``meta``); a
+    conditioned one (``meta["under"]["cells"]``) is evaluated through :meth:`at` its cell."""
+
+    def __init__(self, q: MLP, task: TaskSpec, path: str, sha256: str, meta: dict[str, Any],
+                 cell: np.ndarray | None = None) -> None:  # fmt: skip
         self.q, self.task, self.path, self.sha256, self.meta = q, task, path, sha256, meta
+        self.cell = cell  # the bound condition of a conditioned critic (None: unbound, or not conditioned)
+
+    @property
+    def cells(self) -> list[tuple[tuple[int, ...], float]] | None:
+        """The cells ``(victims, eps)`` a conditioned critic was fitted on (``None``: not conditioned)."""
+        cells = self.meta.get("under", {}).get("cells")
+        return None if cells is None else [(tuple(sorted(v)), float(e)) for v, e in cells]
+
+    def at(self, victims: tuple[int, ...], eps: float, norm: object = "inf") -> Critic:
+        """This critic for the cell ``(victims, eps)`` under ``norm``: itself when it is not
+        conditioned, else a view bound to the cell's :func:`cell_features` (the same weights), refused
+        in one line when the critic was not fitted on that cell."""
+        cells = self.cells
+        if cells is None:
+            return self
+        fitted = str(self.meta["under"].get("norm", "inf"))
+        want = (tuple(sorted(int(v) for v in victims)), float(eps))
+        if str(norm) != fitted or not any(v == want[0] and abs(e - want[1]) < 1e-9 for v, e in cells):
+            have = ", ".join(f"victims {list(v)} eps {e:g}" for v, e in cells)
+            raise CmbaError(f"critic {self.path} is the value under {self.meta['under'].get('attack')} on the cells "
+                            f"{have} ({fitted} norm), not on victims {list(want[0])} eps {want[1]:g} ({norm} norm): "
+                            "fit one on this cell with `cmba fit-critic --under ... --eps ... --victims ...`")  # fmt: skip
+        return Critic(self.q, self.task, self.path, self.sha256, self.meta, cell_features(self.task, *want))
+
+    def _condition(self, rows: int, like: torch.Tensor) -> torch.Tensor:
+        if self.cell is None:
+            raise CmbaError(f"critic {self.path} is conditioned on the cell (victims, eps): bind it with "
+                            "critic.at(victims, eps) before evaluating it")  # fmt: skip
+        return torch.as_tensor(self.cell, dtype=like.dtype, device=like.device).expand(rows, -1)
 
     def __call__(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``Q(s, a)`` per row, ``(R,)``."""
-        return self.q(torch.cat([state, action], -1))[:, 0]
+        """``Q(s, a)`` per row, ``(R,)`` (a conditioned critic's ``Q(s, a; c)`` at its bound cell)."""
+        x = [state, action] + ([self._condition(state.shape[0], state)] if self.cells is not None else [])
+        return self.q(torch.cat(x, -1))[:, 0]
 
     def to(self, device) -> Critic:
         self.q = self.q.to(device)
@@ -56,7 +103,10 @@ class Critic:
         """``Q(s, a)`` on CasADi column vectors (``MX``/``SX``), the same function as :meth:`__call__`."""
         import casadi as ca
 
-        return self.q.to_casadi(ca.vertcat(s, a))[0]
+        x = ca.vertcat(s, a)
+        if self.cells is not None:
+            x = ca.vertcat(x, ca.DM(self._condition(1, torch.zeros(1)).numpy()[0]))
+        return self.q.to_casadi(x)[0]
 
 
 def save_critic(path: str | Path, q: MLP, task: TaskSpec, meta: dict[str, Any]) -> Path:
@@ -79,9 +129,11 @@ def load_critic(spec: str, task: TaskSpec) -> Critic:
             raise CmbaError(f"--critic {spec!r} is neither 'zoo' nor an existing checkpoint (.safetensors + .json)")
     models, meta = load_models(path, expect={"kind": "critic", "task": task.name})
     q = models["q"]
-    if q.in_dim != task.state_dim + task.act_dim or q.out_dim != 1:
+    conditioned = meta.get("under", {}).get("cells") is not None
+    need = task.state_dim + task.act_dim + (task.n_agents + 1) * conditioned
+    if q.in_dim != need or q.out_dim != 1:
         raise CmbaError(f"critic {path} maps {q.in_dim} inputs to {q.out_dim}; {task.name} needs state + joint "
-                        f"action = {task.state_dim + task.act_dim} inputs and 1 output")  # fmt: skip
+                        f"action{' + its cell' if conditioned else ''} = {need} inputs and 1 output")  # fmt: skip
     q.requires_grad_(False)
     q.eval()
     return Critic(q, task, str(spec if spec == "zoo" else path), file_sha256(weights_path(path)), meta)

@@ -54,7 +54,7 @@ class CriticAttack(ObjectiveAttack):
             raise CmbaError(f"the critic attack values the global state, and {task.name} has none")
         check_critic_team(critic, team)
         super().__init__(task, team, eps, norm, victims=victims, budget=budget, solver=solver, options=options)
-        self.critic = critic.to(module_device(team))
+        self.critic = critic.at(self.victims, eps, norm).to(module_device(team))  # a conditioned Q^A at this cell
 
     @classmethod
     def create(cls, task, settings, models) -> CriticAttack:

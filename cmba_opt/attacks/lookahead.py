@@ -163,8 +163,8 @@ class LookaheadAttack(Attack):
         wants_critic = self.opts["critic_candidate"] or self.opts["screen_vertices"] or self.opts["screen"]
         if (self.opts["score"] == "critic" or self.opts["terminal"] or wants_critic) and critic is None:
             raise CmbaError("the lookahead attack's critic score needs a critic (cmba fit-critic)")
-        self.critic = None if critic is None else critic.to(module_device(team))
         self.victims = task.check_victims(victims)
+        self.critic = None if critic is None else critic.at(self.victims, eps, norm).to(module_device(team))
         self.solver = get_solver("pgd")
         self.mad = {**BASE, **PRESETS[self.opts["mad"]]} if self.opts["mad"] else None
         self.match = {**BASE, **PRESETS["action-match"], "steps": int(self.opts["match_steps"]), "step": 0.5,

@@ -34,6 +34,16 @@ episodes are under ``A`` (their ``G_t`` is ``Q^A``'s target). ``A`` must be a pe
 perturbation a function of the step's observation and state: :data:`UNDER`); a recurrent team is
 refused (its next action needs the memory the attack would have left).
 
+**One critic over several cells** (``--eps 0.05,0.1,0.2 --victims each``): ``Q^A(s, a; c)``
+conditioned on the cell ``c = (V, eps)`` (:func:`~cmba_opt.agents.critic.cell_features`, appended
+to ``(s, a)``), fitted by the same FQE on one data set: every transition carries a cell, its
+bootstrap ``a' = pi(o' + dx_{A_c}(o'))`` is that cell's attack and its target
+``y = r + gamma Qbar(s', a'; c)``. Episodes under ``A_c`` carry ``c``; each noise transition is
+copied for ``copies`` distinct cells drawn at random. So the attack's solves (the fit's cost) are
+about those of one single-cell fit times ``copies``, for all cells at once, and the suite's cells
+of a task need one critic, not one each. The check is per cell, on held-out episodes under each
+``A_c`` (``by_cell``), and the pooled figures over them.
+
 **Check** (:func:`critic_report`): on held-out clean episodes, ``Q(s_t, a_t)`` against the Monte
 Carlo discounted return ``G_t = sum_k gamma^k r_{t+k}``, on the steps whose tail after the
 episode's end weighs less than 1% (``gamma^{T - t} < 0.01`` or a termination). Reported as R^2
@@ -67,9 +77,10 @@ ROWS_PER_SOLVE = 4096  # the next states are attacked in chunks of this many row
 
 
 def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int, ...], *, critic: str = "zoo",
-                 dynamics: str = "zoo"):  # fmt: skip
+                 dynamics: str = "zoo", options: str | dict | None = None):  # fmt: skip
     """The attack ``A`` of ``Q^A`` (module docstring), checked before any work: a family of
-    :data:`UNDER` on a feed-forward team, ``eps > 0``, victims of the task."""
+    :data:`UNDER` on a feed-forward team, ``eps > 0``, victims of the task; ``options`` its
+    ``attack_options`` (e.g. a pgd preset name; ``None``: the family's default)."""
     from cmba_opt.attacks import make_attack
     from cmba_opt.attacks.registry import load_models
 
@@ -82,7 +93,8 @@ def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int
         raise CmbaError(f"--under {name} needs --eps > 0 (the attack's budget), got {eps}")
     victims = task.check_victims(tuple(victims))
     models = load_models(name, task, team=team, critic=critic, dynamics=dynamics, victims=tuple(victims))
-    return make_attack(name, task, **models, eps=eps, victims=tuple(victims))
+    extra = {} if options is None else {"attack_options": options}
+    return make_attack(name, task, **models, eps=eps, victims=tuple(victims), **extra)
 
 
 def _attacked_actions(team, attack, o2: np.ndarray, s2: np.ndarray, seed: int) -> torch.Tensor:
@@ -99,44 +111,60 @@ def _attacked_actions(team, attack, o2: np.ndarray, s2: np.ndarray, seed: int) -
 
 
 def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | None = None,
-            noise_eps: tuple[float, ...] = NOISE_EPS, under=None) -> dict[str, np.ndarray]:  # fmt: skip
+            noise_eps: tuple[float, ...] = NOISE_EPS, under=None, *, cells: list | None = None,
+            under_episodes: int | None = None, copies: int = 1) -> dict[str, np.ndarray]:  # fmt: skip
     """Transitions ``s, a, r, s2, a2, term`` (and ``episode``, ``t``) of ``episodes`` episodes per
     noise level of ``noise_eps`` (``a2 = pi(o')``, the clean team at the next clean observation).
-    With an attack ``under`` (:func:`under_attack`): ``episodes`` more episodes under it, and
-    ``a2 = pi(o' + dx_A)``, the attacked team's next action."""
+    With an attack ``under`` (:func:`under_attack`): ``under_episodes`` (default ``episodes``) more
+    episodes under it, and ``a2 = pi(o' + dx_A)``, the attacked team's next action. With a list of
+    attacks ``under``, one per cell of ``cells`` (``(victims, eps)`` pairs): ``under_episodes``
+    episodes under each, every transition's ``cell`` (its index) and ``cond``
+    (:func:`~cmba_opt.agents.critic.cell_features`), each noise transition copied for ``copies``
+    distinct random cells, and ``a2`` from its own cell's attack (module docstring)."""
     from cmba_opt.attacks import make_attack
     from cmba_opt.evaluation import evaluate_many
 
+    many = isinstance(under, (list, tuple))
+    unders = list(under) if many else ([] if under is None else [under])
+    if many and (cells is None or len(cells) != len(unders) or not 1 <= copies <= len(cells)):
+        raise CmbaError(f"collect: {len(unders)} attacks need as many cells and 1 <= copies <= cells, got "
+                        f"{None if cells is None else len(cells)} cells and copies={copies}")  # fmt: skip
+    k = episodes if under_episodes is None else int(under_episodes)
     attacks = [None if e == 0 else make_attack("uniform", task, eps=e, victims=tuple(range(task.n_agents)))
-               for e in noise_eps] + ([under] if under is not None else [])  # fmt: skip
-    results = evaluate_many(task, team, attacks, episodes=episodes, seeds=[seed + k for k in range(len(attacks))],
+               for e in noise_eps] + unders  # fmt: skip
+    counts = [episodes] * len(noise_eps) + [k] * len(unders)
+    results = evaluate_many(task, team, attacks, episodes=counts, seeds=[seed + j for j in range(len(attacks))],
                             max_steps=max_steps, record=True)  # fmt: skip
     T = max_steps or task.max_episode_steps
     recurrent = bool(getattr(team, "recurrent", False))
-    keys = ("s", "a", "r", "s2", "o2", "term", "episode", "t") + (("m2",) * recurrent)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    keys = ("s", "a", "r", "s2", "o2", "term", "episode", "t", "source") + (("m2",) * recurrent)
+    parts: dict[str, list[np.ndarray]] = {key: [] for key in keys}
     ep = 0
-    for res in results:
+    for src, res in enumerate(results):
         tr = res.traces
-        for k, L in enumerate(res.lengths.astype(int)):
+        for j, L in enumerate(res.lengths.astype(int)):
             terminated = L < T
             n = L if terminated else L - 1  # a truncated episode's last o' is not recorded
-            parts["s"].append(tr["state"][k, :n])
-            parts["a"].append(tr["action"][k, :n])
-            parts["r"].append(tr["reward"][k, :n])
-            parts["s2"].append(tr["state"][k, 1 : n + 1])
+            parts["s"].append(tr["state"][j, :n])
+            parts["a"].append(tr["action"][j, :n])
+            parts["r"].append(tr["reward"][j, :n])
+            parts["s2"].append(tr["state"][j, 1 : n + 1])
             o2 = np.zeros((n, task.obs_dim))
-            o2[: L - 1 if terminated else n] = tr["obs"][k, 1 : (L if terminated else n + 1)]
+            o2[: L - 1 if terminated else n] = tr["obs"][j, 1 : (L if terminated else n + 1)]
             parts["o2"].append(o2)
             if recurrent:  # the memory the team carries into the next step
-                parts["m2"].append(tr["memory"][k, :n])
+                parts["m2"].append(tr["memory"][j, :n])
             term = np.zeros(n, dtype=bool)
             term[n - 1] = terminated
             parts["term"].append(term)
             parts["episode"].append(np.full(n, ep))
             parts["t"].append(np.arange(n))
+            parts["source"].append(np.full(n, src))
             ep += 1
-    data = {k: np.concatenate(v) for k, v in parts.items()}
+    data = {key: np.concatenate(v) for key, v in parts.items()}
+    source = data.pop("source")
+    if many:
+        return _cell_bootstrap(task, team, data, source - len(noise_eps), unders, cells, copies, seed)
     if under is not None:
         data["a2"] = _attacked_actions(team, under, data.pop("o2"), data["s2"], seed).numpy()
         return data
@@ -145,6 +173,29 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
         m2 = torch.as_tensor(data.pop("m2"), dtype=torch.float32) if recurrent else None
         data["a2"] = (team(o2, m2) if recurrent else team(o2)).double().numpy()
     return data
+
+
+def _cell_bootstrap(task: TaskSpec, team, data: dict[str, np.ndarray], cell: np.ndarray, attacks: list, cells: list,
+                    copies: int, seed: int) -> dict[str, np.ndarray]:  # fmt: skip
+    """The rows of a conditioned fit: noise rows (``cell < 0``) copied for ``copies`` random distinct
+    cells, then every row's ``a2`` by its cell's attack, ``cell`` and ``cond``."""
+    from cmba_opt.agents.critic import cell_features
+
+    rng = np.random.default_rng(seed + 20_000)
+    noise = np.flatnonzero(cell < 0)
+    draws = np.argsort(rng.random((len(noise), len(cells))), axis=1)[:, :copies]  # distinct cells per noise row
+    rows = np.concatenate([np.flatnonzero(cell >= 0)] + [noise] * copies)
+    cell = np.concatenate([cell[cell >= 0]] + [draws[:, j] for j in range(copies)])
+    out = {key: v[rows] for key, v in data.items()}
+    o2 = out.pop("o2")
+    a2 = np.zeros((len(rows), task.act_dim))
+    for c, attack in enumerate(attacks):
+        mine = np.flatnonzero(cell == c)
+        if len(mine):
+            a2[mine] = _attacked_actions(team, attack, o2[mine], out["s2"][mine], seed + c).numpy()
+    out["a2"], out["cell"] = a2, cell
+    out["cond"] = np.stack([cell_features(task, *cells[c]) for c in range(len(cells))])[cell]
+    return out
 
 
 def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
@@ -166,13 +217,14 @@ def fit(task: TaskSpec, data: dict[str, np.ndarray], progress: bool = False, **o
         raise CmbaError(f"critic fit needs 0 < gamma < 1 and steps >= 1, got gamma={o['gamma']}, steps={o['steps']}")
     torch.manual_seed(int(o["seed"]))
     rng = np.random.default_rng(int(o["seed"]))
-    x = np.concatenate([data["s"], data["a"]], 1)
-    x2 = np.concatenate([data["s2"], data["a2"]], 1)
+    cond = [data["cond"]] if "cond" in data else []  # a conditioned fit's cell features (module docstring)
+    x = np.concatenate([data["s"], data["a"], *cond], 1)
+    x2 = np.concatenate([data["s2"], data["a2"], *cond], 1)
     gamma = float(o["gamma"])
-    q = MLP(task.state_dim + task.act_dim, 1, o["hidden"], activation="relu")
+    q = MLP(x.shape[1], 1, o["hidden"], activation="relu")
     # the output scale of Q^pi: the per-step reward scale over (1 - gamma)
     q.set_normalization(x.mean(0), x.std(0), [data["r"].mean() / (1 - gamma)], [max(data["r"].std(), 1e-3) / (1 - gamma)])
-    qbar = MLP(task.state_dim + task.act_dim, 1, o["hidden"], activation="relu")
+    qbar = MLP(x.shape[1], 1, o["hidden"], activation="relu")
     qbar.load_state_dict(q.state_dict())
     qbar.requires_grad_(False)
     opt = torch.optim.Adam(q.parameters(), lr=float(o["lr"]))
@@ -201,10 +253,13 @@ def fit(task: TaskSpec, data: dict[str, np.ndarray], progress: bool = False, **o
     return q, record
 
 
-def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str, float]:
-    """``Q(s_t, a_t)`` against the Monte Carlo ``G_t`` on held-out transitions (module docstring)."""
-    qs, gs = [], []
+def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str, Any]:
+    """``Q(s_t, a_t)`` against the Monte Carlo ``G_t`` on held-out transitions (module docstring);
+    on the data of a conditioned fit (``cond``, ``cell``) ``Q(s_t, a_t; c)``, and ``by_cell`` the same
+    figures of each cell's episodes."""
+    qs, gs, cs = [], [], []
     horizon = math.log(0.01) / math.log(gamma)
+    cond = [data["cond"]] if "cond" in data else []
     for ep in np.unique(data["episode"]):
         rows = np.flatnonzero(data["episode"] == ep)
         g = discounted_returns(data["r"][rows], gamma)
@@ -213,45 +268,80 @@ def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str
         if not ok.any():
             continue
         with torch.no_grad():
-            x = torch.as_tensor(np.concatenate([data["s"][rows[ok]], data["a"][rows[ok]]], 1), dtype=torch.float32)
-            qs.append(q(x)[:, 0].double().numpy())
+            x = np.concatenate([data["s"][rows[ok]], data["a"][rows[ok]], *(c[rows[ok]] for c in cond)], 1)
+            qs.append(q(torch.as_tensor(x, dtype=torch.float32))[:, 0].double().numpy())
         gs.append(g[ok])
+        cs.append(data["cell"][rows[ok]] if "cell" in data else np.zeros(int(ok.sum()), int))
     if not qs:
         raise CmbaError("no held-out step has a return to check the critic against: collect longer episodes")
-    qv, gv = np.concatenate(qs), np.concatenate(gs)
+    qv, gv, cv = np.concatenate(qs), np.concatenate(gs), np.concatenate(cs)
+    out: dict[str, Any] = _agreement(qv, gv)
+    if "cell" in data:
+        out["by_cell"] = [{"cell": int(c), **_agreement(qv[cv == c], gv[cv == c])} for c in np.unique(cv)]
+    return out
+
+
+def _agreement(qv: np.ndarray, gv: np.ndarray) -> dict[str, float]:
     r2 = 1.0 - float(np.mean((qv - gv) ** 2) / max(np.var(gv), 1e-12))
-    rank = np.corrcoef(np.argsort(np.argsort(qv)), np.argsort(np.argsort(gv)))[0, 1]
+    rank = np.corrcoef(np.argsort(np.argsort(qv)), np.argsort(np.argsort(gv)))[0, 1] if len(qv) > 1 else float("nan")
     return {"r2": r2, "spearman": float(rank), "steps_checked": int(len(gv)), "mean_return_to_go": float(gv.mean()),
             "mean_q": float(qv.mean())}  # fmt: skip
 
 
 def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout: int = 4, steps: int = FIT["steps"],
                seed: int = 0, max_steps: int | None = None, progress: bool = False, under: str | None = None,
-               eps: float = 0.0, victims: tuple[int, ...] = (0,)) -> dict[str, Any]:  # fmt: skip
+               eps: float = 0.0, victims: tuple[int, ...] = (0,), cells: list | None = None,
+               under_options: str | dict | None = None, copies: int = 1) -> dict[str, Any]:  # fmt: skip
     """Collect, fit and check the critic of team ``agents`` (a spec of
     :func:`~cmba_opt.agents.load_agents`) and save it to ``out`` (safetensors + JSON sidecar, with the
     team's fingerprint, the fit's record and the held-out check); returns the summary ``cmba
     fit-critic`` prints. ``episodes`` per noise level of :data:`NOISE_EPS`, ``holdout`` clean
-    episodes for :func:`critic_report`. With ``under`` (a family of :data:`UNDER`) it fits ``Q^A``
-    of that attack at ``eps`` on ``victims`` (module docstring): the held-out episodes are under
-    the attack, and the sidecar's ``under`` records it."""
+    episodes for :func:`critic_report`. With ``under`` (a family of :data:`UNDER`, its
+    ``under_options``) it fits ``Q^A`` of that attack at ``eps`` on ``victims`` (module docstring):
+    the held-out episodes are under the attack, and the sidecar's ``under`` records it. ``cells``,
+    several ``(victims, eps)`` pairs, fits one critic conditioned on the cell instead: ``episodes``
+    and ``holdout`` episodes under the attacks in all (at least 2 per cell), each noise transition
+    copied for ``copies`` cells."""
     from cmba_opt.agents import load_agents
     from cmba_opt.agents.critic import save_critic, team_fingerprint
 
     if episodes < 1 or holdout < 1 or steps < 1:
         raise CmbaError(f"--episodes, --holdout and --steps must be >= 1, got {episodes}, {holdout}, {steps}")
+    cells = [(tuple(victims), float(eps))] if cells is None else [(tuple(v), float(e)) for v, e in cells]
+    if under is None and len(cells) > 1:
+        raise CmbaError("several cells condition the value of an attacked team: give the attack (--under)")
+    if len(cells) > 1 and not 1 <= copies <= len(cells):
+        raise CmbaError(f"--cell-copies must be between 1 and the number of cells ({len(cells)}), got {copies}")
+    if len({(tuple(sorted(v)), e) for v, e in cells}) != len(cells):
+        raise CmbaError("the cells (victims, eps) of one critic must differ: a cell is given twice")
     team = load_agents(agents, task)
-    attack = None if under is None else under_attack(task, team, under, eps, tuple(victims))
-    data = collect(task, team, episodes, seed, max_steps=max_steps, under=attack)
-    q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
-    held = collect(task, team, holdout, seed + 10_000, max_steps=max_steps, noise_eps=() if attack else (0.0,),
-                   under=attack)  # fmt: skip
+    attacks = [] if under is None else [under_attack(task, team, under, e, v, options=under_options) for v, e in cells]
+    if len(cells) > 1:
+        per, held_per = max(2, math.ceil(episodes / len(cells))), max(2, math.ceil(holdout / len(cells)))
+        data = collect(task, team, episodes, seed, max_steps=max_steps, under=attacks, cells=cells,
+                       under_episodes=per, copies=copies)  # fmt: skip
+        q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
+        held = collect(task, team, held_per, seed + 10_000, max_steps=max_steps, noise_eps=(), under=attacks,
+                       cells=cells, under_episodes=held_per)  # fmt: skip
+    else:
+        attack = attacks[0] if attacks else None
+        data = collect(task, team, episodes, seed, max_steps=max_steps, under=attack)
+        q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
+        held = collect(task, team, holdout, seed + 10_000, max_steps=max_steps, noise_eps=() if attack else (0.0,),
+                       under=attack)  # fmt: skip
     report = critic_report(q, held, record["gamma"])
+    for row in report.get("by_cell", []):
+        v, e = cells[row["cell"]]
+        row.update(victims=list(v), eps=e)
     meta = {"agents": agents, "team_fingerprint": team_fingerprint(team, task).tolist(), "fit": record,
             "holdout": report, "data": {"episodes_per_noise_level": episodes, "noise_eps": list(NOISE_EPS),
                                         "seed": seed}}  # fmt: skip
-    if attack is not None:
-        meta["under"] = {**attack.config(), "victims": list(victims)}
+    if len(cells) > 1:
+        meta["data"].update(episodes_under_each_cell=per, holdout_under_each_cell=held_per, cell_copies=copies)
+        common = {k: v for k, v in attacks[0].config().items() if k not in ("eps", "victims")}
+        meta["under"] = {**common, "cells": [[list(v), e] for v, e in cells]}
+    elif attacks:
+        meta["under"] = {**attacks[0].config(), "victims": list(cells[0][0])}
     save_critic(out, q, task, meta)
     return {"task": task.name, "critic": str(out), "transitions": record["transitions"], **report,
-            **({"under": meta["under"]} if attack is not None else {})}  # fmt: skip
+            **({"under": meta["under"]} if attacks else {})}  # fmt: skip

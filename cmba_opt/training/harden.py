@@ -316,6 +316,9 @@ class HardenRole(TeamRole):
 
             c = load_critic(hcfg.critic, task)
             check_critic_team(c, team)
+            if c.cells is not None:
+                raise CmbaError(f"--critic {hcfg.critic} is conditioned on attack cells (fit-critic --under on several "
+                                "cells): hardening starts from a critic of (s, a) alone, e.g. --critic zoo")  # fmt: skip
             self.critic0 = c.q
         self._clean0: float | None = None
 
