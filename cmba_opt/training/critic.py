@@ -112,7 +112,7 @@ def _attacked_actions(team, attack, o2: np.ndarray, s2: np.ndarray, seed: int) -
 
 def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | None = None,
             noise_eps: tuple[float, ...] = NOISE_EPS, under=None, *, cells: list | None = None,
-            under_episodes: int | None = None, copies: int = 1) -> dict[str, np.ndarray]:  # fmt: skip
+            under_episodes: int | None = None, copies: int = 1, next_actions: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
     """Transitions ``s, a, r, s2, a2, term`` (and ``episode``, ``t``) of ``episodes`` episodes per
     noise level of ``noise_eps`` (``a2 = pi(o')``, the clean team at the next clean observation).
     With an attack ``under`` (:func:`under_attack`): ``under_episodes`` (default ``episodes``) more
@@ -120,7 +120,9 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
     attacks ``under``, one per cell of ``cells`` (``(victims, eps)`` pairs): ``under_episodes``
     episodes under each, every transition's ``cell`` (its index) and ``cond``
     (:func:`~cmba_opt.agents.critic.cell_features`), each noise transition copied for ``copies``
-    distinct random cells, and ``a2`` from its own cell's attack (module docstring)."""
+    distinct random cells, and ``a2`` from its own cell's attack (module docstring).
+    ``next_actions=False`` leaves ``a2`` out (a held-out check needs no bootstrap, and under an
+    attack it costs one solve per row)."""
     from cmba_opt.attacks import make_attack
     from cmba_opt.evaluation import evaluate_many
 
@@ -164,7 +166,10 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
     data = {key: np.concatenate(v) for key, v in parts.items()}
     source = data.pop("source")
     if many:
-        return _cell_bootstrap(task, team, data, source - len(noise_eps), unders, cells, copies, seed)
+        return _cell_bootstrap(task, team, data, source - len(noise_eps), unders, cells, copies, seed, next_actions)
+    if not next_actions:
+        data.pop("o2"), data.pop("m2", None)
+        return data
     if under is not None:
         data["a2"] = _attacked_actions(team, under, data.pop("o2"), data["s2"], seed).numpy()
         return data
@@ -176,9 +181,10 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
 
 
 def _cell_bootstrap(task: TaskSpec, team, data: dict[str, np.ndarray], cell: np.ndarray, attacks: list, cells: list,
-                    copies: int, seed: int) -> dict[str, np.ndarray]:  # fmt: skip
+                    copies: int, seed: int, next_actions: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
     """The rows of a conditioned fit: noise rows (``cell < 0``) copied for ``copies`` random distinct
-    cells, then every row's ``a2`` by its cell's attack, ``cell`` and ``cond``."""
+    cells, then every row's ``a2`` by its cell's attack (unless ``next_actions`` is false), ``cell``
+    and ``cond``."""
     from cmba_opt.agents.critic import cell_features
 
     rng = np.random.default_rng(seed + 20_000)
@@ -188,12 +194,14 @@ def _cell_bootstrap(task: TaskSpec, team, data: dict[str, np.ndarray], cell: np.
     cell = np.concatenate([cell[cell >= 0]] + [draws[:, j] for j in range(copies)])
     out = {key: v[rows] for key, v in data.items()}
     o2 = out.pop("o2")
-    a2 = np.zeros((len(rows), task.act_dim))
-    for c, attack in enumerate(attacks):
-        mine = np.flatnonzero(cell == c)
-        if len(mine):
-            a2[mine] = _attacked_actions(team, attack, o2[mine], out["s2"][mine], seed + c).numpy()
-    out["a2"], out["cell"] = a2, cell
+    if next_actions:
+        a2 = np.zeros((len(rows), task.act_dim))
+        for c, attack in enumerate(attacks):
+            mine = np.flatnonzero(cell == c)
+            if len(mine):
+                a2[mine] = _attacked_actions(team, attack, o2[mine], out["s2"][mine], seed + c).numpy()
+        out["a2"] = a2
+    out["cell"] = cell
     out["cond"] = np.stack([cell_features(task, *cells[c]) for c in range(len(cells))])[cell]
     return out
 
@@ -322,13 +330,13 @@ def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout:
                        under_episodes=per, copies=copies)  # fmt: skip
         q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
         held = collect(task, team, held_per, seed + 10_000, max_steps=max_steps, noise_eps=(), under=attacks,
-                       cells=cells, under_episodes=held_per)  # fmt: skip
+                       cells=cells, under_episodes=held_per, next_actions=False)  # fmt: skip
     else:
         attack = attacks[0] if attacks else None
         data = collect(task, team, episodes, seed, max_steps=max_steps, under=attack)
         q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
         held = collect(task, team, holdout, seed + 10_000, max_steps=max_steps, noise_eps=() if attack else (0.0,),
-                       under=attack)  # fmt: skip
+                       under=attack, next_actions=False)  # fmt: skip
     report = critic_report(q, held, record["gamma"])
     for row in report.get("by_cell", []):
         v, e = cells[row["cell"]]
