@@ -38,3 +38,23 @@ def test_shipped_artifacts_load_and_are_refused_elsewhere(name):
         assert dyn.net.hidden == (1000, 1000, 1000)
         with pytest.raises(CmbaError, match=name):
             load_dynamics(str(ZOO_DIR / name / "dynamics"), other)
+
+
+def test_shipped_value_under_mad_is_conditioned_on_the_suite_cells():
+    """HalfCheetah-2x3's ``critic-mad``: one ``Q^MAD(s, a; victims, eps)`` over the suite's six cells,
+    fitted for the zoo team; it binds to each of them and refuses a cell it was not fitted on."""
+    from cmba_opt.agents.critic import check_critic_team, load_critic
+
+    task = get_task("HalfCheetah-2x3")
+    critic = load_critic(str(ZOO_DIR / task.name / "critic-mad"), task)
+    check_critic_team(critic, load_agents("zoo", task))
+    assert sorted(critic.cells) == [((v,), e) for v in (0, 1) for e in (0.05, 0.1, 0.2)]
+    assert critic.meta["under"]["attack"] == "mad" and len(critic.meta["holdout"]["by_cell"]) == 6
+    import torch
+
+    s, a = torch.zeros(3, task.state_dim), torch.zeros(3, task.act_dim)
+    values = {c: critic.at(*c)(s, a) for c in critic.cells}
+    assert all(torch.isfinite(v).all() for v in values.values())
+    assert len({round(float(v[0]), 4) for v in values.values()}) > 1, "the condition should change the value"
+    with pytest.raises(CmbaError, match="not on victims"):
+        critic.at((0,), 0.15)
