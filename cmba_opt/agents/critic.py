@@ -60,13 +60,16 @@ class Critic:
     def __init__(self, q: MLP, task: TaskSpec, path: str, sha256: str, meta: dict[str, Any],
                  cell: np.ndarray | None = None) -> None:  # fmt: skip
         self.q, self.task, self.path, self.sha256, self.meta = q, task, path, sha256, meta
-        self.cell = cell  # the bound condition of a conditioned critic (None: unbound, or not conditioned)
+        self.conditioned = meta.get("under", {}).get("cells") is not None
+        # the bound condition of a conditioned critic (None: unbound, or not conditioned)
+        self.cell = None if cell is None else torch.as_tensor(cell, dtype=torch.float32)
 
     @property
     def cells(self) -> list[tuple[tuple[int, ...], float]] | None:
         """The cells ``(victims, eps)`` a conditioned critic was fitted on (``None``: not conditioned)."""
-        cells = self.meta.get("under", {}).get("cells")
-        return None if cells is None else [(tuple(sorted(v)), float(e)) for v, e in cells]
+        if not self.conditioned:
+            return None
+        return [(tuple(sorted(v)), float(e)) for v, e in self.meta["under"]["cells"]]
 
     def at(self, victims: tuple[int, ...], eps: float, norm: object = "inf") -> Critic:
         """This critic for the cell ``(victims, eps)`` under ``norm``: itself when it is not
@@ -84,15 +87,17 @@ class Critic:
                             "fit one on this cell with `cmba fit-critic --under ... --eps ... --victims ...`")  # fmt: skip
         return Critic(self.q, self.task, self.path, self.sha256, self.meta, cell_features(self.task, *want))
 
-    def _condition(self, rows: int, like: torch.Tensor) -> torch.Tensor:
+    def _bound(self) -> torch.Tensor:
         if self.cell is None:
             raise CmbaError(f"critic {self.path} is conditioned on the cell (victims, eps): bind it with "
                             "critic.at(victims, eps) before evaluating it")  # fmt: skip
-        return torch.as_tensor(self.cell, dtype=like.dtype, device=like.device).expand(rows, -1)
+        return self.cell
 
     def __call__(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``Q(s, a)`` per row, ``(R,)`` (a conditioned critic's ``Q(s, a; c)`` at its bound cell)."""
-        x = [state, action] + ([self._condition(state.shape[0], state)] if self.cells is not None else [])
+        x = [state, action]
+        if self.conditioned:
+            x.append(self._bound().to(state.device, state.dtype).expand(state.shape[0], -1))
         return self.q(torch.cat(x, -1))[:, 0]
 
     def to(self, device) -> Critic:
@@ -104,8 +109,8 @@ class Critic:
         import casadi as ca
 
         x = ca.vertcat(s, a)
-        if self.cells is not None:
-            x = ca.vertcat(x, ca.DM(self._condition(1, torch.zeros(1)).numpy()[0]))
+        if self.conditioned:
+            x = ca.vertcat(x, ca.DM(self._bound().double().numpy()))
         return self.q.to_casadi(x)[0]
 
 

@@ -168,7 +168,8 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
     if many:
         return _cell_bootstrap(task, team, data, source - len(noise_eps), unders, cells, copies, seed, next_actions)
     if not next_actions:
-        data.pop("o2"), data.pop("m2", None)
+        for key in ("o2", "m2"):
+            data.pop(key, None)
         return data
     if under is not None:
         data["a2"] = _attacked_actions(team, under, data.pop("o2"), data["s2"], seed).numpy()
@@ -324,19 +325,14 @@ def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout:
         raise CmbaError("the cells (victims, eps) of one critic must differ: a cell is given twice")
     team = load_agents(agents, task)
     attacks = [] if under is None else [under_attack(task, team, under, e, v, options=under_options) for v, e in cells]
-    if len(cells) > 1:
-        per, held_per = max(2, math.ceil(episodes / len(cells))), max(2, math.ceil(holdout / len(cells)))
-        data = collect(task, team, episodes, seed, max_steps=max_steps, under=attacks, cells=cells,
-                       under_episodes=per, copies=copies)  # fmt: skip
-        q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
-        held = collect(task, team, held_per, seed + 10_000, max_steps=max_steps, noise_eps=(), under=attacks,
-                       cells=cells, under_episodes=held_per, next_actions=False)  # fmt: skip
-    else:
-        attack = attacks[0] if attacks else None
-        data = collect(task, team, episodes, seed, max_steps=max_steps, under=attack)
-        q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
-        held = collect(task, team, holdout, seed + 10_000, max_steps=max_steps, noise_eps=() if attack else (0.0,),
-                       under=attack, next_actions=False)  # fmt: skip
+    many = len(cells) > 1
+    per, held_per = (max(2, math.ceil(episodes / len(cells))), max(2, math.ceil(holdout / len(cells)))) if many \
+        else (episodes, holdout)  # fmt: skip
+    kind = {"under": attacks, "cells": cells, "copies": copies} if many else {"under": attacks[0] if attacks else None}
+    data = collect(task, team, episodes, seed, max_steps=max_steps, under_episodes=per, **kind)
+    q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
+    held = collect(task, team, held_per, seed + 10_000, max_steps=max_steps, noise_eps=() if attacks else (0.0,),
+                   under_episodes=held_per, next_actions=False, **kind)  # fmt: skip
     report = critic_report(q, held, record["gamma"])
     for row in report.get("by_cell", []):
         v, e = cells[row["cell"]]
@@ -344,7 +340,7 @@ def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout:
     meta = {"agents": agents, "team_fingerprint": team_fingerprint(team, task).tolist(), "fit": record,
             "holdout": report, "data": {"episodes_per_noise_level": episodes, "noise_eps": list(NOISE_EPS),
                                         "seed": seed}}  # fmt: skip
-    if len(cells) > 1:
+    if many:
         meta["data"].update(episodes_under_each_cell=per, holdout_under_each_cell=held_per, cell_copies=copies)
         common = {k: v for k, v in attacks[0].config().items() if k not in ("eps", "victims")}
         meta["under"] = {**common, "cells": [[list(v), e] for v, e in cells]}
