@@ -18,7 +18,11 @@ def test_suite_cells():
         by.setdefault(c["attack"], []).append(c)
     n_single = sum(N_AGENTS[t] * len(LINF_EPS[t]) for t in LINF_EPS)
     assert len(by["mad"]) == len(by["critic"]) == len(by["strongest"]) == n_single == 46
-    assert all(c["attack_options"]["margin"] == (30.0 if c["task"] == "Ant-4x2" else 10.0) for c in by["strongest"])
+    # the improvement step (margin 0) where the zoo ships the task's critic under MAD, else the clean-critic preset
+    from cmba_opt.attacks.lookahead import StrongestAttack
+
+    margin = {t: 0.0 if StrongestAttack.zoo_critic(t) != "critic" else 30.0 if t == "Ant-4x2" else 10.0 for t in LINF_EPS}
+    assert all(c["attack_options"]["margin"] == margin[c["task"]] for c in by["strongest"]) and margin["HalfCheetah-2x3"] == 0
     lin = by["adversarial-policy"]
     assert {(c["task"], tuple(c["victims"])) for c in lin} == {
         (t, (adversary_seat(t),)) for t in LINF_EPS if adversary_seat(t) is not None}

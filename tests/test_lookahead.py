@@ -297,7 +297,7 @@ def test_strongest_is_the_lookahead_with_its_frozen_preset():
     task = get_task("HalfCheetah-6x1")
     team = load_agents("zoo", task)
     models = load_models("strongest", task, team=team, victims=(3,))
-    frozen = check_lookahead(strongest_options(task.name))
+    frozen = check_lookahead(strongest_options(task.name, models["critic"].conditioned))
     assert make_attack("strongest", task, **models, eps=0.1, victims=(3,)).opts == frozen
     over = make_attack("strongest", task, **models, eps=0.1, victims=(3,), attack_options={"horizon": 3}).opts
     assert over == {**frozen, "horizon": 3}
@@ -311,6 +311,35 @@ def test_strongest_is_the_lookahead_with_its_frozen_preset():
     assert three["attack_options"] == {**recorded, "commit": 3}
     with pytest.raises(CmbaError, match="critic_candidate must be true, false or a pgd preset"):
         make_attack("strongest", task, **models, eps=0.1, victims=(3,), attack_options={"critic_candidate": "fast"})
+
+
+def test_strongest_takes_the_step_with_the_zoos_critic_under_mad():
+    """Where the zoo ships a task's ``critic-mad`` (the team's value under MAD, conditioned on the
+    cell), ``--attack strongest`` with ``--critic zoo`` loads it and runs the improvement step over
+    MAD; with the clean team's critic it runs the clean-critic preset; a planned cell records the
+    critic file it reads (not the critic attack's); a critic of another team is refused when built."""
+    from cmba_opt.attacks.lookahead import StrongestAttack, check_lookahead
+    from cmba_opt.experiments.sweep import cells, with_model_ids
+    from cmba_opt.solvers.presets import STEP_CRITIC, strongest_options
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    assert StrongestAttack.zoo_critic(task.name) == STEP_CRITIC
+    step = make_attack("strongest", task, **load_models("strongest", task, team=team, victims=(1,)), eps=0.1,
+                       victims=(1,))  # fmt: skip
+    assert step.critic.conditioned and step.opts == check_lookahead(strongest_options(task.name, True))
+    assert step.opts["score"] == "critic" and step.opts["mad_starts"] and step.opts["margin"] == 0
+    clean = "cmba_opt/zoo/HalfCheetah-2x3/critic"
+    plain = make_attack("strongest", task, **load_models("strongest", task, team=team, victims=(1,), critic=clean),
+                        eps=0.1, victims=(1,))  # fmt: skip
+    assert not plain.critic.conditioned and plain.opts == check_lookahead(strongest_options(task.name, False))
+    grid = [{"tasks": [task.name], "attacks": ["strongest", "critic"], "eps": [0.1], "victims": [[1]]}]
+    strongest, critic = (with_model_ids(c) for c in cells({"sweep": {"episodes": 1, "max_steps": 3}, "grid": grid}))
+    assert strongest["attack_options"] == {k: v for k, v in step.opts.items() if k != "commit"}
+    assert strongest["critic"].startswith("zoo@") and strongest["critic"] != critic["critic"]
+    with pytest.raises(CmbaError, match="fitted for another team"):
+        make_attack("strongest", task, **load_models("strongest", task, team=load_agents("random", task),
+                                                     victims=(1,)), eps=0.1, victims=(1,))  # fmt: skip
 
 
 def test_mads_local_maxima_screened_by_the_critic():

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from cmba_opt.errors import CmbaError
-from cmba_opt.nn import MLP, file_sha256, load_models, save_models, weights_path
+from cmba_opt.nn import MLP, file_sha256, load_models, read_sidecar, save_models, weights_path
 from cmba_opt.tasks import TaskSpec
 
 
@@ -118,20 +118,33 @@ def save_critic(path: str | Path, q: MLP, task: TaskSpec, meta: dict[str, Any]) 
     return save_models(path, {"q": q}, {**meta, "kind": "critic", "task": task.name})
 
 
-def load_critic(spec: str, task: TaskSpec) -> Critic:
-    """``zoo`` (``cmba_opt/zoo/<task>/critic``) or a checkpoint path made by ``cmba fit-critic``."""
+def critic_path(spec: str, task: TaskSpec, stem: str = "critic") -> Path:
+    """The checkpoint stem critic ``spec`` names: ``zoo`` is ``cmba_opt/zoo/<task>/<stem>`` (the
+    family's zoo critic: ``critic`` for the clean team's), else the path itself; refused in one line
+    when its files do not exist."""
     from cmba_opt.agents.zoo import zoo_path
 
     if spec == "zoo":
         try:
-            path = zoo_path(task, "critic")
+            return zoo_path(task, stem)
         except CmbaError:
-            raise CmbaError(f"the zoo has no critic for {task.name}: fit one with `cmba fit-critic --task "
+            raise CmbaError(f"the zoo has no {stem} for {task.name}: fit one with `cmba fit-critic --task "
                             f"{task.name} --out PATH` and pass --critic PATH") from None  # fmt: skip
-    else:
-        path = Path(spec)
-        if not weights_path(path).exists():
-            raise CmbaError(f"--critic {spec!r} is neither 'zoo' nor an existing checkpoint (.safetensors + .json)")
+    path = Path(spec)
+    if not weights_path(path).exists():
+        raise CmbaError(f"--critic {spec!r} is neither 'zoo' nor an existing checkpoint (.safetensors + .json)")
+    return path
+
+
+def is_conditioned(spec: str, task: TaskSpec, stem: str = "critic") -> bool:
+    """Whether critic ``spec`` (as :func:`critic_path`) is conditioned on attack cells, from its sidecar
+    alone (what a sweep cell's planning needs, before any weights load)."""
+    return read_sidecar(critic_path(spec, task, stem)).get("under", {}).get("cells") is not None
+
+
+def load_critic(spec: str, task: TaskSpec, stem: str = "critic") -> Critic:
+    """``zoo`` (``cmba_opt/zoo/<task>/<stem>``) or a checkpoint path made by ``cmba fit-critic``."""
+    path = critic_path(spec, task, stem)
     models, meta = load_models(path, expect={"kind": "critic", "task": task.name})
     q = models["q"]
     conditioned = meta.get("under", {}).get("cells") is not None
@@ -141,4 +154,5 @@ def load_critic(spec: str, task: TaskSpec) -> Critic:
                         f"action{' + its cell' if conditioned else ''} = {need} inputs and 1 output")  # fmt: skip
     q.requires_grad_(False)
     q.eval()
-    return Critic(q, task, str(spec if spec == "zoo" else path), file_sha256(weights_path(path)), meta)
+    name = str(path) if spec != "zoo" else "zoo" if stem == "critic" else f"zoo {stem}"
+    return Critic(q, task, name, file_sha256(weights_path(path)), meta)

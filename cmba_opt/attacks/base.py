@@ -45,6 +45,12 @@ class Attack(ABC):
     timed: ClassVar[bool] = False  # reports stats["decrease"], the timed attack's criterion
 
     @classmethod
+    def zoo_critic(cls, task: str) -> str:
+        """The zoo stem ``--critic zoo`` names for this family on the task named ``task``: the clean
+        team's ``critic`` (a family with another value to read overrides it)."""
+        return "critic"
+
+    @classmethod
     def create(cls, task: TaskSpec, settings: Any, models: dict[str, Any]) -> Attack:
         """The attack of ``settings`` (an :class:`~cmba_opt.attacks.registry.AttackSettings`) with the
         loaded ``models`` (those of :attr:`needs`)."""

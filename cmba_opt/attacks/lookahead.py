@@ -50,6 +50,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from cmba_opt.agents.critic import check_critic_team
 from cmba_opt.agents.team import actions_of, bind, rows_of, tiled
 from cmba_opt.attacks.base import Attack, AttackStep, solution_step, victim_mask
 from cmba_opt.device import module_device
@@ -67,7 +68,7 @@ from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.formulations.reward import TaskReward
 from cmba_opt.solvers import get_solver
 from cmba_opt.solvers.pgd import check_options, draw_starts
-from cmba_opt.solvers.presets import BASE, PRESETS, resolve_preset, strongest_options
+from cmba_opt.solvers.presets import BASE, PRESETS, STEP_CRITIC, resolve_preset, strongest_options
 from cmba_opt.tasks import TaskSpec
 
 # the lookahead's own settings; the search settings of its stages are pgd presets
@@ -156,7 +157,7 @@ class LookaheadAttack(Attack):
         if not getattr(team, "differentiable", True):
             raise CmbaError("the lookahead attack descends through the victims' policies, and this team's actions "
                             "carry no gradient: use the uniform or gaussian attacks")  # fmt: skip
-        self.opts = self.options_of(task.name, options)
+        self.opts = self.options_of(task.name, options, conditioned=critic is not None and critic.conditioned)
         self.reward = TaskReward.of(task, self.opts["sharpness"]) if self.opts["score"] == "model" else None
         self.team, self.dynamics = team, dynamics.to(module_device(team))
         self._now = team  # the team of the rows being solved (perturb binds a recurrent team's memory)
@@ -164,6 +165,8 @@ class LookaheadAttack(Attack):
         if (self.opts["score"] == "critic" or self.opts["terminal"] or wants_critic) and critic is None:
             raise CmbaError("the lookahead attack's critic score needs a critic (cmba fit-critic)")
         self.victims = task.check_victims(victims)
+        if critic is not None:
+            check_critic_team(critic, team)
         self.critic = None if critic is None else critic.at(self.victims, eps, norm).to(module_device(team))
         self.solver = get_solver("pgd")
         self.mad = {**BASE, **PRESETS[self.opts["mad"]]} if self.opts["mad"] else None
@@ -176,28 +179,37 @@ class LookaheadAttack(Attack):
                 check_options(o, self.name)
 
     @classmethod
-    def preset_options(cls, task: str) -> dict[str, Any]:
-        """The options this family starts from on the task named ``task`` before the caller's (none:
-        :data:`DEFAULTS`; the strongest attack's are its preset)."""
+    def preset_options(cls, task: str, conditioned: bool = False) -> dict[str, Any]:
+        """The options this family starts from on the task named ``task`` before the caller's, with a
+        critic ``conditioned`` on the attack cells or not (none: :data:`DEFAULTS`; the strongest
+        attack's are its preset)."""
         return {}
 
     @classmethod
-    def options_of(cls, task: str, options: Any) -> dict[str, Any]:
+    def options_of(cls, task: str, options: Any, conditioned: bool = False) -> dict[str, Any]:
         """The complete options on task ``task``: :data:`DEFAULTS`, the family's preset, ``options``."""
         if options is not None and not isinstance(options, dict):
             raise CmbaError(f"the {cls.name} attack's options are a JSON object of {', '.join(DEFAULTS)}, got {options!r}")
-        return check_lookahead({**cls.preset_options(task), **(options or {})})
+        return check_lookahead({**cls.preset_options(task, conditioned), **(options or {})})
 
     @classmethod
     def create(cls, task, settings, models) -> LookaheadAttack:
+        critic = models.get("critic")
+        opts = cls.options_of(task.name, settings.attack_options, conditioned=critic is not None and critic.conditioned)
         return cls(task, models["team"], models["dynamics"], settings.eps, settings.norm, victims=settings.victims,
-                   budget=settings.budget, options=cls.options_of(task.name, settings.attack_options),
-                   critic=models.get("critic"))  # fmt: skip
+                   budget=settings.budget, options=opts, critic=critic)  # fmt: skip
+
+    @classmethod
+    def cell_conditioned(cls, cell: dict[str, Any]) -> bool:
+        """Whether the critic a planned cell of this family reads is conditioned on the attack cells
+        (what its preset depends on; the lookahead's does not)."""
+        return False
 
     @classmethod
     def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
         c = super().cell_config(cell)
-        opts = cls.options_of(cell["task"], c.get("attack_options"))  # the settings it ran, all of them
+        # the settings it ran, all of them
+        opts = cls.options_of(cell["task"], c.get("attack_options"), conditioned=cls.cell_conditioned(cell))
         c["attack_options"] = {k: v for k, v in opts.items() if k not in ADDED_LATER or v != DEFAULTS[k]}
         return c
 
@@ -366,20 +378,41 @@ class LookaheadAttack(Attack):
 
 class StrongestAttack(LookaheadAttack):
     """``--attack strongest``: the engine's strongest attack by measurement, the lookahead with the
-    options of :data:`cmba_opt.solvers.presets.STRONGEST` for the task (the caller's
-    ``attack_options`` override them, and a cell records the options it ran, all of them)."""
+    options of :func:`cmba_opt.solvers.presets.strongest_options` for the task and its critic (the
+    caller's ``attack_options`` override them, and a cell records the options it ran, all of them).
+
+    Its zoo critic (``--critic zoo``) is the task's ``critic-mad`` where the zoo ships one (the team's
+    value under MAD, conditioned on the cell: the improvement step over MAD,
+    :data:`~cmba_opt.solvers.presets.STRONGEST_STEP`), else the clean team's ``critic``
+    (:data:`~cmba_opt.solvers.presets.STRONGEST`). A critic passed by path picks the same way: the
+    step with a conditioned critic, the clean-critic preset with any other."""
 
     name = "strongest"
 
     @classmethod
-    def preset_options(cls, task: str) -> dict[str, Any]:
+    def zoo_critic(cls, task: str) -> str:
+        from cmba_opt.agents.zoo import ZOO_DIR
+        from cmba_opt.nn import weights_path
+
+        return STEP_CRITIC if weights_path(ZOO_DIR / task / STEP_CRITIC).exists() else "critic"
+
+    @classmethod
+    def cell_conditioned(cls, cell: dict[str, Any]) -> bool:
+        from cmba_opt.agents.critic import is_conditioned
+        from cmba_opt.tasks import get_task
+
+        spec = (cell.get("critic") or "zoo").rsplit("@", 1)[0]
+        return is_conditioned(spec, get_task(cell["task"]), cls.zoo_critic(cell["task"]))
+
+    @classmethod
+    def preset_options(cls, task: str, conditioned: bool = False) -> dict[str, Any]:
         """:func:`~cmba_opt.solvers.presets.strongest_options`; on a task the engine has no reward
         model of (:data:`~cmba_opt.formulations.reward.REWARD_SPECS`), the same candidates scored by
         the critic alone (``score="critic"``)."""
         from cmba_opt.formulations.reward import REWARD_SPECS
         from cmba_opt.tasks import get_task
 
-        opts = strongest_options(task)
+        opts = strongest_options(task, conditioned)
         if get_task(task).scenario not in REWARD_SPECS:
             opts.update(score="critic", terminal=False)
         return opts

@@ -166,7 +166,8 @@ def load_models(name: str, task: TaskSpec, *, team=None, dynamics: str = "zoo", 
     if "critic" in cls.needs:
         from cmba_opt.agents.critic import load_critic
 
-        out["critic"] = once(("critic", critic), lambda: load_critic(critic, task))
+        stem = cls.zoo_critic(task.name) if critic == "zoo" else None
+        out["critic"] = once(("critic", critic, stem), lambda: load_critic(critic, task, stem or "critic"))
     if "adversary" in cls.needs:
         from cmba_opt.agents.adversary import load_adversary
 

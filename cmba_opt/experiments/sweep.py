@@ -77,8 +77,9 @@ def _file_sha(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
-def model_id(kind: str, spec: str, task_name: str, fresh: bool = False) -> str:
-    """``spec@sha`` of the weights file an agents / dynamics / adversary spec resolves to (``random`` stays)."""
+def model_id(kind: str, spec: str, task_name: str, fresh: bool = False, stem: str | None = None) -> str:
+    """``spec@sha`` of the weights file an agents / dynamics / adversary / critic spec resolves to
+    (``random`` stays); ``zoo`` is the zoo's file ``stem`` (default: ``kind``)."""
     from cmba_opt.agents.zoo import ZOO_DIR
 
     if spec == "random":
@@ -95,8 +96,7 @@ def model_id(kind: str, spec: str, task_name: str, fresh: bool = False) -> str:
             for f in files:
                 h.update(f.read_bytes())
             return f"{spec}@{h.hexdigest()[:16]}"
-    stem = (ZOO_DIR / task_name / kind) if spec == "zoo" else Path(spec)
-    f = weights_path(stem)
+    f = weights_path((ZOO_DIR / task_name / (stem or kind)) if spec == "zoo" else Path(spec))
     if not f.exists():
         raise CmbaError(f"{kind} {spec!r} for {task_name}: {f} does not exist")
     sha = hashlib.sha256(f.read_bytes()).hexdigest()[:16] if fresh else _file_sha(str(f))
@@ -219,8 +219,9 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
     c["dynamics"] = model_id("dynamics", cell["dynamics"], cell["task"]) if "dynamics" in needs else None
     if "adversary" in needs:  # the adversary's weights are part of the cell
         c["adversary"] = model_id("adversary", "zoo", cell["task"])
-    if "critic" in needs:  # so is the fitted critic's (the zoo's unless the sweep names one)
-        c["critic"] = model_id("critic", cell.get("critic") or "zoo", cell["task"])
+    if "critic" in needs:  # so is the fitted critic's (the family's zoo critic unless the sweep names one)
+        c["critic"] = model_id("critic", cell.get("critic") or "zoo", cell["task"],
+                               stem=family(cell["attack"]).zoo_critic(cell["task"]))  # fmt: skip
     return c
 
 
@@ -248,7 +249,8 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
     for cell in group:
         for kind in ("agents", "dynamics", "adversary", "critic"):  # the files must still be the ones the cell was planned with
             spec = cell.get(kind)
-            if spec and "@" in spec and model_id(kind, spec.rsplit("@", 1)[0], cell["task"], fresh=True) != spec:
+            stem = family(cell["attack"]).zoo_critic(cell["task"]) if kind == "critic" else None
+            if spec and "@" in spec and model_id(kind, spec.rsplit("@", 1)[0], cell["task"], fresh=True, stem=stem) != spec:
                 raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")
     device = head.get("device")
     team = load_agents(head["agents"].rsplit("@", 1)[0], task, device=device)

@@ -134,6 +134,17 @@ def prepare_critic(task: TaskSpec, agents: str, spec: str, out: Path, steps: int
                        f"noise level, `{path}`)")  # fmt: skip
 
 
+def strongest_text(task: TaskSpec, critic: str) -> str:
+    """What ``--attack strongest`` runs on ``task`` with critic spec ``critic`` (the report's words)."""
+    from cmba_opt.attacks.lookahead import StrongestAttack
+
+    if StrongestAttack.cell_conditioned({"task": task.name, "critic": critic}):
+        which = f"the zoo's `{StrongestAttack.zoo_critic(task.name)}`" if critic == "zoo" else f"`{critic}`"
+        return ("the improvement step over MAD: per step the candidate of the lowest value of the team under MAD, "
+                f"`Q^MAD` ({which}), among MAD's answer, its restarts' maxima and the critic attack's on `Q^MAD`")  # fmt: skip
+    return "the lookahead with its frozen options, on the critic above"
+
+
 def report_target(task: TaskSpec, target: str | None) -> str:
     """The cMBA target of the report: ``target`` if given, else the paper's (Appendix A), else a fall
     (``torso_height=0``) on a task the paper has no target for but whose layout names the height."""
@@ -273,7 +284,8 @@ def write_report(task: TaskSpec, recs, eps: list[float], spec: dict[str, Any], h
          f"- cMBA: problem (1) over one step towards the target `{target}` "
          f"({'Appendix A of the paper' if target == 'paper' else 'not a paper target'}), "
          f"`pgd` preset {preset_txt}; MAD, the critic attack (critic: {how['critic']}) and the "
-         "engine's strongest attack (`--attack strongest`: the lookahead with its frozen options) on every single victim",
+         f"engine's strongest attack (`--attack strongest`: {how.get('strongest', 'the lookahead with its frozen options')}) "
+         "on every single victim",
          *([f"- Lin et al.: {how['lin']}"] if "lin" in how else []),
          f"- store: `{store_path}` (rerun the command to resume); this call computed {counts['run']} cells and took "
          f"{counts['skipped']} from the store, wall time {wall_s:.0f} s",
@@ -417,6 +429,7 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
             raise CmbaError(f"--baseline {baseline!r} is the team itself: give the team it is compared with (e.g. zoo)")
     dyn_spec, how["dynamics"] = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress, device)
     critic_spec, how["critic"] = prepare_critic(task, agents_spec, critic, out, critic_steps, critic_episodes, progress)
+    how["strongest"] = strongest_text(task, critic_spec)
     steps = int(max_steps or task.max_episode_steps)
     specs = [report_spec(task, agents_spec, dyn_spec, eps, episodes, steps, preset, target, critic_spec)]
     if baseline is not None:

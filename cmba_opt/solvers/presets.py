@@ -245,9 +245,23 @@ STRONGEST: dict[str, dict[str, Any]] = {
 }
 
 
-def strongest_options(task: str) -> dict[str, Any]:
-    """The lookahead options of the strongest attack on the task named ``task`` (:data:`STRONGEST`)."""
-    return dict(STRONGEST.get(task, STRONGEST["*"]))
+# The improvement step over MAD (docs/experiments.md, "The improvement step over MAD, and one Q^MAD per
+# task"): with a critic of the team under MAD, conditioned on the cell (``cmba fit-critic --under mad
+# --eps ... --victims each``; the zoo's ``critic-mad`` of a task, :data:`STEP_CRITIC`), the strongest
+# attack is, per row, ``argmin Q^MAD(s, pi(o + dx))`` over MAD's answer (``search-32x30``), its restarts'
+# maxima and the critic attack's answer on ``Q^MAD`` (the critic family's default search of the task).
+_STEP: dict[str, Any] = {"score": "critic", "terminal": False, "vertices": 0, "mad": "search-32x30",
+                         "mad_starts": True, "critic_candidate": "search-64x15", "margin": 0.0}  # fmt: skip
+STRONGEST_STEP: dict[str, dict[str, Any]] = {"*": _STEP, "Ant-4x2": {**_STEP, "critic_candidate": "search-16x30"}}
+STEP_CRITIC = "critic-mad"  # the zoo stem of a task's conditioned critic under MAD
+
+
+def strongest_options(task: str, conditioned: bool = False) -> dict[str, Any]:
+    """The lookahead options of the strongest attack on the task named ``task``: the improvement step
+    (:data:`STRONGEST_STEP`) when its critic is conditioned on the attack cells (a ``Q^MAD``), else
+    :data:`STRONGEST` (the critic of the clean team: its value beyond the model's 2-step return)."""
+    table = STRONGEST_STEP if conditioned else STRONGEST
+    return dict(table.get(task, table["*"]))
 
 
 # The linf default per task where the frontier measured another preset better than ``default``
