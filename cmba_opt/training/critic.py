@@ -262,6 +262,12 @@ def fit(task: TaskSpec, data: dict[str, np.ndarray], progress: bool = False, **o
     return q, record
 
 
+def check_horizon(gamma: float) -> int:
+    """The fewest steps an episode that does not end needs for :func:`critic_report` to check one of
+    its steps: more than the horizon ``log 0.01 / log gamma`` after it (459 at gamma 0.99)."""
+    return math.floor(math.log(0.01) / math.log(gamma)) + 1
+
+
 def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str, Any]:
     """``Q(s_t, a_t)`` against the Monte Carlo ``G_t`` on held-out transitions (module docstring);
     on the data of a conditioned fit (``cond``, ``cell``) ``Q(s_t, a_t; c)``, and ``by_cell`` the same
@@ -323,6 +329,10 @@ def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout:
         raise CmbaError(f"--cell-copies must be between 1 and the number of cells ({len(cells)}), got {copies}")
     if len({(tuple(sorted(v)), e) for v, e in cells}) != len(cells):
         raise CmbaError("the cells (victims, eps) of one critic must differ: a cell is given twice")
+    least = check_horizon(FIT["gamma"])
+    if max_steps is not None and max_steps < least:
+        raise CmbaError(f"--max-steps {max_steps} is below the held-out check's horizon: an episode that does not "
+                        f"end has no step whose discounted return it can check; give at least {least} or leave it out")  # fmt: skip
     team = load_agents(agents, task)
     attacks = [] if under is None else [under_attack(task, team, under, e, v, options=under_options) for v, e in cells]
     many = len(cells) > 1
