@@ -40,18 +40,25 @@ def test_shipped_artifacts_load_and_are_refused_elsewhere(name):
             load_dynamics(str(ZOO_DIR / name / "dynamics"), other)
 
 
-def test_shipped_value_under_mad_is_conditioned_on_the_suite_cells():
-    """HalfCheetah-2x3's ``critic-mad``: one ``Q^MAD(s, a; victims, eps)`` over the suite's six cells,
-    fitted for the zoo team; it binds to each of them and refuses a cell it was not fitted on."""
-    from cmba_opt.agents.critic import check_critic_team, load_critic
+MAD_CRITICS = sorted(p.parent.name for p in ZOO_DIR.glob("*/critic-mad.safetensors"))
 
-    task = get_task("HalfCheetah-2x3")
-    critic = load_critic(str(ZOO_DIR / task.name / "critic-mad"), task)
-    check_critic_team(critic, load_agents("zoo", task))
-    assert sorted(critic.cells) == [((v,), e) for v in (0, 1) for e in (0.05, 0.1, 0.2)]
-    assert critic.meta["under"]["attack"] == "mad" and len(critic.meta["holdout"]["by_cell"]) == 6
+
+@pytest.mark.parametrize("name", MAD_CRITICS)
+def test_shipped_value_under_mad_is_conditioned_on_the_suite_cells(name):
+    """A task's ``critic-mad``: one ``Q^MAD(s, a; victims, eps)`` over the suite's cells of the task
+    (every single victim at the linf grid's eps), fitted for the zoo team; it binds to each of them
+    and refuses a cell it was not fitted on."""
     import torch
 
+    from cmba_opt.agents.critic import check_critic_team, load_critic
+    from cmba_opt.report.specs import LINF_EPS
+
+    task = get_task(name)
+    critic = load_critic(str(ZOO_DIR / task.name / "critic-mad"), task)
+    check_critic_team(critic, load_agents("zoo", task))
+    want = [((v,), e) for v in range(task.n_agents) for e in LINF_EPS[name]]
+    assert sorted(critic.cells) == want and "HalfCheetah-2x3" in MAD_CRITICS
+    assert critic.meta["under"]["attack"] == "mad" and len(critic.meta["holdout"]["by_cell"]) == len(want)
     s, a = torch.zeros(3, task.state_dim), torch.zeros(3, task.act_dim)
     values = {c: critic.at(*c)(s, a) for c in critic.cells}
     assert all(torch.isfinite(v).all() for v in values.values())
