@@ -92,7 +92,8 @@ def test_report_against_a_baseline_compares_the_two_teams(tmp_path):
     """A team hardened by ``cmba harden`` (a short real run) against the zoo team it came from: both
     run the same cells; the comparison has a row per victim over every family and over those it was
     not trained against (MAD left out), the baseline's cells are the zoo team's own (a plain report
-    of the zoo team takes them from the store), and every certified bound lies above MAD's estimate."""
+    of the zoo team takes them from the store, but for its strongest attack's), and every certified
+    bound lies above MAD's estimate."""
     from cmba_opt.training.harden import HardenConfig, harden
     from cmba_opt.training.maddpg import TrainConfig
 
@@ -117,8 +118,12 @@ def test_report_against_a_baseline_compares_the_two_teams(tmp_path):
     for b in bounds:
         bound_b, bound_h, est_b, est_h = (float(x.strip(" |")) for x in b[2:])
         assert est_b <= bound_b + 1e-6 and est_h <= bound_h + 1e-6
+    # the strongest attack ran one recipe on both teams: the baseline's with the zoo's clean critic, as the
+    # hardened team has no critic under MAD; a plain report of the zoo team runs its own (the improvement
+    # step on the zoo's critic-mad) and takes every other cell from the store
+    assert "on both teams: the baseline's with the zoo's clean critic" in text
     zoo = robustness_report(task, agents="zoo", out=tmp_path / "r", **kw).read_text()
-    assert "this call computed 0 cells and took 15 from the store" in zoo
+    assert "this call computed 2 cells and took 13 from the store" in zoo and "`Q^MAD` (the zoo's `critic-mad`)" in zoo
 
 
 @pytest.mark.parametrize("bad,match", [(["--baseline", "zoo"], "is the team itself"),

@@ -308,14 +308,20 @@ def test_attack_options_reach_the_model_free_families_from_a_spec():
         make_attack("mad", task, team=load_agents("zoo", task), eps=0.1, attack_options={"restart": 4})
 
 
-def test_a_sweep_names_the_critic_of_the_cells_that_read_one():
+def test_a_sweep_names_the_critic_of_the_cells_that_read_one(tmp_path):
     """``[sweep] critic = PATH``: the cells of families that read a critic record it (and its file's
-    hash once planned); the other cells keep the configs, and so the hashes, they had without it."""
+    hash once planned); the other cells keep the configs, and so the hashes, they had without it; a
+    path to the family's own zoo critic is recorded as ``zoo`` (one file, one name)."""
+    import shutil
+
     from cmba_opt.agents.zoo import ZOO_DIR
     from cmba_opt.experiments.store import config_hash
     from cmba_opt.experiments.sweep import with_model_ids
 
-    path = str(ZOO_DIR / "HalfCheetah-6x1" / "critic")
+    zoo = ZOO_DIR / "HalfCheetah-6x1" / "critic"
+    for suffix in (".safetensors", ".json"):
+        shutil.copy(zoo.with_suffix(suffix), tmp_path / f"critic{suffix}")
+    path = str(tmp_path / "critic")
     grid = [{"tasks": ["HalfCheetah-6x1"], "attacks": ["critic", "cmba", "mad", "strongest"], "eps": [0.1], "victims": [[2]]}]
     plain = cells({"sweep": {"episodes": 2, "max_steps": 5}, "grid": grid})
     named = cells({"sweep": {"episodes": 2, "max_steps": 5, "critic": path}, "grid": grid})
@@ -325,6 +331,8 @@ def test_a_sweep_names_the_critic_of_the_cells_that_read_one():
             assert with_model_ids(n)["critic"].startswith(path + "@")
         else:
             assert config_hash(p) == config_hash(n)
+    as_path = cells({"sweep": {"episodes": 2, "max_steps": 5, "critic": str(zoo) + ".safetensors"}, "grid": grid})
+    assert [config_hash(with_model_ids(c)) for c in as_path] == [config_hash(with_model_ids(c)) for c in plain]
 
 
 def test_the_experiments_name_the_preset_their_stored_ant_cells_ran():

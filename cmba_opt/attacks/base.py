@@ -51,6 +51,15 @@ class Attack(ABC):
         return "critic"
 
     @classmethod
+    def is_zoo_critic(cls, task: str, spec: str) -> bool:
+        """Whether critic ``spec``, a path, names this family's zoo critic file on the task named
+        ``task`` (a cell then records it as ``zoo``: one file, one name)."""
+        from cmba_opt.agents.zoo import ZOO_DIR
+        from cmba_opt.nn import model_stem
+
+        return model_stem(spec).resolve() == (ZOO_DIR / task / cls.zoo_critic(task)).resolve()
+
+    @classmethod
     def create(cls, task: TaskSpec, settings: Any, models: dict[str, Any]) -> Attack:
         """The attack of ``settings`` (an :class:`~cmba_opt.attacks.registry.AttackSettings`) with the
         loaded ``models`` (those of :attr:`needs`)."""
@@ -62,8 +71,8 @@ class Attack(ABC):
         ``None`` / ``{}`` or left out, so cells stored before a key existed keep their hashes (the
         paper's target, horizon 1 and every step, fraction 1, are left out)."""
         c = dict(cell)
-        if "critic" not in cls.needs or c.get("critic") == "zoo":  # a critic named by the sweep is a cell's only when it is read
-            c.pop("critic", None)
+        if "critic" not in cls.needs or c.get("critic") in ("zoo", None) or cls.is_zoo_critic(c["task"], c["critic"]):
+            c.pop("critic", None)  # a critic named by the sweep is a cell's only when it is read, and is not the zoo's
         c["solver"] = c["selection"] = c["n_victims"] = None
         c["solver_options"] = {}
         c.pop("target"), c.pop("horizon")

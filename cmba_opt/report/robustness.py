@@ -434,6 +434,16 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     specs = [report_spec(task, agents_spec, dyn_spec, eps, episodes, steps, preset, target, critic_spec)]
     if baseline is not None:
         base_critic, _ = prepare_critic(task, base_spec, "zoo", base_out, critic_steps, critic_episodes, progress)
+        from cmba_opt.agents.zoo import ZOO_DIR
+        from cmba_opt.attacks.lookahead import StrongestAttack
+
+        step = [StrongestAttack.cell_conditioned({"task": task.name, "critic": c}) for c in (base_critic, critic_spec)]
+        if base_critic == "zoo" and step == [True, False]:
+            # the strongest attack runs one recipe on both teams: the zoo's critic-mad would give the baseline
+            # alone the improvement step, so its critic is the zoo's clean one, as the team's is
+            base_critic = str(ZOO_DIR / task.name / "critic")
+            how["strongest"] += (f"; on both teams: the baseline's with the zoo's clean critic, not its "
+                                 f"`{StrongestAttack.zoo_critic(task.name)}`, as this team has no critic under MAD")
         specs.append(report_spec(task, base_spec, dyn_spec, eps, episodes, steps, preset, target, base_critic))
     for spec in specs:
         spec["sweep"]["device"] = device  # kept out of the cells' configs when cpu
