@@ -78,3 +78,16 @@ def test_verdict_rule():
     assert fam["cMBA default"] == {"cells": 1, "best_or_tied": 1, "lowest_mean": 1, "below_mad": 1}
     assert fam["MAD"]["best_or_tied"] == 0 and fam["Uniform"]["best_or_tied"] == 0
     assert "| strongest | 1 | 1 | 0 | 1 |" in md
+
+
+def test_the_suite_report_says_which_recipe_each_tasks_strongest_cells_ran():
+    """The header of ``attack_suite.md`` names, per task, the recipe its strongest cells ran: the
+    improvement step where the zoo ships the task's ``critic-mad``, else the frozen preset."""
+    from cmba_opt.attacks.lookahead import StrongestAttack
+    from cmba_opt.report.reproduce import strongest_recipes
+
+    text = strongest_recipes(list(LINF_EPS))
+    step, _, preset = text.partition("the lookahead with its frozen preset")
+    for t in LINF_EPS:
+        assert (t in step) == (StrongestAttack.zoo_critic(t) != "critic") and (t in step or t in preset)
+    assert "HalfCheetah-2x3" in step and "improvement step" in strongest_recipes(["HalfCheetah-2x3"])

@@ -21,6 +21,24 @@ from cmba_opt.errors import CmbaError
 from cmba_opt.report import specs
 from cmba_opt.report.paper_tables import TABLE1, TABLE1_EPS, TABLE2, TABLE2_EPS
 
+
+def strongest_recipes(tasks=None) -> str:
+    """Which recipe ``--attack strongest`` runs on each of ``tasks`` (the paper tasks by default), in words."""
+    from cmba_opt.attacks.lookahead import StrongestAttack
+    from cmba_opt.report.specs import PAPER_TASKS
+
+    tasks = list(tasks or PAPER_TASKS)
+    step = [t for t in tasks if StrongestAttack.zoo_critic(t) != "critic"]
+    rest = [t for t in tasks if t not in step]
+    out = "The strongest attack (`--attack strongest`) is "
+    if step:
+        out += (f"the improvement step over MAD on the zoo's `Q^MAD` (`critic-mad`) on {', '.join(step)}"
+                + (" and " if rest else "."))  # fmt: skip
+    if rest:
+        out += f"the lookahead with its frozen preset and the clean critic on {', '.join(rest)}."
+    return out
+
+
 NAMES = ("linf-grid", "attack-suite", "cmba-d", "timed", "table1", "table2", "figure1", "figure4", "figure11", "traces", "frames")
 DEFAULT_OUT = Path("docs/results")
 QUICK = {"episodes": 2, "max_steps": 30}
@@ -111,7 +129,7 @@ def reproduce(
                 "The strongest cMBA is the `default` preset (cmba_opt/solvers/presets.py), one-step target "
                 "(Appendix A); cMBA paper is the authors' settings. The critic is the fitted Q-function of the "
                 "frozen team (`cmba fit-critic`, cmba_opt/agents/critic.py); Lin et al. only on the seat the zoo "
-                "has an adversary for.\n\n")  # fmt: skip
+                f"has an adversary for. {strongest_recipes(tasks)}\n\n")  # fmt: skip
         stem = "attack_suite" + (f"_E{E}" if E != 64 and not quick else "")
         (out_dir / f"{stem}.md").write_text(head + md)
         tables.write_csv(out_dir / f"{stem}.csv", rows)
