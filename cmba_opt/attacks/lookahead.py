@@ -33,12 +33,15 @@ the critic attack's, cMBA's) keeps taking that family's answer, unscored, for th
 steps of its episode (the families gain by pushing the same way step after step; a per-step
 choice can mix them into something weaker than either).
 
-``--attack strongest`` (:class:`StrongestAttack`) is this attack with the options of
-:data:`cmba_opt.solvers.presets.STRONGEST` for the task, measured in ``docs/experiments.md`` ("The
-strongest attack"): with the model's 5-step return alone the lookahead is weaker than MAD on the
-cheetahs and Ant, and so is the simulator's own 5-step return; with the critic's value beyond the
-horizon and MAD's answer kept unless beaten by the margin it is best or tied with MAD, the critic
-attack and cMBA in most deciding cells at 16 episodes.
+``--attack strongest`` (:class:`StrongestAttack`) is this attack with options frozen per task and
+critic, measured in ``docs/experiments.md`` ("The strongest attack" and after): with the model's
+5-step return alone the lookahead is weaker than MAD on the cheetahs and Ant, and so is the
+simulator's own 5-step return; with the clean critic's value beyond the horizon and MAD's answer kept
+unless beaten by the margin (:data:`cmba_opt.solvers.presets.STRONGEST`) it is best or tied with MAD,
+the critic attack and cMBA in most deciding cells; with the team's value under MAD, ``Q^MAD``, as
+the only score (:data:`cmba_opt.solvers.presets.STRONGEST_STEP`, the policy improvement step over
+MAD: MAD's answer is a candidate, so by ``Q^MAD`` the choice is never worse than MAD's) it is the
+lowest of every family on all of HalfCheetah-2x3's suite cells at 64 episodes.
 """
 
 from __future__ import annotations
