@@ -53,6 +53,12 @@ def cell_features(task: TaskSpec, victims: tuple[int, ...], eps: float) -> np.nd
     return mask
 
 
+def meta_conditioned(meta: dict[str, Any]) -> bool:
+    """Whether a critic's sidecar ``meta`` says it is conditioned on attack cells: fitted by ``cmba
+    fit-critic --under ... --victims ...``, its cells in ``meta["under"]["cells"]``."""
+    return meta.get("under", {}).get("cells") is not None
+
+
 class Critic:
     """A fitted team critic ``Q(s, a)`` with where it came from (``path``, ``sha256``, ``meta``); a
     conditioned one (``meta["under"]["cells"]``) is evaluated through :meth:`at` its cell."""
@@ -60,7 +66,7 @@ class Critic:
     def __init__(self, q: MLP, task: TaskSpec, path: str, sha256: str, meta: dict[str, Any],
                  cell: np.ndarray | None = None) -> None:  # fmt: skip
         self.q, self.task, self.path, self.sha256, self.meta = q, task, path, sha256, meta
-        self.conditioned = meta.get("under", {}).get("cells") is not None
+        self.conditioned = meta_conditioned(meta)
         # the bound condition of a conditioned critic (None: unbound, or not conditioned)
         self.cell = None if cell is None else torch.as_tensor(cell, dtype=torch.float32)
 
@@ -139,7 +145,7 @@ def critic_path(spec: str, task: TaskSpec, stem: str = "critic") -> Path:
 def is_conditioned(spec: str, task: TaskSpec, stem: str = "critic") -> bool:
     """Whether critic ``spec`` (as :func:`critic_path`) is conditioned on attack cells, from its sidecar
     alone (what a sweep cell's planning needs, before any weights load)."""
-    return read_sidecar(critic_path(spec, task, stem)).get("under", {}).get("cells") is not None
+    return meta_conditioned(read_sidecar(critic_path(spec, task, stem)))
 
 
 def load_critic(spec: str, task: TaskSpec, stem: str = "critic") -> Critic:
@@ -147,7 +153,7 @@ def load_critic(spec: str, task: TaskSpec, stem: str = "critic") -> Critic:
     path = critic_path(spec, task, stem)
     models, meta = load_models(path, expect={"kind": "critic", "task": task.name})
     q = models["q"]
-    conditioned = meta.get("under", {}).get("cells") is not None
+    conditioned = meta_conditioned(meta)
     need = task.state_dim + task.act_dim + (task.n_agents + 1) * conditioned
     if q.in_dim != need or q.out_dim != 1:
         raise CmbaError(f"critic {path} maps {q.in_dim} inputs to {q.out_dim}; {task.name} needs state + joint "
