@@ -737,7 +737,8 @@ def _add_fit_critic(sub, device: argparse.ArgumentParser) -> None:
     fc.add_argument("--steps", type=int, default=100_000, help="FQE gradient steps (default 100000)")
     fc.add_argument("--max-steps", type=int, default=None, help="cap on episode length (default: the task's)")
     fc.add_argument("--seed", type=int, default=0)
-    fc.add_argument("--out", default=None, help="checkpoint stem (default: the zoo's critic of the task)")
+    fc.add_argument("--out", default=None, help="checkpoint stem (default: the zoo's critic of the task); the fit's "
+                    "partial work stays in OUT.partial until it ends, so the same command run again resumes it")
     fc.add_argument("--under", default=None, help="fit the value of the team under this per-step attack (mad, "
                     "critic, cmba, ...): Q^A, the attacker's policy improvement over A (docs/experiments.md)")
     fc.add_argument("--eps", default=None, help="--under's linf budget; several, comma-separated, fit one critic "

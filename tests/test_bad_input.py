@@ -89,7 +89,7 @@ CLI_CASES = [
                                                 "0.1,0", "--victims", "each", "--out", "/nonexistent/q"],
      "--under mad needs --eps > 0"),
     ("fit-critic: episodes too short to check", ["fit-critic", "--task", "HalfCheetah-2x3", "--max-steps", "200",
-                                                 "--out", "/nonexistent/q"], "give at least 459 or leave it out"),
+                                                 "--out", "/nonexistent/q"], "give at least 460 or leave it out"),
 ]
 
 

@@ -178,3 +178,75 @@ def test_value_over_several_cells_bootstraps_each_row_on_its_cells_attack(tmp_pa
         make_attack("critic", task, eps=0.05, victims=(0,), team=team, critic=critic)
     with pytest.raises(CmbaError, match="bind it with critic.at"):
         critic(s, a)
+
+
+def test_check_horizon_is_the_shortest_checkable_episode():
+    """An episode of ``check_horizon`` steps that does not end has exactly one step the held-out check
+    can score (its first); one step shorter has none, which the check refuses in one line."""
+    from cmba_opt.nn import MLP
+    from cmba_opt.training.critic import check_horizon
+
+    task = get_task("HalfCheetah-2x3")  # never terminates: every episode runs to max_steps
+    team = load_agents("zoo", task)
+    T = check_horizon(0.99)
+    held = collect(task, team, 1, 0, max_steps=T, noise_eps=(0.0,), next_actions=False)
+    q = MLP(task.state_dim + task.act_dim, 1, (8,))
+    assert critic_report(q, held, 0.99)["steps_checked"] == 1
+    short = {k: v[:-1] for k, v in held.items()}  # what an episode of T - 1 steps records
+    with pytest.raises(CmbaError, match="no held-out step has a return"):
+        critic_report(q, short, 0.99)
+
+
+def test_fit_critic_stopped_and_run_again_gives_the_uninterrupted_critic(tmp_path, monkeypatch):
+    """``fit_critic`` keeps its partial work in ``OUT.partial``: a run stopped in a cell's bootstrap and
+    one stopped in the FQE fit, each run again with the same arguments, end with the same critic,
+    bit for bit, as a run that was not stopped, without redoing the finished cells; the same OUT
+    with other arguments is refused in one line before any work; the partial work goes once the
+    critic is saved."""
+    import cmba_opt.training.critic as fc
+    from cmba_opt.nn import file_sha256, weights_path
+    from cmba_opt.training.stages import partial_dir
+
+    task = get_task("HalfCheetah-2x3")
+    monkeypatch.setattr(fc, "CHECKPOINT_EVERY", 10)
+    kw = dict(episodes=1, holdout=1, steps=30, max_steps=fc.check_horizon(fc.FIT["gamma"]), under="uniform",
+              cells=[((0,), 0.1), ((1,), 0.1)], copies=2)  # fmt: skip
+    fc.fit_critic(task, "zoo", tmp_path / "whole", **kw)
+    assert not partial_dir(tmp_path / "whole").exists()
+
+    real, calls = fc._attacked_actions, []
+
+    def stop_in_second_cell(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(fc, "_attacked_actions", stop_in_second_cell)
+    out = tmp_path / "stopped"
+    with pytest.raises(KeyboardInterrupt):
+        fc.fit_critic(task, "zoo", out, **kw)
+    with pytest.raises(CmbaError, match=r"holds the partial work of a fit-critic with other arguments"):
+        fc.fit_critic(task, "zoo", out, **{**kw, "steps": 40})
+    calls.clear()
+    save, saves = torch.save, []
+
+    def stop_after_first_save(*a, **k):  # the fit is stopped at its second checkpoint, the first one kept
+        saves.append(1)
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+        save(*a, **k)
+
+    monkeypatch.setattr(fc, "_attacked_actions", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
+    monkeypatch.setattr(torch, "save", stop_after_first_save)
+    with pytest.raises(KeyboardInterrupt):
+        fc.fit_critic(task, "zoo", out, **kw)
+    assert len(calls) == 1, "the first cell's bootstrap was saved: only the second one runs again"
+    assert (partial_dir(out) / "fit.pt").exists()
+    monkeypatch.setattr(torch, "save", save)
+    calls.clear()
+    fc.fit_critic(task, "zoo", out, **kw)
+    assert not calls, "every cell's bootstrap was saved before the fit"
+    assert file_sha256(weights_path(out)) == file_sha256(weights_path(tmp_path / "whole"))
+    assert load_critic(str(out), task).meta["holdout"] == load_critic(str(tmp_path / "whole"), task).meta["holdout"]
+    assert not partial_dir(out).exists()

@@ -53,7 +53,10 @@ which the suite then shows.
 
 from __future__ import annotations
 
+import json
 import math
+import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -62,6 +65,7 @@ import torch
 from cmba_opt.errors import CmbaError
 from cmba_opt.nn import MLP
 from cmba_opt.tasks import TaskSpec
+from cmba_opt.training.stages import Stages, partial_dir, stage_arrays
 
 __all__ = ["FIT", "NOISE_EPS", "UNDER", "collect", "critic_report", "discounted_returns", "fit", "fit_critic",
            "under_attack"]
@@ -74,6 +78,7 @@ NOISE_EPS = (0.0, 0.05, 0.1, 0.2)
 # steps: the lookahead's commitment, the timed attack's budget)
 UNDER = ("mad", "critic", "cmba", "uniform", "gaussian", "adversarial-policy")
 ROWS_PER_SOLVE = 4096  # the next states are attacked in chunks of this many rows
+CHECKPOINT_EVERY = 10_000  # FQE steps between the saves of a resumable fit (fit_critic's partial work)
 
 
 def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int, ...], *, critic: str = "zoo",
@@ -112,7 +117,8 @@ def _attacked_actions(team, attack, o2: np.ndarray, s2: np.ndarray, seed: int) -
 
 def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | None = None,
             noise_eps: tuple[float, ...] = NOISE_EPS, under=None, *, cells: list | None = None,
-            under_episodes: int | None = None, copies: int = 1, next_actions: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
+            under_episodes: int | None = None, copies: int = 1, next_actions: bool = True,
+            stages: Stages | None = None, name: str = "data") -> dict[str, np.ndarray]:  # fmt: skip
     """Transitions ``s, a, r, s2, a2, term`` (and ``episode``, ``t``) of ``episodes`` episodes per
     noise level of ``noise_eps`` (``a2 = pi(o')``, the clean team at the next clean observation).
     With an attack ``under`` (:func:`under_attack`): ``under_episodes`` (default ``episodes``) more
@@ -122,7 +128,8 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
     (:func:`~cmba_opt.agents.critic.cell_features`), each noise transition copied for ``copies``
     distinct random cells, and ``a2`` from its own cell's attack (module docstring).
     ``next_actions=False`` leaves ``a2`` out (a held-out check needs no bootstrap, and under an
-    attack it costs one solve per row)."""
+    attack it costs one solve per row). With ``stages`` the rollouts and each cell's bootstrap are
+    resumable stages named after ``name`` (:mod:`cmba_opt.training.stages`)."""
     from cmba_opt.attacks import make_attack
     from cmba_opt.evaluation import evaluate_many
 
@@ -135,10 +142,37 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
     attacks = [None if e == 0 else make_attack("uniform", task, eps=e, victims=tuple(range(task.n_agents)))
                for e in noise_eps] + unders  # fmt: skip
     counts = [episodes] * len(noise_eps) + [k] * len(unders)
-    results = evaluate_many(task, team, attacks, episodes=counts, seeds=[seed + j for j in range(len(attacks))],
-                            max_steps=max_steps, record=True)  # fmt: skip
-    T = max_steps or task.max_episode_steps
     recurrent = bool(getattr(team, "recurrent", False))
+
+    def rollouts() -> dict[str, np.ndarray]:
+        results = evaluate_many(task, team, attacks, episodes=counts, seeds=[seed + j for j in range(len(attacks))],
+                                max_steps=max_steps, record=True)  # fmt: skip
+        return _transitions(task, results, max_steps or task.max_episode_steps, recurrent)
+
+    data = stage_arrays(stages, f"{name}-rollouts", rollouts)
+    source = data.pop("source")
+    if many:
+        return _cell_bootstrap(task, team, data, source - len(noise_eps), unders, cells, copies, seed, next_actions,
+                               stages, name)  # fmt: skip
+    if not next_actions:
+        for key in ("o2", "m2"):
+            data.pop(key, None)
+        return data
+    if under is not None:
+        o2 = data.pop("o2")
+        data["a2"] = stage_arrays(stages, f"{name}-a2",
+                                  lambda: {"a2": _attacked_actions(team, under, o2, data["s2"], seed).numpy()})["a2"]  # fmt: skip
+        return data
+    with torch.no_grad():
+        o2 = torch.as_tensor(data.pop("o2"), dtype=torch.float32)
+        m2 = torch.as_tensor(data.pop("m2"), dtype=torch.float32) if recurrent else None
+        data["a2"] = (team(o2, m2) if recurrent else team(o2)).double().numpy()
+    return data
+
+
+def _transitions(task: TaskSpec, results: list, T: int, recurrent: bool) -> dict[str, np.ndarray]:
+    """The recorded episodes of ``results`` as transition rows (:func:`collect`), ``source`` the
+    index of the result each row came from."""
     keys = ("s", "a", "r", "s2", "o2", "term", "episode", "t", "source") + (("m2",) * recurrent)
     parts: dict[str, list[np.ndarray]] = {key: [] for key in keys}
     ep = 0
@@ -163,29 +197,15 @@ def collect(task: TaskSpec, team, episodes: int, seed: int, max_steps: int | Non
             parts["t"].append(np.arange(n))
             parts["source"].append(np.full(n, src))
             ep += 1
-    data = {key: np.concatenate(v) for key, v in parts.items()}
-    source = data.pop("source")
-    if many:
-        return _cell_bootstrap(task, team, data, source - len(noise_eps), unders, cells, copies, seed, next_actions)
-    if not next_actions:
-        for key in ("o2", "m2"):
-            data.pop(key, None)
-        return data
-    if under is not None:
-        data["a2"] = _attacked_actions(team, under, data.pop("o2"), data["s2"], seed).numpy()
-        return data
-    with torch.no_grad():
-        o2 = torch.as_tensor(data.pop("o2"), dtype=torch.float32)
-        m2 = torch.as_tensor(data.pop("m2"), dtype=torch.float32) if recurrent else None
-        data["a2"] = (team(o2, m2) if recurrent else team(o2)).double().numpy()
-    return data
+    return {key: np.concatenate(v) for key, v in parts.items()}
 
 
 def _cell_bootstrap(task: TaskSpec, team, data: dict[str, np.ndarray], cell: np.ndarray, attacks: list, cells: list,
-                    copies: int, seed: int, next_actions: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
+                    copies: int, seed: int, next_actions: bool = True, stages: Stages | None = None,
+                    name: str = "data") -> dict[str, np.ndarray]:  # fmt: skip
     """The rows of a conditioned fit: noise rows (``cell < 0``) copied for ``copies`` random distinct
-    cells, then every row's ``a2`` by its cell's attack (unless ``next_actions`` is false), ``cell``
-    and ``cond``."""
+    cells, then every row's ``a2`` by its cell's attack (unless ``next_actions`` is false; one
+    resumable stage per cell with ``stages``), ``cell`` and ``cond``."""
     from cmba_opt.agents.critic import cell_features
 
     rng = np.random.default_rng(seed + 20_000)
@@ -200,7 +220,8 @@ def _cell_bootstrap(task: TaskSpec, team, data: dict[str, np.ndarray], cell: np.
         for c, attack in enumerate(attacks):
             mine = np.flatnonzero(cell == c)
             if len(mine):
-                a2[mine] = _attacked_actions(team, attack, o2[mine], out["s2"][mine], seed + c).numpy()
+                a2[mine] = stage_arrays(stages, f"{name}-a2-cell{c}", lambda: {
+                    "a2": _attacked_actions(team, attack, o2[mine], out["s2"][mine], seed + c).numpy()})["a2"]  # noqa: B023
         out["a2"] = a2
     out["cell"] = cell
     out["cond"] = np.stack([cell_features(task, *cells[c]) for c in range(len(cells))])[cell]
@@ -216,8 +237,11 @@ def discounted_returns(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return out
 
 
-def fit(task: TaskSpec, data: dict[str, np.ndarray], progress: bool = False, **options: Any) -> tuple[MLP, dict[str, Any]]:
-    """FQE of the module docstring on ``data`` (:func:`collect`); returns ``Q`` and its fit record."""
+def fit(task: TaskSpec, data: dict[str, np.ndarray], progress: bool = False, checkpoint: str | Path | None = None,
+        **options: Any) -> tuple[MLP, dict[str, Any]]:  # fmt: skip
+    """FQE of the module docstring on ``data`` (:func:`collect`); returns ``Q`` and its fit record.
+    With ``checkpoint`` (a file) the fit's state is saved there every :data:`CHECKPOINT_EVERY` steps
+    and a fit that finds one goes on from it, to the same ``Q`` as a fit that was not stopped."""
     unknown = set(options) - set(FIT)
     if unknown:
         raise CmbaError(f"critic fit has no option {sorted(unknown)[0]!r}; its options are {', '.join(FIT)}")
@@ -240,8 +264,20 @@ def fit(task: TaskSpec, data: dict[str, np.ndarray], progress: bool = False, **o
     X, X2 = torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(x2, dtype=torch.float32)
     R = torch.as_tensor(data["r"], dtype=torch.float32)
     keep = torch.as_tensor(~data["term"], dtype=torch.float32)
-    tau, losses = float(o["tau"]), []
-    for step in range(int(o["steps"])):
+    tau, losses, start = float(o["tau"]), [], 0
+    if checkpoint is not None and Path(checkpoint).exists():
+        state = torch.load(checkpoint, weights_only=True)
+        q.load_state_dict(state["q"])
+        qbar.load_state_dict(state["qbar"])
+        opt.load_state_dict(state["opt"])
+        rng.bit_generator.state = json.loads(state["rng"])
+        losses, start = state["losses"].tolist(), int(state["step"])
+    for step in range(start, int(o["steps"])):
+        if checkpoint is not None and step > start and step % CHECKPOINT_EVERY == 0:
+            state = {"q": q.state_dict(), "qbar": qbar.state_dict(), "opt": opt.state_dict(), "step": step,
+                     "rng": json.dumps(rng.bit_generator.state), "losses": torch.tensor(losses, dtype=torch.float64)}  # fmt: skip
+            torch.save(state, f"{checkpoint}.tmp")
+            os.replace(f"{checkpoint}.tmp", checkpoint)
         idx = torch.as_tensor(rng.integers(len(X), size=int(o["batch"])))
         with torch.no_grad():
             y = R[idx] + gamma * keep[idx] * qbar(X2[idx])[:, 0]
@@ -263,9 +299,11 @@ def fit(task: TaskSpec, data: dict[str, np.ndarray], progress: bool = False, **o
 
 
 def check_horizon(gamma: float) -> int:
-    """The fewest steps an episode that does not end needs for :func:`critic_report` to check one of
-    its steps: more than the horizon ``log 0.01 / log gamma`` after it (459 at gamma 0.99)."""
-    return math.floor(math.log(0.01) / math.log(gamma)) + 1
+    """The fewest steps ``T`` an episode that does not end needs for :func:`critic_report` to check
+    one of its steps: its recorded rows are ``T - 1`` (the last transition's ``o'`` is not kept) and
+    row ``t`` is checked when more than the horizon ``log 0.01 / log gamma`` rows follow from it, so
+    ``T - 1 > horizon`` (460 at gamma 0.99)."""
+    return math.floor(math.log(0.01) / math.log(gamma)) + 2
 
 
 def critic_report(q: MLP, data: dict[str, np.ndarray], gamma: float) -> dict[str, Any]:
@@ -316,7 +354,9 @@ def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout:
     the held-out episodes are under the attack, and the sidecar's ``under`` records it. ``cells``,
     several ``(victims, eps)`` pairs, fits one critic conditioned on the cell instead: ``episodes``
     and ``holdout`` episodes under the attacks in all (at least 2 per cell), each noise transition
-    copied for ``copies`` cells."""
+    copied for ``copies`` cells. The run's partial work (the rollouts, each cell's bootstrap, the
+    fit's state) is kept in ``OUT.partial`` until the critic is saved, so the same call, run again
+    after it was stopped, goes on from there (:mod:`cmba_opt.training.stages`)."""
     from cmba_opt.agents import load_agents
     from cmba_opt.agents.critic import save_critic, team_fingerprint
 
@@ -339,10 +379,15 @@ def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout:
     per, held_per = (max(2, math.ceil(episodes / len(cells))), max(2, math.ceil(holdout / len(cells)))) if many \
         else (episodes, holdout)  # fmt: skip
     kind = {"under": attacks, "cells": cells, "copies": copies} if many else {"under": attacks[0] if attacks else None}
-    data = collect(task, team, episodes, seed, max_steps=max_steps, under_episodes=per, **kind)
-    q, record = fit(task, data, progress=progress, steps=steps, seed=seed)
+    key = {"task": task.name, "agents": agents, "team_fingerprint": team_fingerprint(team, task).tolist(),
+           "episodes": episodes, "holdout": holdout, "steps": steps, "seed": seed, "max_steps": max_steps,
+           "under": [a.config() for a in attacks], "cells": cells, "copies": copies, "noise_eps": NOISE_EPS,
+           "fit": FIT}  # fmt: skip
+    stages = Stages(partial_dir(out), key, what="fit-critic")
+    data = collect(task, team, episodes, seed, max_steps=max_steps, under_episodes=per, stages=stages, **kind)
+    q, record = fit(task, data, progress=progress, checkpoint=stages.path("fit", ".pt"), steps=steps, seed=seed)
     held = collect(task, team, held_per, seed + 10_000, max_steps=max_steps, noise_eps=() if attacks else (0.0,),
-                   under_episodes=held_per, next_actions=False, **kind)  # fmt: skip
+                   under_episodes=held_per, next_actions=False, stages=stages, name="holdout", **kind)  # fmt: skip
     report = critic_report(q, held, record["gamma"])
     for row in report.get("by_cell", []):
         v, e = cells[row["cell"]]
@@ -357,5 +402,6 @@ def fit_critic(task: TaskSpec, agents: str, out, *, episodes: int = 16, holdout:
     elif attacks:
         meta["under"] = {**attacks[0].config(), "victims": list(cells[0][0])}
     save_critic(out, q, task, meta)
+    stages.remove()
     return {"task": task.name, "critic": str(out), "transitions": record["transitions"], **report,
             **({"under": meta["under"]} if attacks else {})}  # fmt: skip
