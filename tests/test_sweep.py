@@ -315,6 +315,7 @@ def test_a_sweep_names_the_critic_of_the_cells_that_read_one(tmp_path):
     import shutil
 
     from cmba_opt.agents.zoo import ZOO_DIR
+    from cmba_opt.attacks.lookahead import StrongestAttack
     from cmba_opt.experiments.store import config_hash
     from cmba_opt.experiments.sweep import with_model_ids
 
@@ -331,8 +332,14 @@ def test_a_sweep_names_the_critic_of_the_cells_that_read_one(tmp_path):
             assert with_model_ids(n)["critic"].startswith(path + "@")
         else:
             assert config_hash(p) == config_hash(n)
-    as_path = cells({"sweep": {"episodes": 2, "max_steps": 5, "critic": str(zoo) + ".safetensors"}, "grid": grid})
-    assert [config_hash(with_model_ids(c)) for c in as_path] == [config_hash(with_model_ids(c)) for c in plain]
+    # each family's own zoo critic: the critic attack's is the clean team's, the strongest attack's the
+    # task's critic-mad where the zoo ships one
+    own = {"critic": zoo, "strongest": ZOO_DIR / "HalfCheetah-6x1" / StrongestAttack.zoo_critic("HalfCheetah-6x1")}
+    for family, file in own.items():
+        as_path = cells({"sweep": {"episodes": 2, "max_steps": 5, "critic": str(file) + ".safetensors"}, "grid": grid})
+        for a, p in zip(as_path, plain):
+            if a["attack"] in (family, "cmba", "mad"):
+                assert config_hash(with_model_ids(a)) == config_hash(with_model_ids(p)), (family, a["attack"])
 
 
 def test_the_experiments_name_the_preset_their_stored_ant_cells_ran():
