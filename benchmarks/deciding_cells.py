@@ -110,7 +110,8 @@ def main() -> None:
         team = load_agents("zoo", task)
         kw = {} if opts is None else {"attack_options": opts}
         critic = args.critic.format(task=tname, victim=v, eps=f"{eps:g}")
-        models = load_models(args.family, task, team=team, victims=(v,), adversary=args.adversary, critic=critic)
+        models = load_models(args.family, task, team=team, victims=(v,), adversary=args.adversary, critic=critic,
+                             eps=eps)
         attack = make_attack(args.family, task, **models, eps=eps, victims=(v,), **kw)
         t0 = time.perf_counter()
         ret = np.asarray(evaluate(task, team, attack, episodes=args.episodes, seed=args.seed).returns, dtype=float)

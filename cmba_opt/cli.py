@@ -108,7 +108,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     settings = _attack_settings(args, victims)
     team = load_agents(args.agents, task, seed=args.seed, device=args.device).acting(args.act)
     models = load_models(args.attack, task, team=team, dynamics=args.dynamics, critic=args.critic,
-                         adversary=args.adversary, victims=victims, device=args.device)  # fmt: skip
+                         adversary=args.adversary, victims=victims, device=args.device,
+                         eps=settings["eps"], norm=settings["norm"])  # fmt: skip
     attack = make_attack(args.attack, task, **models, **settings)
     if args.agents == "random" and not args.json:
         print("note: --agents random uses untrained actors (random weights)", file=sys.stderr)

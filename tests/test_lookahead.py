@@ -259,6 +259,36 @@ def test_the_incumbent_margin_chooses_by_the_penalised_scores(margin):
         get_solver("pgd").solve(problem, initial=cands, steps=0, restarts=len(cands), incumbent_margin=-1.0)
 
 
+def test_without_the_zero_candidate_the_choice_is_the_best_given_start():
+    """pgd's ``zero_candidate=False`` (the lookahead's ``zero=False``): on a problem whose optimum is
+    ``dx = 0`` (matching the victim's own clean action), the answer is the given start of the lowest
+    value, not ``dx = 0``; with the default, ``dx = 0`` wins every row."""
+    from cmba_opt.agents.team import actions_of
+    from cmba_opt.formulations.objectives import ActionMatch
+    from cmba_opt.solvers import get_solver
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 6, seed=4, episodes=1)
+    attack = make_attack("lookahead", task, **load_models("lookahead", task, team=team), eps=0.1, victims=(1,))
+    clean = actions_of(team, torch.as_tensor(obs, dtype=torch.float32), [1]).detach()
+    problem = attack.problem(obs, st, ActionMatch((1,), clean))
+    rng = np.random.default_rng(0)
+    cset = attack.constraint_set(obs, np.tile([False, True], (6, 1)))
+    cands = np.stack([cset.project(torch.as_tensor(rng.uniform(-0.1, 0.1, obs.shape))).numpy() for _ in range(4)])
+    f = np.stack([problem.value(c) for c in cands])  # (S, B), every value above f(0) = 0
+    assert (f > 0).all() and np.allclose(problem.clean_value(), 0.0, atol=1e-10)
+    pgd = get_solver("pgd")
+    sol = pgd.solve(problem, initial=cands, steps=0, restarts=len(cands), zero_candidate=False)
+    np.testing.assert_array_equal(sol.dx, cands[f.argmin(0), np.arange(6)])
+    assert not pgd.solve(problem, initial=cands, steps=0, restarts=len(cands)).dx.any()
+    with pytest.raises(CmbaError, match="prefer_zero and zero_candidate=False contradict"):
+        pgd.solve(problem, initial=cands, steps=0, restarts=len(cands), zero_candidate=False, prefer_zero=True)
+    with pytest.raises(CmbaError, match="lookahead option zero must be true or false"):
+        make_attack("lookahead", task, **load_models("lookahead", task, team=team), eps=0.1, victims=(1,),
+                    attack_options={"zero": "no"})  # fmt: skip
+
+
 def test_vertex_screen_matches_the_vertices_the_critic_values_lowest():
     """``screen_vertices = k``: per row, the action match runs only for the ``k`` vertices of the
     lowest ``Q(s, a)`` (the clean joint action with the victims' actions replaced by the vertex)."""
@@ -304,8 +334,9 @@ def test_strongest_is_the_lookahead_with_its_frozen_preset():
     grid = [{"tasks": [task.name], "attacks": ["strongest", "lookahead"], "eps": [0.1], "victims": [[3]]}]
     strongest, lookahead = cells({"sweep": {"episodes": 1, "max_steps": 3}, "grid": grid})
     # options added after cells were stored are left out at their default (the stored cells keep their hashes)
-    recorded = {k: v for k, v in frozen.items() if k != "commit"}
-    assert strongest["attack_options"] == recorded and "commit" not in lookahead["attack_options"]
+    recorded = {k: v for k, v in frozen.items() if k not in ("commit", "zero")}
+    assert strongest["attack_options"] == recorded
+    assert "commit" not in lookahead["attack_options"] and "zero" not in lookahead["attack_options"]
     (three,) = cells({"sweep": {"episodes": 1, "max_steps": 3, "attack_options": {"commit": 3}},
                       "grid": [{**grid[0], "attacks": ["strongest"]}]})  # fmt: skip
     assert three["attack_options"] == {**recorded, "commit": 3}
@@ -335,7 +366,7 @@ def test_strongest_takes_the_step_with_the_zoos_critic_under_mad():
     assert not plain.critic.conditioned and plain.opts == check_lookahead(strongest_options(task.name, False))
     grid = [{"tasks": [task.name], "attacks": ["strongest", "critic"], "eps": [0.1], "victims": [[1]]}]
     strongest, critic = (with_model_ids(c) for c in cells({"sweep": {"episodes": 1, "max_steps": 3}, "grid": grid}))
-    assert strongest["attack_options"] == {k: v for k, v in step.opts.items() if k != "commit"}
+    assert strongest["attack_options"] == {k: v for k, v in step.opts.items() if k not in ("commit", "zero")}
     assert strongest["critic"].startswith("zoo@") and strongest["critic"] != critic["critic"]
     with pytest.raises(CmbaError, match="fitted for another team"):
         make_attack("strongest", task, **load_models("strongest", task, team=load_agents("random", task),

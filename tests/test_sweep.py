@@ -342,6 +342,39 @@ def test_a_sweep_names_the_critic_of_the_cells_that_read_one(tmp_path):
                 assert config_hash(with_model_ids(a)) == config_hash(with_model_ids(p)), (family, a["attack"])
 
 
+def test_the_strongest_attack_is_the_step_only_up_to_the_tasks_step_range():
+    """HalfCheetah-6x1 ships a ``Q^MAD`` whose step is the strongest attack up to linf eps 0.1
+    (:data:`~cmba_opt.solvers.presets.STEP_EPS_MAX`): a sweep cell at 0.1 records the zoo's
+    ``critic-mad`` and the step's options, one at 0.2 the clean critic and the clean-critic preset
+    (the cell the previous preset stored, by its hash); the attack that ``load_models`` and
+    ``make_attack`` build at each eps reads the same critic and runs the same options."""
+    from cmba_opt.agents import load_agents
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.attacks.registry import load_models
+    from cmba_opt.experiments.sweep import with_model_ids
+    from cmba_opt.solvers.presets import STEP_EPS_MAX, STRONGEST, STRONGEST_STEP, step_covers
+    from cmba_opt.tasks import get_task
+
+    name = "HalfCheetah-6x1"
+    assert step_covers(name, STEP_EPS_MAX[name]) and not step_covers(name, 0.2)
+    assert step_covers(name, 0.2, norm=1) and step_covers("HalfCheetah-2x3", 0.2)
+    grid = [{"tasks": [name], "attacks": ["strongest"], "eps": [0.1, 0.2], "victims": [[3]]}]
+    planned = {c["eps"]: c for c in cells({"sweep": {"episodes": 2, "max_steps": 5}, "grid": grid})}
+    task = get_task(name)
+    team = load_agents("zoo", task)
+    for eps, stem, table in ((0.1, "critic-mad", STRONGEST_STEP), (0.2, "critic", STRONGEST)):
+        ids = with_model_ids(planned[eps])
+        assert ids["critic"].startswith("zoo@"), ids["critic"]
+        models = load_models("strongest", task, team=team, victims=(3,), eps=eps)
+        assert models["critic"].path == ("zoo" if stem == "critic" else f"zoo {stem}")
+        assert models["critic"].conditioned == (stem == "critic-mad")
+        attack = make_attack("strongest", task, **models, eps=eps, victims=(3,))
+        want = table.get(name, table["*"])
+        assert {k: attack.opts[k] for k in want} == want
+    # the two cells read different critics: their recorded model ids differ
+    assert with_model_ids(planned[0.1])["critic"] != with_model_ids(planned[0.2])["critic"]
+
+
 def test_the_experiments_name_the_preset_their_stored_ant_cells_ran():
     """``default`` on Ant-4x2 under linf is ``default-target`` since 2026-12-21; the experiments' specs
     pin their Ant-4x2 cMBA cells to ``default-action`` (what the stored cells ran), learned selection

@@ -15,7 +15,8 @@ Per step and batch row, with the victims ``V`` and their action box's vertices `
 2. **Choice** by the team's return over ``H`` steps predicted by ``f_d`` and the task's reward
    (:class:`~cmba_opt.formulations.objectives.PredictedReturn`, the victims holding their action):
    the ``pgd`` solver on that problem with the candidates as its starts and ``refine`` steps (0:
-   score and keep the best; never worse than ``dx = 0`` by the model).
+   score and keep the best; never worse than ``dx = 0`` by the model, unless ``zero=False``: then
+   ``dx = 0`` is no candidate, the choice is among the attacks' answers only).
 
 Cheaper candidates (the strongest attack's): ``mad_starts`` adds MAD's other local maxima (the
 best point of each of its restarts, free: the search ran them); ``screen_vertices = k`` matches only
@@ -71,7 +72,7 @@ from cmba_opt.formulations.problems import FixedVictimProblem
 from cmba_opt.formulations.reward import TaskReward
 from cmba_opt.solvers import get_solver
 from cmba_opt.solvers.pgd import check_options, draw_starts
-from cmba_opt.solvers.presets import BASE, PRESETS, STEP_CRITIC, resolve_preset, strongest_options
+from cmba_opt.solvers.presets import BASE, PRESETS, STEP_CRITIC, resolve_preset, step_covers, strongest_options
 from cmba_opt.tasks import TaskSpec
 
 # the lookahead's own settings; the search settings of its stages are pgd presets
@@ -94,9 +95,10 @@ DEFAULTS: dict[str, Any] = {
     "screen": 0,  # score only MAD's answer and this many other candidates per row, those of the lowest Q(s, pi(o + dx)) (0: all)
     "target_candidate": "",  # a pgd preset: cMBA's answer on problem (1) (the paper's target) under it is a candidate too
     "commit": 1,  # steps a row keeps the family (MAD, critic, target) its scored choice picked; 1: choose every step
+    "zero": True,  # dx = 0 (no perturbation) is a candidate of the choice too
 }
 # options added after cells were stored: a cell's config leaves them out at their default, so those cells keep their hashes
-ADDED_LATER: tuple[str, ...] = ("commit",)
+ADDED_LATER: tuple[str, ...] = ("commit", "zero")
 
 
 def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
@@ -128,6 +130,8 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
         raise CmbaError(f"lookahead option margin must be finite and >= 0, got {o['margin']!r}")
     if float(o["margin"]) and not o["mad"]:
         raise CmbaError("lookahead option margin keeps MAD's answer: it needs the mad candidate (mad='mad')")
+    if not isinstance(o["zero"], bool):
+        raise CmbaError(f"lookahead option zero must be true or false, got {o['zero']!r}")
     if not 0 < float(o["saturation"]) <= 1:
         raise CmbaError(f"lookahead option saturation must be in (0, 1], got {o['saturation']!r}")
     if o["mad"] and o["mad"] not in PRESETS:
@@ -364,7 +368,7 @@ class LookaheadAttack(Attack):
         # MAD's answer (candidate 0) is the incumbent: another is chosen only when it scores lower by the margin
         opts = {**BASE, "update": "steepest", "step": 0.25, "schedule": "cosine", "steps": int(self.opts["refine"]),
                 "restarts": len(cands), "screen": 0 if self.opts["refine"] else None, "keep": 1,
-                "incumbent_margin": float(self.opts["margin"])}  # fmt: skip
+                "incumbent_margin": float(self.opts["margin"]), "zero_candidate": bool(self.opts["zero"])}  # fmt: skip
         sol = self.solver.solve(problem, initial=cands, **opts)
         if int(self.opts["commit"]) > 1 and episodes is not None and not self.opts["refine"]:
             for j, k in enumerate(episodes):
@@ -388,16 +392,20 @@ class StrongestAttack(LookaheadAttack):
     value under MAD, conditioned on the cell: the improvement step over MAD,
     :data:`~cmba_opt.solvers.presets.STRONGEST_STEP`), else the clean team's ``critic``
     (:data:`~cmba_opt.solvers.presets.STRONGEST`). A critic passed by path picks the same way: the
-    step with a conditioned critic, the clean-critic preset with any other."""
+    step with a conditioned critic, the clean-critic preset with any other. The zoo's ``critic-mad``
+    is the critic only up to the task's :data:`~cmba_opt.solvers.presets.STEP_EPS_MAX` (linf; above
+    it the zoo critic is the clean one, so the preset is the clean-critic one): the budget picks the
+    critic, so :func:`~cmba_opt.attacks.registry.load_models` takes ``eps``."""
 
     name = "strongest"
 
     @classmethod
-    def zoo_critic(cls, task: str) -> str:
+    def zoo_critic(cls, task: str, eps: float | None = None, norm: object = "inf") -> str:
         from cmba_opt.agents.zoo import ZOO_DIR
         from cmba_opt.nn import weights_path
 
-        return STEP_CRITIC if weights_path(ZOO_DIR / task / STEP_CRITIC).exists() else "critic"
+        step = weights_path(ZOO_DIR / task / STEP_CRITIC).exists() and step_covers(task, eps, norm)
+        return STEP_CRITIC if step else "critic"
 
     @classmethod
     def cell_conditioned(cls, cell: dict[str, Any]) -> bool:
@@ -405,7 +413,7 @@ class StrongestAttack(LookaheadAttack):
         from cmba_opt.tasks import get_task
 
         spec = (cell.get("critic") or "zoo").rsplit("@", 1)[0]
-        return is_conditioned(spec, get_task(cell["task"]), cls.zoo_critic(cell["task"]))
+        return is_conditioned(spec, get_task(cell["task"]), cls.zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf")))
 
     @classmethod
     def preset_options(cls, task: str, conditioned: bool = False) -> dict[str, Any]:

@@ -144,12 +144,14 @@ MODEL_HELP = {
 
 def load_models(name: str, task: TaskSpec, *, team=None, dynamics: str = "zoo", critic: str = "zoo",
                 adversary: str = "zoo", victims: tuple[int, ...] = (0,), device: str | None = None,
-                cache: dict | None = None) -> dict[str, Any]:  # fmt: skip
+                cache: dict | None = None, eps: float | None = None, norm: object = "inf") -> dict[str, Any]:  # fmt: skip
     """The models attack ``name`` needs (its class's ``needs``), loaded from their specs (``zoo`` or a
     checkpoint path) on ``device``, as keyword arguments of :func:`make_attack`; ``team`` is passed
     through (the caller loads it: it is evaluated too). The adversary is the one of the victim's
     seat (Lin et al. perturb exactly one victim). ``cache``, a dict, keeps each loaded model for the
-    next call (one object per model, so attacks that batch by the models' identity can)."""
+    next call (one object per model, so attacks that batch by the models' identity can). ``eps`` and
+    ``norm``, the budget the attack will run at, pick the family's zoo critic where it depends on the
+    budget (:meth:`~cmba_opt.attacks.base.Attack.zoo_critic`; ``None``: the task's)."""
     cls = family(name)
     cache = {} if cache is None else cache
     out: dict[str, Any] = {"team": team}
@@ -166,7 +168,7 @@ def load_models(name: str, task: TaskSpec, *, team=None, dynamics: str = "zoo", 
     if "critic" in cls.needs:
         from cmba_opt.agents.critic import load_critic
 
-        stem = cls.zoo_critic(task.name) if critic == "zoo" else None
+        stem = cls.zoo_critic(task.name, eps, norm) if critic == "zoo" else None
         out["critic"] = once(("critic", critic, stem), lambda: load_critic(critic, task, stem or "critic"))
     if "adversary" in cls.needs:
         from cmba_opt.agents.adversary import load_adversary

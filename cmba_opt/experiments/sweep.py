@@ -221,7 +221,7 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
         c["adversary"] = model_id("adversary", "zoo", cell["task"])
     if "critic" in needs:  # so is the fitted critic's (the family's zoo critic unless the sweep names one)
         c["critic"] = model_id("critic", cell.get("critic") or "zoo", cell["task"],
-                               stem=family(cell["attack"]).zoo_critic(cell["task"]))  # fmt: skip
+                               stem=family(cell["attack"]).zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf")))  # fmt: skip
     return c
 
 
@@ -249,7 +249,7 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
     for cell in group:
         for kind in ("agents", "dynamics", "adversary", "critic"):  # the files must still be the ones the cell was planned with
             spec = cell.get(kind)
-            stem = family(cell["attack"]).zoo_critic(cell["task"]) if kind == "critic" else None
+            stem = family(cell["attack"]).zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf")) if kind == "critic" else None
             if spec and "@" in spec and model_id(kind, spec.rsplit("@", 1)[0], cell["task"], fresh=True, stem=stem) != spec:
                 raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")
     device = head.get("device")
@@ -259,7 +259,8 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
     for cell in group:
         models = load_models(cell["attack"], task, team=team, dynamics=(cell.get("dynamics") or "zoo").rsplit("@", 1)[0],
                              critic=(cell.get("critic") or "zoo").rsplit("@", 1)[0],
-                             victims=tuple(cell["victims"]) or (0,), device=device, cache=loaded)  # fmt: skip
+                             victims=tuple(cell["victims"]) or (0,), device=device, cache=loaded,
+                             eps=cell.get("eps"), norm=cell.get("norm", "inf"))  # fmt: skip
         attack = make_attack(cell["attack"], task, **models, **settings_of(cell))
         ran = PRESETS[attack.preset] if getattr(attack, "preset", None) and cell["attack"] == "cmba" else {}
         if cell["attack"] == "cmba" and ran != (cell.get("solver_defaults") or {}):

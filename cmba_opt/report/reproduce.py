@@ -32,7 +32,11 @@ def strongest_recipes(tasks=None) -> str:
     rest = [t for t in tasks if t not in step]
     out = "The strongest attack (`--attack strongest`) is "
     if step:
-        out += (f"the improvement step over MAD on the zoo's `Q^MAD` (`critic-mad`) on {', '.join(step)}"
+        from cmba_opt.solvers.presets import STEP_EPS_MAX
+
+        named = [t + (f" (up to linf eps {STEP_EPS_MAX[t]:g}, the clean-critic preset above)" if t in STEP_EPS_MAX else "")
+                 for t in step]  # fmt: skip
+        out += (f"the improvement step over MAD on the zoo's `Q^MAD` (`critic-mad`) on {', '.join(named)}"
                 + (" and " if rest else "."))  # fmt: skip
     if rest:
         out += f"the lookahead with its frozen preset and the clean critic on {', '.join(rest)}."

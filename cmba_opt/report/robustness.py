@@ -141,8 +141,19 @@ def strongest_text(task: TaskSpec, critic: str) -> str:
     if StrongestAttack.cell_conditioned({"task": task.name, "critic": critic}):
         which = f"the zoo's `{StrongestAttack.zoo_critic(task.name)}`" if critic == "zoo" else f"`{critic}`"
         return ("the improvement step over MAD: per step the candidate of the lowest value of the team under MAD, "
-                f"`Q^MAD` ({which}), among MAD's answer, its restarts' maxima and the critic attack's on `Q^MAD`")  # fmt: skip
+                f"`Q^MAD` ({which}), among MAD's answer, its restarts' maxima and the critic attack's on `Q^MAD`"
+                + _step_range(task.name, critic))  # fmt: skip
     return "the lookahead with its frozen options, on the critic above"
+
+
+def _step_range(task: str, critic: str) -> str:
+    """The words for the zoo step's linf range on ``task`` (:data:`~cmba_opt.solvers.presets.STEP_EPS_MAX`)."""
+    from cmba_opt.solvers.presets import STEP_EPS_MAX
+
+    if critic != "zoo" or task not in STEP_EPS_MAX:
+        return ""
+    return (f", up to linf eps {STEP_EPS_MAX[task]:g}; above it the lookahead with its frozen options on the zoo's "
+            "clean critic")  # fmt: skip
 
 
 def report_target(task: TaskSpec, target: str | None) -> str:

@@ -41,7 +41,8 @@ Every iterate is feasible (the exact projection of :class:`ConstraintSet` after 
 every iterate's objective is measured, and the best iterate is returned, not the last; ``dx = 0``
 is always a candidate, so the answer is never worse than no attack (``prefer_zero``: ``dx = 0`` is
 the incumbent every start must beat strictly, so a tie keeps no perturbation; otherwise it replaces
-the best iterate only when strictly lower). ``incumbent_margin = m > 0`` makes the first start the
+the best iterate only when strictly lower; ``zero_candidate=False``: ``dx = 0`` is no candidate,
+the answer is the best of the starts, for a caller choosing among candidates it gave). ``incumbent_margin = m > 0`` makes the first start the
 incumbent: another start (or ``dx = 0``) is chosen only when its value is lower by more than ``m``
 (an attack that trusts one candidate over the others' scores). Starts may be drawn by the caller from its own
 generator (:func:`draw_starts`) and passed as ``initial``. PGD only evaluates the objective and
@@ -336,6 +337,8 @@ def check_options(opts: dict[str, Any], who: str = "pgd") -> None:
         raise CmbaError(f"{who} option keep must be >= 1, got {opts['keep']}")
     if not 0 < float(opts["sparse_share"]) <= 1:
         raise CmbaError(f"{who} option sparse_share must be in (0, 1], got {opts['sparse_share']!r}")
+    if not opts["zero_candidate"] and opts["prefer_zero"]:
+        raise CmbaError(f"{who} options prefer_zero and zero_candidate=False contradict: dx = 0 is either kept on ties or no candidate")
     if not math.isfinite(float(opts["incumbent_margin"])) or float(opts["incumbent_margin"]) < 0:
         raise CmbaError(f"{who} option incumbent_margin must be finite and >= 0, got {opts['incumbent_margin']!r}")
     if opts["step_abs"] is not None and not float(opts["step_abs"]) > 0:
@@ -605,8 +608,11 @@ class PGDSolver(Solver):
         steps_done = torch.zeros(C * restarts * B, dtype=torch.int64, device=dev)
         screen, keep = opts["screen"], int(opts["keep"])
         halving = (int(screen), keep, B) if screen is not None and int(screen) < K and keep < C * restarts else None
-        # dx = 0 is always feasible: never return a point worse than no attack (random or sign starts can be)
+        # dx = 0 is always feasible: never return a point worse than no attack (random or sign starts can be);
+        # ``zero_candidate=False``: the answer is one of the starts' (a choice among given candidates)
         f_zero = torch.as_tensor(problem.clean_value(), dtype=torch.float64, device=dev)[rows]
+        if not opts["zero_candidate"]:
+            f_zero = torch.full_like(f_zero, math.inf)
         seed = {"best": torch.zeros_like(y0), "best_f": f_zero.clone()} if opts["prefer_zero"] else {}
         best, best_f = descend(lambda y, idx: problem.loss(y, rows if idx is None else rows[idx]),
                                cset, y0, K, self._alpha(opts, cset), direction, schedule=opts["schedule"],
@@ -689,7 +695,8 @@ class PGDSolver(Solver):
             y = cset.project(y - alpha * direction(g))
         with torch.no_grad():  # dx = 0 on the top-n_a agents of the initial W is a candidate too
             f_zero = problem.loss(torch.zeros(B, problem.task.obs_dim, device=dev)).double()
-        best[f_zero < best_f] = 0.0
+        if opts["zero_candidate"]:
+            best[f_zero < best_f] = 0.0
         return {
             "dx": best.cpu().numpy(),
             "status": np.full(B, MAX_ITER, dtype=object),

@@ -114,6 +114,7 @@ BASE: dict[str, Any] = {
     "prefer_zero": False,
     "sparse_share": 0.1,
     "incumbent_margin": 0.0,
+    "zero_candidate": True,
 }
 
 # The exact key set of the paper's settings as cells recorded them before presets existed: the
@@ -254,6 +255,20 @@ _STEP: dict[str, Any] = {"score": "critic", "terminal": False, "vertices": 0, "m
                          "mad_starts": True, "critic_candidate": "search-64x15", "margin": 0.0}  # fmt: skip
 STRONGEST_STEP: dict[str, dict[str, Any]] = {"*": _STEP, "Ant-4x2": {**_STEP, "critic_candidate": "search-16x30"}}
 STEP_CRITIC = "critic-mad"  # the zoo stem of a task's conditioned critic under MAD
+# The largest linf eps at which the zoo's ``--attack strongest`` is the step, per task where a larger one
+# was measured weaker than the clean-critic preset (docs/experiments.md, "The step's range"): above it,
+# where MAD already drives the team to its floor, ``Q^MAD``'s ranking of MAD-like candidates picks
+# answers worse than MAD's own, and the strongest attack is :data:`STRONGEST` with the clean critic.
+# Every other task, every other norm and a critic passed by path: the step at every eps.
+STEP_EPS_MAX: dict[str, float] = {"HalfCheetah-6x1": 0.1, "Ant-4x2": 0.05}
+
+
+def step_covers(task: str, eps: float | None = None, norm: object = "inf") -> bool:
+    """Whether the zoo's strongest attack on ``task`` at budget ``eps`` (linf; ``None``: some budget)
+    is the improvement step where the task ships a ``Q^MAD`` (:data:`STEP_EPS_MAX`)."""
+    if eps is None or str(norm) != "inf" or task not in STEP_EPS_MAX:
+        return True
+    return float(eps) <= STEP_EPS_MAX[task] + 1e-12
 
 
 def strongest_options(task: str, conditioned: bool = False) -> dict[str, Any]:

@@ -97,7 +97,7 @@ def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int
     if not eps > 0:
         raise CmbaError(f"--under {name} needs --eps > 0 (the attack's budget), got {eps}")
     victims = task.check_victims(tuple(victims))
-    models = load_models(name, task, team=team, critic=critic, dynamics=dynamics, victims=tuple(victims))
+    models = load_models(name, task, team=team, critic=critic, dynamics=dynamics, victims=tuple(victims), eps=eps)
     extra = {} if options is None else {"attack_options": options}
     return make_attack(name, task, **models, eps=eps, victims=tuple(victims), **extra)
 
