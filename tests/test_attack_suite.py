@@ -21,8 +21,14 @@ def test_suite_cells():
     # the improvement step (margin 0) where the zoo ships the task's critic under MAD, else the clean-critic preset
     from cmba_opt.attacks.lookahead import StrongestAttack
 
-    margin = {t: 0.0 if StrongestAttack.zoo_critic(t) != "critic" else 30.0 if t == "Ant-4x2" else 10.0 for t in LINF_EPS}
-    assert all(c["attack_options"]["margin"] == margin[c["task"]] for c in by["strongest"]) and margin["HalfCheetah-2x3"] == 0
+    def margin(c):  # the step within the task's STEP_EPS_MAX, the clean-critic preset above it
+        if StrongestAttack.zoo_critic(c["task"], c["eps"]) != "critic":
+            return 0.0
+        return 30.0 if c["task"] == "Ant-4x2" else 10.0
+
+    assert all(c["attack_options"]["margin"] == margin(c) for c in by["strongest"])
+    assert {margin(c) for c in by["strongest"] if c["task"] == "HalfCheetah-2x3"} == {0.0}
+    assert {c["eps"]: margin(c) for c in by["strongest"] if c["task"] == "HalfCheetah-6x1"} == {0.05: 0.0, 0.1: 0.0, 0.2: 10.0}
     lin = by["adversarial-policy"]
     assert {(c["task"], tuple(c["victims"])) for c in lin} == {
         (t, (adversary_seat(t),)) for t in LINF_EPS if adversary_seat(t) is not None}
