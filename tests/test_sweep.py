@@ -358,6 +358,11 @@ def test_the_strongest_attack_is_the_step_only_up_to_the_tasks_step_range():
     name = "HalfCheetah-6x1"
     assert step_covers(name, STEP_EPS_MAX[name]) and not step_covers(name, 0.2)
     assert step_covers(name, 0.2, norm=1) and step_covers("HalfCheetah-2x3", 0.2)
+    # and only at a budget the zoo's Q^MAD was fitted at: at another eps or norm the clean critic's preset
+    from cmba_opt.attacks.lookahead import StrongestAttack
+
+    assert [StrongestAttack.zoo_critic("HalfCheetah-2x3", e) for e in (0.05, 0.15)] == ["critic-mad", "critic"]
+    assert StrongestAttack.zoo_critic("HalfCheetah-2x3", 0.1, norm=1) == "critic"
     grid = [{"tasks": [name], "attacks": ["strongest"], "eps": [0.1, 0.2], "victims": [[3]]}]
     planned = {c["eps"]: c for c in cells({"sweep": {"episodes": 2, "max_steps": 5}, "grid": grid})}
     task = get_task(name)

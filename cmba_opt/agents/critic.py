@@ -59,6 +59,14 @@ def meta_conditioned(meta: dict[str, Any]) -> bool:
     return meta.get("under", {}).get("cells") is not None
 
 
+def meta_fits_budget(meta: dict[str, Any], eps: float, norm: object = "inf") -> bool:
+    """Whether a conditioned critic's sidecar ``meta`` holds a cell at budget ``eps`` under ``norm``
+    (some victims): what :meth:`Critic.at` needs before it binds a cell."""
+    under = meta.get("under", {})
+    fitted = str(under.get("norm", "inf"))
+    return str(norm) == fitted and any(abs(float(e) - float(eps)) < 1e-9 for _, e in under.get("cells") or [])
+
+
 class Critic:
     """A fitted team critic ``Q(s, a)`` with where it came from (``path``, ``sha256``, ``meta``); a
     conditioned one (``meta["under"]["cells"]``) is evaluated through :meth:`at` its cell."""

@@ -394,17 +394,22 @@ class StrongestAttack(LookaheadAttack):
     (:data:`~cmba_opt.solvers.presets.STRONGEST`). A critic passed by path picks the same way: the
     step with a conditioned critic, the clean-critic preset with any other. The zoo's ``critic-mad``
     is the critic only up to the task's :data:`~cmba_opt.solvers.presets.STEP_EPS_MAX` (linf; above
-    it the zoo critic is the clean one, so the preset is the clean-critic one): the budget picks the
-    critic, so :func:`~cmba_opt.attacks.registry.load_models` takes ``eps``."""
+    it the zoo critic is the clean one, so the preset is the clean-critic one), and only at the budgets
+    it was fitted at (another eps or norm: the clean critic): the budget picks the critic, so
+    :func:`~cmba_opt.attacks.registry.load_models` takes ``eps``."""
 
     name = "strongest"
 
     @classmethod
     def zoo_critic(cls, task: str, eps: float | None = None, norm: object = "inf") -> str:
+        from cmba_opt.agents.critic import meta_fits_budget
         from cmba_opt.agents.zoo import ZOO_DIR
-        from cmba_opt.nn import weights_path
+        from cmba_opt.nn import read_sidecar, weights_path
 
-        step = weights_path(ZOO_DIR / task / STEP_CRITIC).exists() and step_covers(task, eps, norm)
+        path = ZOO_DIR / task / STEP_CRITIC
+        step = weights_path(path).exists() and step_covers(task, eps, norm)
+        if step and eps is not None:  # a budget the zoo's Q^MAD was not fitted at: the clean critic's preset
+            step = meta_fits_budget(read_sidecar(path), eps, norm)
         return STEP_CRITIC if step else "critic"
 
     @classmethod
