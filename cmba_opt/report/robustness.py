@@ -139,10 +139,14 @@ def strongest_text(task: TaskSpec, critic: str) -> str:
     from cmba_opt.attacks.lookahead import StrongestAttack
 
     if StrongestAttack.cell_conditioned({"task": task.name, "critic": critic}):
+        from cmba_opt.solvers.presets import strongest_options
+
         which = f"the zoo's `{StrongestAttack.zoo_critic(task.name)}`" if critic == "zoo" else f"`{critic}`"
+        among = ("MAD's answer, its restarts' maxima and the critic attack's on `Q^MAD`"
+                 if strongest_options(task.name, conditioned=True)["critic_candidate"]
+                 else "MAD's answer and its restarts' maxima")
         return ("the improvement step over MAD: per step the candidate of the lowest value of the team under MAD, "
-                f"`Q^MAD` ({which}), among MAD's answer, its restarts' maxima and the critic attack's on `Q^MAD`"
-                + _step_range(task.name, critic))  # fmt: skip
+                f"`Q^MAD` ({which}), among {among}" + _step_range(task.name, critic))  # fmt: skip
     return "the lookahead with its frozen options, on the critic above"
 
 

@@ -249,11 +249,14 @@ STRONGEST: dict[str, dict[str, Any]] = {
 # The improvement step over MAD (docs/experiments.md, "The improvement step over MAD, and one Q^MAD per
 # task"): with a critic of the team under MAD, conditioned on the cell (``cmba fit-critic --under mad
 # --eps ... --victims each``; the zoo's ``critic-mad`` of a task, :data:`STEP_CRITIC`), the strongest
-# attack is, per row, ``argmin Q^MAD(s, pi(o + dx))`` over MAD's answer (``search-32x30``), its restarts'
-# maxima and the critic attack's answer on ``Q^MAD`` (the critic family's default search of the task).
+# attack is, per row, ``argmin Q^MAD(s, pi(o + dx))`` over MAD's answer (``search-32x30``) and its
+# restarts' maxima. On HalfCheetah-2x3 the critic attack's answer on ``Q^MAD`` (the critic family's
+# default search) is one more candidate; on HalfCheetah-6x1 and Ant-4x2 it was measured weaker and
+# 2-3x dearer than the step without it (docs/experiments.md, "The step without the critic candidate").
 _STEP: dict[str, Any] = {"score": "critic", "terminal": False, "vertices": 0, "mad": "search-32x30",
-                         "mad_starts": True, "critic_candidate": "search-64x15", "margin": 0.0}  # fmt: skip
-STRONGEST_STEP: dict[str, dict[str, Any]] = {"*": _STEP, "Ant-4x2": {**_STEP, "critic_candidate": "search-16x30"}}
+                         "mad_starts": True, "critic_candidate": False, "margin": 0.0}  # fmt: skip
+STRONGEST_STEP: dict[str, dict[str, Any]] = {"*": _STEP,
+                                             "HalfCheetah-2x3": {**_STEP, "critic_candidate": "search-64x15"}}
 STEP_CRITIC = "critic-mad"  # the zoo stem of a task's conditioned critic under MAD
 # The largest linf eps at which the zoo's ``--attack strongest`` is the step, per task where a larger one
 # was measured weaker than the clean-critic preset (docs/experiments.md, "The step's range"): above it,
