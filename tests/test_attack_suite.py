@@ -97,3 +97,9 @@ def test_the_suite_report_says_which_recipe_each_tasks_strongest_cells_ran():
     for t in LINF_EPS:
         assert (t in step) == (StrongestAttack.zoo_critic(t) != "critic") and (t in step or t in preset)
     assert "HalfCheetah-2x3" in step and "improvement step" in strongest_recipes(["HalfCheetah-2x3"])
+    # and whether the task's step has the critic attack's answer among its candidates
+    from cmba_opt.solvers.presets import strongest_options
+
+    for t in ("HalfCheetah-2x3", "Ant-4x2"):
+        has = bool(strongest_options(t, conditioned=True)["critic_candidate"])
+        assert ("as a candidate" in strongest_recipes([t])) == has, t
