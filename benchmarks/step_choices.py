@@ -1,20 +1,21 @@
 """Which candidate the strongest attack's choice keeps, per step, and the ``Q^MAD`` gaps behind it.
 
-    python benchmarks/step_choices.py TASK VICTIM EPS [--critic zoo|PATH] [--steps 200] [--seed 5]
+    python benchmarks/step_choices.py TASK VICTIM EPS [--critic zoo|PATH] [--options JSON] [--steps 200] [--seed 5]
 
 One episode (cell seed ``--seed``, one torch thread) of ``--attack strongest`` with ``--critic``
 (read at every eps, as a path is). At every step, before the choice, the critic's
-``Q(s, pi(o + dx))`` of MAD's answer, of the critic attack's answer, of the best of MAD's other
-local maxima and of ``dx = 0`` (:meth:`LookaheadAttack.candidate_values`); after it, which of them
-the step kept. Prints the counts of the kept candidates and the percentiles (10, 50, 90) of
+``Q(s, pi(o + dx))`` of MAD's answer, of the critic attack's answer (where the task's step has it,
+or ``--options '{"critic_candidate": "search-64x15"}'`` adds it), of the best of MAD's other local
+maxima and of ``dx = 0`` (:meth:`LookaheadAttack.candidate_values`); after it, which of them the
+step kept. Prints the counts of the kept candidates and the percentiles (10, 50, 90) of
 ``Q(MAD's answer) - Q(other)``: positive where the other scores lower, so the step would take it.
-Assumes the step's candidate order (MAD's answer, the critic attack's, then MAD's restarts).
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import json
 
 import numpy as np
 import torch
@@ -32,6 +33,7 @@ def main() -> None:
     ap.add_argument("victim", type=int)
     ap.add_argument("eps", type=float)
     ap.add_argument("--critic", default="zoo")
+    ap.add_argument("--options", default=None, help="attack options over the task's step (JSON)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=5)
     args = ap.parse_args()
@@ -45,20 +47,22 @@ def main() -> None:
 
         critic = str(ZOO_DIR / task.name / STEP_CRITIC)
     models = load_models("strongest", task, team=team, victims=(v,), critic=critic, eps=args.eps)
-    attack = make_attack("strongest", task, **models, eps=args.eps, victims=(v,))
-    if attack.critic_opts is None or not attack.opts["mad_starts"]:
+    kw = {"attack_options": json.loads(args.options)} if args.options else {}
+    attack = make_attack("strongest", task, **models, eps=args.eps, victims=(v,), **kw)
+    if attack.mad is None or not attack.opts["mad_starts"] or attack.opts["screen"] or attack.opts["vertices"]:
         raise SystemExit("this benchmark reads the step's candidates: MAD's answer, the critic attack's, MAD's restarts")
+    critic = 1 if attack.critic_opts is not None else None  # the candidates' order: MAD, [critic], ..., restarts
     values, kept = [], []
     choose = attack.perturb_rows
 
     def recorded(obs, state, cands, origin, episodes, t0):
         q = attack.candidate_values(obs, state, cands)[:, 0]
         z = attack.candidate_values(obs, state, np.zeros_like(cands[:1]))[0, 0]
-        values.append([q[0], q[1], q[2:].min(), z])
+        values.append([q[0], np.nan if critic is None else q[critic], q[attack.families:].min(), z])
         step = choose(obs, state, cands, origin, episodes, t0)
         d = step.dx[0]
         same = [k for k in range(len(cands)) if np.array_equal(cands[k, 0], d)]
-        kept.append("dx = 0" if not d.any() else "MAD" if 0 in same else "critic" if 1 in same
+        kept.append("dx = 0" if not d.any() else "MAD" if 0 in same else "critic" if critic in same
                     else "restart" if same else "other")  # fmt: skip
         return step
 
@@ -70,6 +74,8 @@ def main() -> None:
           f"mean Q(MAD's answer) {q[:, 0].mean():.1f}")  # fmt: skip
     print("kept:", dict(collections.Counter(kept)))
     for j, name in ((1, "the critic attack's answer"), (2, "the best restart"), (3, "dx = 0")):
+        if np.isnan(q[:, j]).all():
+            continue
         print(f"Q(MAD's answer) - Q({name}): p10, p50, p90 = {pct(q[:, 0] - q[:, j])}")
 
 
