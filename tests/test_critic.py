@@ -17,6 +17,7 @@ from cmba_opt.agents.critic import load_critic
 from cmba_opt.attacks import load_models, make_attack
 from cmba_opt.errors import CmbaError
 from cmba_opt.experiments.gap import sample_states
+from cmba_opt.solvers.presets import resolve_preset
 from cmba_opt.tasks import get_task
 from cmba_opt.training.critic import collect, critic_report, discounted_returns, fit, under_attack
 
@@ -68,6 +69,17 @@ def test_value_under_an_attack_bootstraps_on_the_attacked_team():
     v0 = slice(0, task.act_dims[0])
     assert np.all(d[:, task.act_dims[0]:] < 1e-6), "a non-victim's next action moved"
     assert d[:, v0].max(1).mean() > 0.1, "MAD should move the victim's next action"
+
+
+def test_under_cmba_takes_its_preset_as_solver_options():
+    """``--under cmba --under-options PRESET``: cMBA runs the named pgd preset (it reads presets as
+    ``solver_options``, the other families as ``attack_options``); a preset it has not is one line."""
+    task = get_task(TASK)
+    team = load_agents("zoo", task)
+    assert under_attack(task, team, "cmba", 0.1, (0,), options="paper").preset == "paper"
+    assert under_attack(task, team, "cmba", 0.1, (0,)).preset == resolve_preset("default", "inf", TASK)
+    with pytest.raises(CmbaError, match="preset"):
+        under_attack(task, team, "cmba", 0.1, (0,), options="no-such-preset")
 
 
 def test_fit_critic_under_mad_end_to_end(tmp_path):

@@ -98,7 +98,11 @@ def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int
         raise CmbaError(f"--under {name} needs --eps > 0 (the attack's budget), got {eps}")
     victims = task.check_victims(tuple(victims))
     models = load_models(name, task, team=team, critic=critic, dynamics=dynamics, victims=tuple(victims), eps=eps)
-    extra = {} if options is None else {"attack_options": options}
+    from cmba_opt.attacks.registry import family
+
+    # cMBA reads its pgd preset as solver_options, the other families as attack_options
+    key = "solver_options" if "solver_options" in family(name).reads else "attack_options"
+    extra = {} if options is None else {key: options}
     return make_attack(name, task, **models, eps=eps, victims=tuple(victims), **extra)
 
 
