@@ -5,7 +5,8 @@
 One episode (cell seed ``--seed``, one torch thread) of ``--attack strongest`` with ``--critic``
 (read at every eps, as a path is). At every step, before the choice, the critic's
 ``Q(s, pi(o + dx))`` of MAD's answer, of the critic attack's answer (where the task's step has it,
-or ``--options '{"critic_candidate": "search-64x15"}'`` adds it), of the best of MAD's other local
+or ``--options '{"critic_candidate": "search-64x15"}'`` adds it), of cMBA's answer (where the step has
+it: ``target_candidate``, Walker2d-2x3's), of the best of MAD's other local
 maxima and of ``dx = 0`` (:meth:`LookaheadAttack.candidate_values`); after it, which of them the
 step kept. Prints the counts of the kept candidates and the percentiles (10, 50, 90) of
 ``Q(MAD's answer) - Q(other)``: positive where the other scores lower, so the step would take it.
@@ -51,19 +52,21 @@ def main() -> None:
     attack = make_attack("strongest", task, **models, eps=args.eps, victims=(v,), **kw)
     if attack.mad is None or not attack.opts["mad_starts"] or attack.opts["screen"] or attack.opts["vertices"]:
         raise SystemExit("this benchmark reads the step's candidates: MAD's answer, the critic attack's, MAD's restarts")
-    critic = 1 if attack.critic_opts is not None else None  # the candidates' order: MAD, [critic], ..., restarts
+    critic = 1 if attack.critic_opts is not None else None  # the candidates' order: MAD, [critic], [cMBA], ..., restarts
+    target = 1 + (critic is not None) if attack.opts["target_candidate"] else None
     values, kept = [], []
     choose = attack.perturb_rows
 
     def recorded(obs, state, cands, origin, episodes, t0):
         q = attack.candidate_values(obs, state, cands)[:, 0]
         z = attack.candidate_values(obs, state, np.zeros_like(cands[:1]))[0, 0]
-        values.append([q[0], np.nan if critic is None else q[critic], q[attack.families:].min(), z])
+        values.append([q[0], np.nan if critic is None else q[critic], q[attack.families:].min(), z,
+                       np.nan if target is None else q[target]])
         step = choose(obs, state, cands, origin, episodes, t0)
         d = step.dx[0]
         same = [k for k in range(len(cands)) if np.array_equal(cands[k, 0], d)]
         kept.append("dx = 0" if not d.any() else "MAD" if 0 in same else "critic" if critic in same
-                    else "restart" if same else "other")  # fmt: skip
+                    else "cMBA" if target in same else "restart" if same else "other")  # fmt: skip
         return step
 
     attack.perturb_rows = recorded
@@ -73,7 +76,7 @@ def main() -> None:
     print(f"{task.name} victim {v} eps {args.eps:g}: return {res.returns[0]:.0f} over {len(q)} steps, "
           f"mean Q(MAD's answer) {q[:, 0].mean():.1f}")  # fmt: skip
     print("kept:", dict(collections.Counter(kept)))
-    for j, name in ((1, "the critic attack's answer"), (2, "the best restart"), (3, "dx = 0")):
+    for j, name in ((1, "the critic attack's answer"), (2, "the best restart"), (3, "dx = 0"), (4, "cMBA's answer")):
         if np.isnan(q[:, j]).all():
             continue
         print(f"Q(MAD's answer) - Q({name}): p10, p50, p90 = {pct(q[:, 0] - q[:, j])}")

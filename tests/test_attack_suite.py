@@ -21,8 +21,9 @@ def test_suite_cells():
     # the improvement step (margin 0) where the zoo ships the task's critic under MAD, else the clean-critic preset
     from cmba_opt.attacks.lookahead import StrongestAttack
 
-    def margin(c):  # the step within the task's STEP_EPS_MAX, the clean-critic preset above it
-        if StrongestAttack.zoo_critic(c["task"], c["eps"]) != "critic":
+    def margin(c):  # the step within the task's STEP_EPS_MAX, the clean-critic preset above it (cMBA's answer
+        # alone on Walker2d-2x3 at 0.1, STRONGEST_AT: no margin)
+        if StrongestAttack.zoo_critic(c["task"], c["eps"]) != "critic" or (c["task"], c["eps"]) == ("Walker2d-2x3", 0.1):
             return 0.0
         return 30.0 if c["task"] == "Ant-4x2" else 10.0
 
@@ -103,3 +104,6 @@ def test_the_suite_report_says_which_recipe_each_tasks_strongest_cells_ran():
     for t in ("HalfCheetah-2x3", "Ant-4x2"):
         has = bool(strongest_options(t, conditioned=True)["critic_candidate"])
         assert ("as a candidate" in strongest_recipes([t])) == has, t
+    # and the budgets at which it is one family's answer alone (STRONGEST_AT)
+    assert "Walker2d-2x3; at linf eps 0.1 cMBA's answer (`default`) alone" in strongest_recipes(["Walker2d-2x3"])
+    assert "alone" not in strongest_recipes(["HalfCheetah-6x1"])

@@ -131,6 +131,53 @@ def test_margin_keeps_mads_answer_unless_beaten_by_it():
     np.testing.assert_array_equal(step.dx[~zero], cands[0][~zero])
 
 
+def test_the_target_incumbent_keeps_cmbas_answer_unless_beaten():
+    """``incumbent="target"``: with a margin larger than any score difference and no ``dx = 0``
+    candidate the answer is cMBA's (the target candidate's), row by row; with MAD as the incumbent
+    it is MAD's. The candidates are drawn before the choice, so both read the same ones."""
+    task = get_task("HalfCheetah-6x1")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 6, seed=1, episodes=1)
+    models = load_models("lookahead", task, team=team, victims=(3,))
+    base = {"margin": 1e6, "zero": False, "vertices": 0, "target_candidate": "paper"}
+    for incumbent, which in (("target", 1), ("mad", 0)):
+        attack = make_attack("lookahead", task, **models, eps=0.2, victims=(3,),
+                             attack_options={**base, "incumbent": incumbent})  # fmt: skip
+        cands = attack.candidates(obs, st, np.random.default_rng(0))
+        assert attack.families == 2  # MAD's answer, then cMBA's
+        step = attack.perturb(obs, st, np.random.default_rng(0))
+        np.testing.assert_array_equal(step.dx, cands[which])
+    assert not np.array_equal(cands[0], cands[1]), "MAD's and cMBA's answers should differ here"
+
+
+def test_strongest_on_walker_at_eps_0_1_is_cmbas_answer_alone():
+    """:data:`~cmba_opt.solvers.presets.STRONGEST_AT`: on Walker2d-2x3 at linf eps 0.1 the strongest
+    attack is cMBA's ``default`` answer, every step (the measured best there): the perturbation of the
+    cMBA attack from the same generator, up to float error (two code paths); at 0.05, or under l1,
+    the task's preset; a planned cell records the options it runs."""
+    from cmba_opt.experiments.sweep import cells
+    from cmba_opt.solvers.presets import STRONGEST, STRONGEST_AT
+
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    obs, st = sample_states(task, team, 6, seed=0, episodes=1)
+    alone = make_attack("strongest", task, **load_models("strongest", task, team=team, victims=(0,), eps=0.1),
+                        eps=0.1, victims=(0,))  # fmt: skip
+    assert alone.mad is None and alone.opts["target_candidate"] == "default" and alone.opts["incumbent"] == "target"
+    cmba = make_attack("cmba", task, **load_models("cmba", task, team=team), eps=0.1, victims=(0,))
+    a, c = alone.perturb(obs, st, np.random.default_rng(3)), cmba.perturb(obs, st, np.random.default_rng(3))
+    assert np.abs(c.dx).max() > 0.05
+    np.testing.assert_allclose(a.dx, c.dx, atol=1e-6)
+    other = make_attack("strongest", task, **load_models("strongest", task, team=team, victims=(0,), eps=0.05),
+                        eps=0.05, victims=(0,))  # fmt: skip
+    assert {k: other.opts[k] for k in STRONGEST["Walker2d-2x3"]} == STRONGEST["Walker2d-2x3"]
+    grid = [{"tasks": [task.name], "attacks": ["strongest"], "eps": [0.05, 0.1], "victims": [[1]]}]
+    planned = {c["eps"]: c for c in cells({"sweep": {"episodes": 2, "max_steps": 5}, "grid": grid})}
+    ran = planned[0.1]["attack_options"]
+    assert all(ran[k] == v for k, v in STRONGEST_AT[task.name][0.1].items())
+    assert planned[0.05]["attack_options"]["mad"] == "mad"
+
+
 def test_lookahead_bad_options_are_refused_when_built():
     task = get_task("Walker2d-2x3")
     team = load_agents("zoo", task)
@@ -141,7 +188,9 @@ def test_lookahead_bad_options_are_refused_when_built():
                       ({"mad": "fast"}, "is not a pgd preset"),
                       ({"terminal": True, "score": "critic"}, "goes with score='model'"),
                       ({"margin": -1.0}, "margin must be finite and >= 0"),
-                      ({"margin": 5.0, "mad": ""}, "needs the mad candidate")]:  # fmt: skip
+                      ({"margin": 5.0, "mad": ""}, "needs the mad candidate"),
+                      ({"incumbent": "critic"}, "incumbent must be 'mad' or 'target'"),
+                      ({"incumbent": "target"}, "give target_candidate a pgd preset")]:  # fmt: skip
         with pytest.raises(CmbaError, match=msg):
             make_attack("lookahead", task, **models, eps=0.1, attack_options=opts)
     attack = make_attack("lookahead", task, **models, eps=0.1, attack_options={"score": "simulator"})
@@ -334,7 +383,7 @@ def test_strongest_is_the_lookahead_with_its_frozen_preset():
     grid = [{"tasks": [task.name], "attacks": ["strongest", "lookahead"], "eps": [0.1], "victims": [[3]]}]
     strongest, lookahead = cells({"sweep": {"episodes": 1, "max_steps": 3}, "grid": grid})
     # options added after cells were stored are left out at their default (the stored cells keep their hashes)
-    recorded = {k: v for k, v in frozen.items() if k not in ("commit", "zero")}
+    recorded = {k: v for k, v in frozen.items() if k not in ("commit", "zero", "incumbent")}
     assert strongest["attack_options"] == recorded
     assert "commit" not in lookahead["attack_options"] and "zero" not in lookahead["attack_options"]
     (three,) = cells({"sweep": {"episodes": 1, "max_steps": 3, "attack_options": {"commit": 3}},
@@ -366,7 +415,7 @@ def test_strongest_takes_the_step_with_the_zoos_critic_under_mad():
     assert not plain.critic.conditioned and plain.opts == check_lookahead(strongest_options(task.name, False))
     grid = [{"tasks": [task.name], "attacks": ["strongest", "critic"], "eps": [0.1], "victims": [[1]]}]
     strongest, critic = (with_model_ids(c) for c in cells({"sweep": {"episodes": 1, "max_steps": 3}, "grid": grid}))
-    assert strongest["attack_options"] == {k: v for k, v in step.opts.items() if k not in ("commit", "zero")}
+    assert strongest["attack_options"] == {k: v for k, v in step.opts.items() if k not in ("commit", "zero", "incumbent")}
     assert strongest["critic"].startswith("zoo@") and strongest["critic"] != critic["critic"]
     with pytest.raises(CmbaError, match="fitted for another team"):
         make_attack("strongest", task, **load_models("strongest", task, team=load_agents("random", task),

@@ -28,8 +28,8 @@ with the clean point and the re-check), and gradients run through the small acto
 ``refine > 0``. ``score``: ``model`` (the default), ``critic`` (the fitted ``Q(s, a)`` instead of
 the rollout) or ``simulator`` (:class:`~cmba_opt.formulations.objectives.SimulatedReturn`: the
 episode's own MuJoCo, a stronger threat model and the yardstick of the model's score). ``margin``:
-MAD's answer is the incumbent, replaced only by a candidate that scores lower by the margin
-(``pgd``'s ``incumbent_margin``). ``commit = K``: a row whose choice is a family's answer (MAD's,
+MAD's answer is the incumbent (``incumbent="target"``: cMBA's, for a step over cMBA), replaced only
+by a candidate that scores lower by the margin (``pgd``'s ``incumbent_margin``). ``commit = K``: a row whose choice is a family's answer (MAD's,
 the critic attack's, cMBA's) keeps taking that family's answer, unscored, for the next ``K - 1``
 steps of its episode (the families gain by pushing the same way step after step; a per-step
 choice can mix them into something weaker than either).
@@ -96,9 +96,10 @@ DEFAULTS: dict[str, Any] = {
     "target_candidate": "",  # a pgd preset: cMBA's answer on problem (1) (the paper's target) under it is a candidate too
     "commit": 1,  # steps a row keeps the family (MAD, critic, target) its scored choice picked; 1: choose every step
     "zero": True,  # dx = 0 (no perturbation) is a candidate of the choice too
+    "incumbent": "mad",  # the answer the margin keeps: MAD's ("mad") or cMBA's ("target", with target_candidate)
 }
 # options added after cells were stored: a cell's config leaves them out at their default, so those cells keep their hashes
-ADDED_LATER: tuple[str, ...] = ("commit", "zero")
+ADDED_LATER: tuple[str, ...] = ("commit", "zero", "incumbent")
 
 
 def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
@@ -128,7 +129,11 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
         raise CmbaError(f"lookahead option target_candidate={o['target_candidate']!r} is not a pgd preset or ''")
     if not np.isfinite(float(o["margin"])) or float(o["margin"]) < 0:
         raise CmbaError(f"lookahead option margin must be finite and >= 0, got {o['margin']!r}")
-    if float(o["margin"]) and not o["mad"]:
+    if o["incumbent"] not in ("mad", "target"):
+        raise CmbaError(f"lookahead option incumbent must be 'mad' or 'target', got {o['incumbent']!r}")
+    if o["incumbent"] == "target" and not o["target_candidate"]:
+        raise CmbaError("lookahead option incumbent='target' keeps cMBA's answer: give target_candidate a pgd preset")
+    if float(o["margin"]) and o["incumbent"] == "mad" and not o["mad"]:
         raise CmbaError("lookahead option margin keeps MAD's answer: it needs the mad candidate (mad='mad')")
     if not isinstance(o["zero"], bool):
         raise CmbaError(f"lookahead option zero must be true or false, got {o['zero']!r}")
@@ -136,7 +141,7 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
         raise CmbaError(f"lookahead option saturation must be in (0, 1], got {o['saturation']!r}")
     if o["mad"] and o["mad"] not in PRESETS:
         raise CmbaError(f"lookahead option mad={o['mad']!r} is not a pgd preset ({', '.join(PRESETS)}) or ''")
-    if not o["mad"] and not o["vertices"]:
+    if not o["mad"] and not o["vertices"] and not o["target_candidate"] and o["critic_candidate"] is False:
         raise CmbaError("the lookahead attack needs candidates: give mad a preset or vertices > 0")
     return o
 
@@ -164,7 +169,8 @@ class LookaheadAttack(Attack):
         if not getattr(team, "differentiable", True):
             raise CmbaError("the lookahead attack descends through the victims' policies, and this team's actions "
                             "carry no gradient: use the uniform or gaussian attacks")  # fmt: skip
-        self.opts = self.options_of(task.name, options, conditioned=critic is not None and critic.conditioned)
+        self.opts = self.options_of(task.name, options, conditioned=critic is not None and critic.conditioned,
+                                    eps=eps, norm=norm)  # fmt: skip
         self.reward = TaskReward.of(task, self.opts["sharpness"]) if self.opts["score"] == "model" else None
         self.team, self.dynamics = team, dynamics.to(module_device(team))
         self._now = team  # the team of the rows being solved (perturb binds a recurrent team's memory)
@@ -186,23 +192,27 @@ class LookaheadAttack(Attack):
                 check_options(o, self.name)
 
     @classmethod
-    def preset_options(cls, task: str, conditioned: bool = False) -> dict[str, Any]:
+    def preset_options(cls, task: str, conditioned: bool = False, eps: float | None = None,
+                       norm: object = "inf") -> dict[str, Any]:  # fmt: skip
         """The options this family starts from on the task named ``task`` before the caller's, with a
-        critic ``conditioned`` on the attack cells or not (none: :data:`DEFAULTS`; the strongest
-        attack's are its preset)."""
+        critic ``conditioned`` on the attack cells or not, at budget ``eps`` under ``norm`` (none:
+        :data:`DEFAULTS`; the strongest attack's are its preset)."""
         return {}
 
     @classmethod
-    def options_of(cls, task: str, options: Any, conditioned: bool = False) -> dict[str, Any]:
-        """The complete options on task ``task``: :data:`DEFAULTS`, the family's preset, ``options``."""
+    def options_of(cls, task: str, options: Any, conditioned: bool = False, eps: float | None = None,
+                   norm: object = "inf") -> dict[str, Any]:  # fmt: skip
+        """The complete options on task ``task`` at budget ``eps``: :data:`DEFAULTS`, the family's
+        preset, ``options``."""
         if options is not None and not isinstance(options, dict):
             raise CmbaError(f"the {cls.name} attack's options are a JSON object of {', '.join(DEFAULTS)}, got {options!r}")
-        return check_lookahead({**cls.preset_options(task, conditioned), **(options or {})})
+        return check_lookahead({**cls.preset_options(task, conditioned, eps, norm), **(options or {})})
 
     @classmethod
     def create(cls, task, settings, models) -> LookaheadAttack:
         critic = models.get("critic")
-        opts = cls.options_of(task.name, settings.attack_options, conditioned=critic is not None and critic.conditioned)
+        opts = cls.options_of(task.name, settings.attack_options, conditioned=critic is not None and critic.conditioned,
+                              eps=settings.eps, norm=settings.norm)  # fmt: skip
         return cls(task, models["team"], models["dynamics"], settings.eps, settings.norm, victims=settings.victims,
                    budget=settings.budget, options=opts, critic=critic)  # fmt: skip
 
@@ -216,7 +226,8 @@ class LookaheadAttack(Attack):
     def cell_config(cls, cell: dict[str, Any]) -> dict[str, Any]:
         c = super().cell_config(cell)
         # the settings it ran, all of them
-        opts = cls.options_of(cell["task"], c.get("attack_options"), conditioned=cls.cell_conditioned(cell))
+        opts = cls.options_of(cell["task"], c.get("attack_options"), conditioned=cls.cell_conditioned(cell),
+                              eps=cell.get("eps"), norm=cell.get("norm", "inf"))  # fmt: skip
         c["attack_options"] = {k: v for k, v in opts.items() if k not in ADDED_LATER or v != DEFAULTS[k]}
         return c
 
@@ -365,7 +376,12 @@ class LookaheadAttack(Attack):
         margin); with ``commit > 1`` a row whose choice is a family's answer keeps that family."""
         B = obs.shape[0]
         problem = self.problem(obs, state, self.objective(episodes))
-        # MAD's answer (candidate 0) is the incumbent: another is chosen only when it scores lower by the margin
+        if self.opts["incumbent"] == "target":  # cMBA's answer (the last family's) goes first, as the incumbent
+            t = self.families - 1
+            order = np.r_[t, np.delete(np.arange(len(cands)), t)]
+            cands, origin = cands[order], origin[order]
+        # the first candidate (MAD's answer, or cMBA's) is the incumbent: another is chosen only when it
+        # scores lower by the margin
         opts = {**BASE, "update": "steepest", "step": 0.25, "schedule": "cosine", "steps": int(self.opts["refine"]),
                 "restarts": len(cands), "screen": 0 if self.opts["refine"] else None, "keep": 1,
                 "incumbent_margin": float(self.opts["margin"]), "zero_candidate": bool(self.opts["zero"])}  # fmt: skip
@@ -421,14 +437,15 @@ class StrongestAttack(LookaheadAttack):
         return is_conditioned(spec, get_task(cell["task"]), cls.zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf")))
 
     @classmethod
-    def preset_options(cls, task: str, conditioned: bool = False) -> dict[str, Any]:
+    def preset_options(cls, task: str, conditioned: bool = False, eps: float | None = None,
+                       norm: object = "inf") -> dict[str, Any]:  # fmt: skip
         """:func:`~cmba_opt.solvers.presets.strongest_options`; on a task the engine has no reward
         model of (:data:`~cmba_opt.formulations.reward.REWARD_SPECS`), the same candidates scored by
         the critic alone (``score="critic"``)."""
         from cmba_opt.formulations.reward import REWARD_SPECS
         from cmba_opt.tasks import get_task
 
-        opts = strongest_options(task, conditioned)
+        opts = strongest_options(task, conditioned, eps, norm)
         if get_task(task).scenario not in REWARD_SPECS:
             opts.update(score="critic", terminal=False)
         return opts

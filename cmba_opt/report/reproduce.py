@@ -41,7 +41,9 @@ def strongest_recipes(tasks=None) -> str:
         out += (f"the improvement step over MAD on the zoo's `Q^MAD` (`critic-mad`) on {', '.join(named)}"
                 + (" and " if rest else "."))  # fmt: skip
     if rest:
-        out += f"the lookahead with its frozen preset and the clean critic on {', '.join(rest)}."
+        from cmba_opt.report.robustness import alone_text
+
+        out += f"the lookahead with its frozen preset and the clean critic on {', '.join(t + alone_text(t) for t in rest)}."
     return out
 
 

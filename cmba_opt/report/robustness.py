@@ -147,7 +147,16 @@ def strongest_text(task: TaskSpec, critic: str) -> str:
                  else "MAD's answer and its restarts' maxima")
         return ("the improvement step over MAD: per step the candidate of the lowest value of the team under MAD, "
                 f"`Q^MAD` ({which}), among {among}" + _step_range(task.name, critic))  # fmt: skip
-    return "the lookahead with its frozen options, on the critic above"
+    return "the lookahead with its frozen options, on the critic above" + alone_text(task.name)
+
+
+def alone_text(task: str) -> str:
+    """The words for the budgets at which the strongest attack on ``task`` is one family's answer alone
+    (:data:`~cmba_opt.solvers.presets.STRONGEST_AT`), or ``""``."""
+    from cmba_opt.solvers.presets import STRONGEST_AT
+
+    at = STRONGEST_AT.get(task, {})
+    return "".join(f"; at linf eps {e:g} cMBA's answer (`{o['target_candidate']}`) alone, every step" for e, o in at.items())
 
 
 def _step_range(task: str, critic: str) -> str:

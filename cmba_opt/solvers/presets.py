@@ -274,10 +274,28 @@ def step_covers(task: str, eps: float | None = None, norm: object = "inf") -> bo
     return float(eps) <= STEP_EPS_MAX[task] + 1e-12
 
 
-def strongest_options(task: str, conditioned: bool = False) -> dict[str, Any]:
-    """The lookahead options of the strongest attack on the task named ``task``: the improvement step
-    (:data:`STRONGEST_STEP`) when its critic is conditioned on the attack cells (a ``Q^MAD``), else
-    :data:`STRONGEST` (the critic of the clean team: its value beyond the model's 2-step return)."""
+# Where every per-step choice measured loses to one family's own answer, the strongest attack is that
+# answer alone, per task and linf eps: on Walker2d-2x3 at 0.1 cMBA's (``default``) answer, kept every
+# step (docs/experiments.md, "Walker2d-2x3 at eps 0.1: cMBA's answer alone"): the step over MAD, the
+# step over cMBA (a ``Q^cMBA``, cMBA's answer the incumbent) and the clean-critic preset all chose
+# worse answers there than cMBA's own.
+_CMBA_ALONE: dict[str, Any] = {"score": "critic", "terminal": False, "vertices": 0, "mad": "", "mad_starts": False,
+                               "critic_candidate": False, "screen": 0, "margin": 0.0, "target_candidate": "default",
+                               "incumbent": "target", "zero": False}  # fmt: skip
+STRONGEST_AT: dict[str, dict[float, dict[str, Any]]] = {"Walker2d-2x3": {0.1: _CMBA_ALONE}}
+
+
+def strongest_options(task: str, conditioned: bool = False, eps: float | None = None,
+                      norm: object = "inf") -> dict[str, Any]:  # fmt: skip
+    """The lookahead options of the strongest attack on the task named ``task``: at a linf ``eps`` of
+    :data:`STRONGEST_AT` the one family's answer named there (whatever the critic); else the
+    improvement step (:data:`STRONGEST_STEP`) when its critic is conditioned on the attack cells (a
+    ``Q^MAD``), else :data:`STRONGEST` (the critic of the clean team: its value beyond the model's
+    2-step return)."""
+    if eps is not None and str(norm) == "inf":
+        for at, opts in STRONGEST_AT.get(task, {}).items():
+            if abs(float(eps) - at) < 1e-12:
+                return dict(opts)
     table = STRONGEST_STEP if conditioned else STRONGEST
     return dict(table.get(task, table["*"]))
 
