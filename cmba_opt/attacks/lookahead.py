@@ -29,10 +29,11 @@ with the clean point and the re-check), and gradients run through the small acto
 the rollout) or ``simulator`` (:class:`~cmba_opt.formulations.objectives.SimulatedReturn`: the
 episode's own MuJoCo, a stronger threat model and the yardstick of the model's score). ``margin``:
 MAD's answer is the incumbent (``incumbent="target"``: cMBA's, for a step over cMBA), replaced only
-by a candidate that scores lower by the margin (``pgd``'s ``incumbent_margin``). ``commit = K``: a row whose choice is a family's answer (MAD's,
-the critic attack's, cMBA's) keeps taking that family's answer, unscored, for the next ``K - 1``
-steps of its episode (the families gain by pushing the same way step after step; a per-step
-choice can mix them into something weaker than either).
+by a candidate that scores lower by the margin (``pgd``'s ``incumbent_margin``). ``commit = K``: a
+row whose choice is a family's answer (MAD's, the critic attack's, cMBA's) keeps taking that
+family's answer, unscored, for the next ``K - 1`` steps of its episode (the families gain by
+pushing the same way step after step; a per-step choice can mix them into something weaker than
+either).
 
 ``--attack strongest`` (:class:`StrongestAttack`) is this attack with options frozen per task and
 critic, measured in ``docs/experiments.md`` ("The strongest attack" and after): with the model's

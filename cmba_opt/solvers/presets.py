@@ -276,9 +276,9 @@ def step_covers(task: str, eps: float | None = None, norm: object = "inf") -> bo
 
 # Where every per-step choice measured loses to one family's own answer, the strongest attack is that
 # answer alone, per task and linf eps: on Walker2d-2x3 at 0.1 cMBA's (``default``) answer, kept every
-# step (docs/experiments.md, "Walker2d-2x3 at eps 0.1: cMBA's answer alone"): the step over MAD, the
-# step over cMBA (a ``Q^cMBA``, cMBA's answer the incumbent) and the clean-critic preset all chose
-# worse answers there than cMBA's own.
+# step (docs/experiments.md, "Walker2d-2x3 at eps 0.1: the step over cMBA, and cMBA's answer alone"):
+# the step over MAD, the step over cMBA (a ``Q^cMBA``, cMBA's answer the incumbent) and the
+# clean-critic preset all chose worse answers there than cMBA's own.
 _CMBA_ALONE: dict[str, Any] = {"score": "critic", "terminal": False, "vertices": 0, "mad": "", "mad_starts": False,
                                "critic_candidate": False, "screen": 0, "margin": 0.0, "target_candidate": "default",
                                "incumbent": "target", "zero": False}  # fmt: skip
