@@ -20,10 +20,13 @@ def test_suite_cells():
     assert len(by["mad"]) == len(by["critic"]) == len(by["strongest"]) == n_single == 46
     # the improvement step (margin 0) where the zoo ships the task's critic under MAD, else the clean-critic preset
     from cmba_opt.attacks.lookahead import StrongestAttack
+    from cmba_opt.solvers.presets import STRONGEST_AT
 
-    def margin(c):  # the step within the task's STEP_EPS_MAX, the clean-critic preset above it (cMBA's answer
-        # alone on Walker2d-2x3 at 0.1, STRONGEST_AT: no margin)
-        if StrongestAttack.zoo_critic(c["task"], c["eps"]) != "critic" or (c["task"], c["eps"]) == ("Walker2d-2x3", 0.1):
+    def margin(c):  # the step within the task's STEP_EPS_MAX, the clean-critic preset above it (one family's
+        # answer alone where STRONGEST_AT names the cell: its own margin)
+        if c["eps"] in STRONGEST_AT.get(c["task"], {}):
+            return STRONGEST_AT[c["task"]][c["eps"]]["margin"]
+        if StrongestAttack.zoo_critic(c["task"], c["eps"]) != "critic":
             return 0.0
         return 30.0 if c["task"] == "Ant-4x2" else 10.0
 

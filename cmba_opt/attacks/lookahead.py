@@ -143,7 +143,8 @@ def check_lookahead(opts: dict[str, Any]) -> dict[str, Any]:
     if o["mad"] and o["mad"] not in PRESETS:
         raise CmbaError(f"lookahead option mad={o['mad']!r} is not a pgd preset ({', '.join(PRESETS)}) or ''")
     if not o["mad"] and not o["vertices"] and not o["target_candidate"] and o["critic_candidate"] is False:
-        raise CmbaError("the lookahead attack needs candidates: give mad a preset or vertices > 0")
+        raise CmbaError("the lookahead attack needs candidates: give mad a preset, vertices > 0, target_candidate "
+                        "or critic_candidate")  # fmt: skip
     return o
 
 

@@ -87,7 +87,7 @@ def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int
     :data:`UNDER` on a feed-forward team, ``eps > 0``, victims of the task; ``options`` its
     ``attack_options`` (e.g. a pgd preset name; ``None``: the family's default)."""
     from cmba_opt.attacks import make_attack
-    from cmba_opt.attacks.registry import load_models
+    from cmba_opt.attacks.registry import family, load_models
 
     if name not in UNDER:
         raise CmbaError(f"--under {name!r}: the value under an attack needs a per-step attack, one of {', '.join(UNDER)}")
@@ -98,8 +98,6 @@ def under_attack(task: TaskSpec, team, name: str, eps: float, victims: tuple[int
         raise CmbaError(f"--under {name} needs --eps > 0 (the attack's budget), got {eps}")
     victims = task.check_victims(tuple(victims))
     models = load_models(name, task, team=team, critic=critic, dynamics=dynamics, victims=tuple(victims), eps=eps)
-    from cmba_opt.attacks.registry import family
-
     # cMBA reads its pgd preset as solver_options, the other families as attack_options
     key = "solver_options" if "solver_options" in family(name).reads else "attack_options"
     extra = {} if options is None else {key: options}
