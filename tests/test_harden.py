@@ -80,6 +80,33 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
                resume=True, progress=False)  # fmt: skip
 
 
+def test_a_run_from_scratch_trains_fresh_actors_with_the_regulariser(tmp_path):
+    """``start="scratch"``: the actors are not the team's at the first update, the run explores uniformly
+    before ``learning_starts`` (the trainer's warm-up), the loss has no anchor and the regulariser is on
+    from the first actor update; the team is only the clean floor's reference."""
+    from cmba_opt.training.harden import HardenLearner
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    h = HardenConfig(start="scratch", critic="fresh", critic_warmup=0, kappa_ramp=0, eval_attack="sa-inner")
+    role = HardenRole(task, h, team, "zoo")
+    assert role.random_warmup and role.critic0 is None
+    cfg = TrainConfig(**SMALL, hidden=tuple(team.actors[0].hidden))
+    learner = role.make_learner(cfg)
+    assert isinstance(learner, HardenLearner) and learner.actors0 is None
+    fresh = learner.team()
+    assert not torch.equal(fresh.actors[0].layers[0].weight, team.actors[0].layers[0].weight)
+    obs, st = sample_states(task, team, 32, seed=0, episodes=1)
+    s = st.astype("float32")
+    a = team.act_numpy(obs).astype("float32")
+    r, d = s[:, 0].copy(), s[:, 0] * 0
+    out = [learner.update(s, a, r, s, d) for _ in range(learner.delay)][-1]  # the first actor update
+    assert out["regulariser"] > 0 and "anchor" not in out and "actor_loss" in out, out
+    harden(task, team, source="zoo", hcfg=h, steps=500, seed=0, out=tmp_path / "run", config=TrainConfig(**SMALL),
+           progress=False)  # fmt: skip
+    assert Team.load(tmp_path / "run" / "agents", task).meta["hardening"]["start"] == "scratch"
+
+
 def test_the_value_inner_solve_is_a_feasible_critic_attack_on_one_victim():
     """``inner_objective="value"``: ``dx*_i`` moves victim ``i``'s observation alone, inside the ball, and
     lowers the learning critic's value of the team's action on every row (never above ``dx = 0``)."""
@@ -133,6 +160,8 @@ def test_the_fitted_critic_starts_the_twin_critics_exactly():
     (["--inner-objective", "q"], "inner_objective must be one of deviation, value"),
     (["--inner-objective", "value"], "inner_objective 'value' is the adversarial method's"),
     (["--agents", "HC"], "was made for task='HalfCheetah-2x3'"),
+    (["--start", "zero"], "start must be one of team, scratch"),
+    (["--start", "scratch"], "give --critic fresh"),
 ])  # fmt: skip
 def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, flags, message):
     if "HC" in flags:  # a team of another task

@@ -48,6 +48,14 @@ under MAD at ``eps`` (``eval_attack``): on every agent at once (``eval_victims =
 judgement uses, every single victim); the best team is the one with the highest attacked return (of
 the worst victim, for ``"each"``) among those whose clean return is at least ``clean_floor`` times
 the starting team's (measured at step 0 on the same evaluation seeds).
+
+With ``start = "scratch"`` (SA-DDPG's own setting: the regulariser from the first update) the actors
+and critics are fresh, the run explores uniformly before ``learning_starts`` as the trainer does, and
+there is no anchor: ``sa``'s ``L_pi`` is the trainer's own actor loss (``actor_grad``'s) plus the
+regulariser, ``adversarial``'s the mixed value ``- mean [(1 - rho) Q_1(s, pi(o)) + rho Q_1(s, pi(o +
+dx*))]`` (the joint loss); the team given is the reference of the clean floor (and fixes the actors'
+widths). Give the trainer's settings for a run from scratch (``--actor-lr``, ``--learning-starts``,
+...; the fine-tuning defaults are a tenth of its rates) and ``critic = "fresh"``.
 """
 
 from __future__ import annotations
@@ -78,6 +86,7 @@ __all__ = ["METHODS", "HardenConfig", "HardenLearner", "HardenRole", "ObsActors"
 METHODS = ("sa", "adversarial")
 EVAL_VICTIMS = ("all", "each")
 INNER_OBJECTIVES = ("deviation", "value")
+STARTS = ("team", "scratch")
 
 
 @dataclass
@@ -99,6 +108,7 @@ class HardenConfig:
     clean_floor: float = 0.95  # the best team keeps at least this share of the starting team's clean return
     eval_attack: str = "mad"  # the pgd preset of the evaluation's MAD attack
     eval_victims: str = "all"  # all: MAD on every agent at once; each: on each single agent, the worst one scores
+    start: str = "team"  # team: fine-tune the team's actors; scratch: fresh actors (SA-DDPG's setting), the team the reference
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -131,6 +141,11 @@ class HardenConfig:
                             "the action deviation: use --method adversarial")  # fmt: skip
         if self.eval_victims not in EVAL_VICTIMS:
             raise CmbaError(f"eval_victims must be one of {', '.join(EVAL_VICTIMS)}, got {self.eval_victims!r}")
+        if self.start not in STARTS:
+            raise CmbaError(f"start must be one of {', '.join(STARTS)}, got {self.start!r}")
+        if self.start == "scratch" and self.critic != "fresh":
+            raise CmbaError(f"--start scratch trains fresh actors, and a critic fitted for the starting team "
+                            f"(--critic {self.critic}) values another team's actions: give --critic fresh")  # fmt: skip
         for key in ("inner", "eval_attack"):
             if getattr(self, key) not in PRESETS:
                 raise CmbaError(f"{key} {getattr(self, key)!r} is not a pgd preset: use one of {', '.join(PRESETS)}")
@@ -138,7 +153,8 @@ class HardenConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         # runs saved before these fields resume
-        for key, unset in (("eval_victims", "all"), ("agent_kappa", ""), ("inner_objective", "deviation")):
+        for key, unset in (("eval_victims", "all"), ("agent_kappa", ""), ("inner_objective", "deviation"),
+                           ("start", "team")):
             if d[key] == unset:
                 del d[key]
         return d
@@ -213,11 +229,13 @@ class HardenLearner(Learner):
                  critic: MLP | None = None) -> None:  # fmt: skip
         super().__init__(task, cfg, device)
         self.hcfg = hcfg
-        self.actors.load_mlps([m.to(self.device) for m in team.actors])
-        self.actors_t.load_state_dict(self.actors.state_dict())
-        self.actors0 = self._make_actors().to(self.device)  # the starting team, frozen: the anchor
-        self.actors0.load_state_dict(self.actors.state_dict())
-        self.actors0.requires_grad_(False)
+        self.actors0 = None  # the starting team, frozen: the anchor (none from scratch)
+        if hcfg.start == "team":
+            self.actors.load_mlps([m.to(self.device) for m in team.actors])
+            self.actors_t.load_state_dict(self.actors.state_dict())
+            self.actors0 = self._make_actors().to(self.device)
+            self.actors0.load_state_dict(self.actors.state_dict())
+            self.actors0.requires_grad_(False)
         if critic is not None:
             load_grouped(self.critic.net, critic.to(self.device))
             self.critic_t.load_state_dict(self.critic.state_dict())
@@ -271,11 +289,15 @@ class HardenLearner(Learner):
         h = self.hcfg
         o = s.index_select(1, self.obs_cols)
         pi = self.view(o)
-        anchor = (pi - self.actors0(s)).pow(2).sum(-1).mean()
-        out["anchor"] = anchor.item()
+        if self.actors0 is not None:
+            anchor = (pi - self.actors0(s)).pow(2).sum(-1).mean()
+            out["anchor"] = anchor.item()
         if h.method == "sa":
-            q = self.q1(s, pi)
-            loss = anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
+            if self.actors0 is None:  # from scratch: the trainer's own loss
+                loss = super().actor_loss(s, a, out)
+            else:
+                q = self.q1(s, pi)
+                loss = anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
             k = self.kappa_now()
             if k == 0:
                 return loss
@@ -292,6 +314,8 @@ class HardenLearner(Learner):
             qp = self.q1(s, self.view(o + self.inner(o, self.n_updates)))
         q = (1.0 - rho) * self.q1(s, pi) + rho * qp
         out["attacked_q"] = q.mean().item()
+        if self.actors0 is None:  # from scratch: the mixed value alone, as the trainer's joint loss
+            return -q.mean()
         return anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
 
 
@@ -310,6 +334,7 @@ class HardenRole(TeamRole):
                             "train-agents) can be fine-tuned here")  # fmt: skip
         hcfg.agent_kappas(task.n_agents)  # refused here, before any work, when it does not fit the task
         self.hcfg, self.team0, self.source = hcfg, team, source
+        self.random_warmup = hcfg.start == "scratch"  # fresh actors explore uniformly before learning_starts
         self.critic0 = None
         if hcfg.critic != "fresh":
             from cmba_opt.agents.critic import check_critic_team, load_critic
