@@ -26,11 +26,15 @@ def test_suite_cells():
         # answer alone where STRONGEST_AT names the cell: its own margin)
         if c["eps"] in STRONGEST_AT.get(c["task"], {}):
             return STRONGEST_AT[c["task"]][c["eps"]]["margin"]
-        if StrongestAttack.zoo_critic(c["task"], c["eps"]) != "critic":
+        if StrongestAttack.zoo_critic(c["task"], c["eps"], victims=c["victims"]) != "critic":
             return 0.0
         return 30.0 if c["task"] == "Ant-4x2" else 10.0
 
     assert all(c["attack_options"]["margin"] == margin(c) for c in by["strongest"])
+    # above Ant-4x2's range, its victim 1 at 0.075 and 0.1 runs the step without dx = 0 (STEP_AT), the others not
+    ant = {(c["eps"], c["victims"][0]): c["attack_options"] for c in by["strongest"] if c["task"] == "Ant-4x2"}
+    assert [ant[(e, 1)].get("zero", True) for e in (0.05, 0.075, 0.1)] == [True, False, False]
+    assert ant[(0.075, 1)]["margin"] == 0.0 and ant[(0.075, 0)]["margin"] == 30.0 and "zero" not in ant[(0.075, 0)]
     assert {margin(c) for c in by["strongest"] if c["task"] == "HalfCheetah-2x3"} == {0.0}
     assert {c["eps"]: margin(c) for c in by["strongest"] if c["task"] == "HalfCheetah-6x1"} == {0.05: 0.0, 0.1: 0.0, 0.2: 10.0}
     lin = by["adversarial-policy"]

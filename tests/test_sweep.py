@@ -380,6 +380,37 @@ def test_the_strongest_attack_is_the_step_only_up_to_the_tasks_step_range():
     assert with_model_ids(planned[0.1])["critic"] != with_model_ids(planned[0.2])["critic"]
 
 
+def test_a_step_cell_above_the_range_reads_the_conditioned_critic_for_its_victim_only():
+    """:data:`~cmba_opt.solvers.presets.STEP_AT`: above Ant-4x2's range (0.05), its victim 1 at linf 0.075
+    runs the step without ``dx = 0`` on the zoo's ``critic-mad``, its victim 0 at the same eps the
+    clean-critic preset on the clean critic: the planned cells record those critics and options, and
+    the attacks ``load_models`` and ``make_attack`` build read the same."""
+    from cmba_opt.agents import load_agents
+    from cmba_opt.attacks import make_attack
+    from cmba_opt.attacks.registry import load_models
+    from cmba_opt.experiments.sweep import with_model_ids
+    from cmba_opt.solvers.presets import STEP_AT, STRONGEST, step_covers
+    from cmba_opt.tasks import get_task
+
+    name = "Ant-4x2"
+    assert step_covers(name, 0.075, victims=(1,)) and not step_covers(name, 0.075, victims=(0,))
+    assert not step_covers(name, 0.075, victims=(1, 2)) and not step_covers(name, 0.075)  # another group, or none
+    assert step_covers(name, 0.075, norm=1, victims=(0,))  # under another norm the step at every eps, as before
+    grid = [{"tasks": [name], "attacks": ["strongest"], "eps": [0.075], "victims": [[0], [1]]}]
+    planned = {c["victims"][0]: c for c in cells({"sweep": {"episodes": 2, "max_steps": 5}, "grid": grid})}
+    want = {1: STEP_AT[name][(0.075, (1,))], 0: STRONGEST[name]}
+    assert {k: planned[1]["attack_options"][k] for k in want[1]} == want[1]
+    assert {k: planned[0]["attack_options"][k] for k in want[0]} == want[0]
+    assert with_model_ids(planned[0])["critic"] != with_model_ids(planned[1])["critic"]
+    task = get_task(name)
+    team = load_agents("zoo", task)
+    for v, conditioned in ((1, True), (0, False)):
+        models = load_models("strongest", task, team=team, victims=(v,), eps=0.075)
+        assert models["critic"].conditioned == conditioned
+        attack = make_attack("strongest", task, **models, eps=0.075, victims=(v,))
+        assert {k: attack.opts[k] for k in want[v]} == want[v]
+
+
 def test_the_experiments_name_the_preset_their_stored_ant_cells_ran():
     """``default`` on Ant-4x2 under linf is ``default-target`` since 2026-12-21; the experiments' specs
     pin their Ant-4x2 cMBA cells to ``default-action`` (what the stored cells ran), learned selection

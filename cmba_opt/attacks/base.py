@@ -45,20 +45,22 @@ class Attack(ABC):
     timed: ClassVar[bool] = False  # reports stats["decrease"], the timed attack's criterion
 
     @classmethod
-    def zoo_critic(cls, task: str, eps: float | None = None, norm: object = "inf") -> str:
+    def zoo_critic(cls, task: str, eps: float | None = None, norm: object = "inf",
+                   victims: tuple[int, ...] | None = None) -> str:  # fmt: skip
         """The zoo stem ``--critic zoo`` names for this family on the task named ``task`` at budget
-        ``eps`` (``None``: the task's, whatever the budget): the clean team's ``critic`` (a family with
-        another value to read overrides it)."""
+        ``eps`` on ``victims`` (``None``: the task's, whatever the budget or the victims): the clean
+        team's ``critic`` (a family with another value to read overrides it)."""
         return "critic"
 
     @classmethod
-    def is_zoo_critic(cls, task: str, spec: str, eps: float | None = None, norm: object = "inf") -> bool:
+    def is_zoo_critic(cls, task: str, spec: str, eps: float | None = None, norm: object = "inf",
+                      victims: tuple[int, ...] | None = None) -> bool:  # fmt: skip
         """Whether critic ``spec``, a path, names this family's zoo critic file on the task named
-        ``task`` at budget ``eps`` (a cell then records it as ``zoo``: one file, one name)."""
+        ``task`` at budget ``eps`` on ``victims`` (a cell then records it as ``zoo``: one file, one name)."""
         from cmba_opt.agents.zoo import ZOO_DIR
         from cmba_opt.nn import model_stem
 
-        return model_stem(spec).resolve() == (ZOO_DIR / task / cls.zoo_critic(task, eps, norm)).resolve()
+        return model_stem(spec).resolve() == (ZOO_DIR / task / cls.zoo_critic(task, eps, norm, victims)).resolve()
 
     @classmethod
     def create(cls, task: TaskSpec, settings: Any, models: dict[str, Any]) -> Attack:
@@ -72,7 +74,7 @@ class Attack(ABC):
         ``None`` / ``{}`` or left out, so cells stored before a key existed keep their hashes (the
         paper's target, horizon 1 and every step, fraction 1, are left out)."""
         c = dict(cell)
-        if "critic" not in cls.needs or c.get("critic") in ("zoo", None) or cls.is_zoo_critic(c["task"], c["critic"], c.get("eps"), c.get("norm", "inf")):
+        if "critic" not in cls.needs or c.get("critic") in ("zoo", None) or cls.is_zoo_critic(c["task"], c["critic"], c.get("eps"), c.get("norm", "inf"), c.get("victims")):
             c.pop("critic", None)  # a critic named by the sweep is a cell's only when it is read, and is not the zoo's
         c["solver"] = c["selection"] = c["n_victims"] = None
         c["solver_options"] = {}

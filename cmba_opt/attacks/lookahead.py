@@ -172,7 +172,7 @@ class LookaheadAttack(Attack):
             raise CmbaError("the lookahead attack descends through the victims' policies, and this team's actions "
                             "carry no gradient: use the uniform or gaussian attacks")  # fmt: skip
         self.opts = self.options_of(task.name, options, conditioned=critic is not None and critic.conditioned,
-                                    eps=eps, norm=norm)  # fmt: skip
+                                    eps=eps, norm=norm, victims=victims)  # fmt: skip
         self.reward = TaskReward.of(task, self.opts["sharpness"]) if self.opts["score"] == "model" else None
         self.team, self.dynamics = team, dynamics.to(module_device(team))
         self._now = team  # the team of the rows being solved (perturb binds a recurrent team's memory)
@@ -195,26 +195,26 @@ class LookaheadAttack(Attack):
 
     @classmethod
     def preset_options(cls, task: str, conditioned: bool = False, eps: float | None = None,
-                       norm: object = "inf") -> dict[str, Any]:  # fmt: skip
+                       norm: object = "inf", victims: tuple[int, ...] | None = None) -> dict[str, Any]:  # fmt: skip
         """The options this family starts from on the task named ``task`` before the caller's, with a
-        critic ``conditioned`` on the attack cells or not, at budget ``eps`` under ``norm`` (none:
-        :data:`DEFAULTS`; the strongest attack's are its preset)."""
+        critic ``conditioned`` on the attack cells or not, at budget ``eps`` under ``norm`` on
+        ``victims`` (none: :data:`DEFAULTS`; the strongest attack's are its preset)."""
         return {}
 
     @classmethod
     def options_of(cls, task: str, options: Any, conditioned: bool = False, eps: float | None = None,
-                   norm: object = "inf") -> dict[str, Any]:  # fmt: skip
-        """The complete options on task ``task`` at budget ``eps``: :data:`DEFAULTS`, the family's
-        preset, ``options``."""
+                   norm: object = "inf", victims: tuple[int, ...] | None = None) -> dict[str, Any]:  # fmt: skip
+        """The complete options on task ``task`` at budget ``eps`` on ``victims``: :data:`DEFAULTS`, the
+        family's preset, ``options``."""
         if options is not None and not isinstance(options, dict):
             raise CmbaError(f"the {cls.name} attack's options are a JSON object of {', '.join(DEFAULTS)}, got {options!r}")
-        return check_lookahead({**cls.preset_options(task, conditioned, eps, norm), **(options or {})})
+        return check_lookahead({**cls.preset_options(task, conditioned, eps, norm, victims), **(options or {})})
 
     @classmethod
     def create(cls, task, settings, models) -> LookaheadAttack:
         critic = models.get("critic")
         opts = cls.options_of(task.name, settings.attack_options, conditioned=critic is not None and critic.conditioned,
-                              eps=settings.eps, norm=settings.norm)  # fmt: skip
+                              eps=settings.eps, norm=settings.norm, victims=settings.victims)  # fmt: skip
         return cls(task, models["team"], models["dynamics"], settings.eps, settings.norm, victims=settings.victims,
                    budget=settings.budget, options=opts, critic=critic)  # fmt: skip
 
@@ -229,7 +229,7 @@ class LookaheadAttack(Attack):
         c = super().cell_config(cell)
         # the settings it ran, all of them
         opts = cls.options_of(cell["task"], c.get("attack_options"), conditioned=cls.cell_conditioned(cell),
-                              eps=cell.get("eps"), norm=cell.get("norm", "inf"))  # fmt: skip
+                              eps=cell.get("eps"), norm=cell.get("norm", "inf"), victims=cell.get("victims"))  # fmt: skip
         c["attack_options"] = {k: v for k, v in opts.items() if k not in ADDED_LATER or v != DEFAULTS[k]}
         return c
 
@@ -419,13 +419,14 @@ class StrongestAttack(LookaheadAttack):
     name = "strongest"
 
     @classmethod
-    def zoo_critic(cls, task: str, eps: float | None = None, norm: object = "inf") -> str:
+    def zoo_critic(cls, task: str, eps: float | None = None, norm: object = "inf",
+                   victims: tuple[int, ...] | None = None) -> str:  # fmt: skip
         from cmba_opt.agents.critic import meta_fits_budget
         from cmba_opt.agents.zoo import ZOO_DIR
         from cmba_opt.nn import read_sidecar, weights_path
 
         path = ZOO_DIR / task / STEP_CRITIC
-        step = weights_path(path).exists() and step_covers(task, eps, norm)
+        step = weights_path(path).exists() and step_covers(task, eps, norm, victims)
         if step and eps is not None:  # a budget the zoo's Q^MAD was not fitted at: the clean critic's preset
             step = meta_fits_budget(read_sidecar(path), eps, norm)
         return STEP_CRITIC if step else "critic"
@@ -436,18 +437,19 @@ class StrongestAttack(LookaheadAttack):
         from cmba_opt.tasks import get_task
 
         spec = (cell.get("critic") or "zoo").rsplit("@", 1)[0]
-        return is_conditioned(spec, get_task(cell["task"]), cls.zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf")))
+        return is_conditioned(spec, get_task(cell["task"]),
+                              cls.zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf"), cell.get("victims")))
 
     @classmethod
     def preset_options(cls, task: str, conditioned: bool = False, eps: float | None = None,
-                       norm: object = "inf") -> dict[str, Any]:  # fmt: skip
+                       norm: object = "inf", victims: tuple[int, ...] | None = None) -> dict[str, Any]:  # fmt: skip
         """:func:`~cmba_opt.solvers.presets.strongest_options`; on a task the engine has no reward
         model of (:data:`~cmba_opt.formulations.reward.REWARD_SPECS`), the same candidates scored by
         the critic alone (``score="critic"``)."""
         from cmba_opt.formulations.reward import REWARD_SPECS
         from cmba_opt.tasks import get_task
 
-        opts = strongest_options(task, conditioned, eps, norm)
+        opts = strongest_options(task, conditioned, eps, norm, victims)
         if get_task(task).scenario not in REWARD_SPECS:
             opts.update(score="critic", terminal=False)
         return opts

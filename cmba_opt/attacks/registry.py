@@ -150,8 +150,8 @@ def load_models(name: str, task: TaskSpec, *, team=None, dynamics: str = "zoo", 
     through (the caller loads it: it is evaluated too). The adversary is the one of the victim's
     seat (Lin et al. perturb exactly one victim). ``cache``, a dict, keeps each loaded model for the
     next call (one object per model, so attacks that batch by the models' identity can). ``eps`` and
-    ``norm``, the budget the attack will run at, pick the family's zoo critic where it depends on the
-    budget (:meth:`~cmba_opt.attacks.base.Attack.zoo_critic`; ``None``: the task's)."""
+    ``norm``, the budget the attack will run at, and ``victims`` pick the family's zoo critic where it
+    depends on them (:meth:`~cmba_opt.attacks.base.Attack.zoo_critic`; ``None``: the task's)."""
     cls = family(name)
     cache = {} if cache is None else cache
     out: dict[str, Any] = {"team": team}
@@ -168,7 +168,7 @@ def load_models(name: str, task: TaskSpec, *, team=None, dynamics: str = "zoo", 
     if "critic" in cls.needs:
         from cmba_opt.agents.critic import load_critic
 
-        stem = cls.zoo_critic(task.name, eps, norm) if critic == "zoo" else None
+        stem = cls.zoo_critic(task.name, eps, norm, victims) if critic == "zoo" else None
         out["critic"] = once(("critic", critic, stem), lambda: load_critic(critic, task, stem or "critic"))
     if "adversary" in cls.needs:
         from cmba_opt.agents.adversary import load_adversary

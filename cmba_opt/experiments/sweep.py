@@ -221,7 +221,8 @@ def with_model_ids(cell: dict[str, Any]) -> dict[str, Any]:
         c["adversary"] = model_id("adversary", "zoo", cell["task"])
     if "critic" in needs:  # so is the fitted critic's (the family's zoo critic unless the sweep names one)
         c["critic"] = model_id("critic", cell.get("critic") or "zoo", cell["task"],
-                               stem=family(cell["attack"]).zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf")))  # fmt: skip
+                               stem=family(cell["attack"]).zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf"),
+                                                                      cell.get("victims")))  # fmt: skip
     return c
 
 
@@ -249,7 +250,8 @@ def run_cells(group: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
     for cell in group:
         for kind in ("agents", "dynamics", "adversary", "critic"):  # the files must still be the ones the cell was planned with
             spec = cell.get(kind)
-            stem = family(cell["attack"]).zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf")) if kind == "critic" else None
+            stem = (family(cell["attack"]).zoo_critic(cell["task"], cell.get("eps"), cell.get("norm", "inf"), cell.get("victims"))
+                    if kind == "critic" else None)  # fmt: skip
             if spec and "@" in spec and model_id(kind, spec.rsplit("@", 1)[0], cell["task"], fresh=True, stem=stem) != spec:
                 raise CmbaError(f"{kind} file of {cell['task']} changed since the sweep was planned; run the sweep again")
     device = head.get("device")

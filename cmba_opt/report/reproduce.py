@@ -32,9 +32,11 @@ def strongest_recipes(tasks=None) -> str:
     rest = [t for t in tasks if t not in step]
     out = "The strongest attack (`--attack strongest`) is "
     if step:
+        from cmba_opt.report.robustness import step_at_text
         from cmba_opt.solvers.presets import STEP_EPS_MAX, strongest_options
 
-        named = [t + (f" (up to linf eps {STEP_EPS_MAX[t]:g}, the clean-critic preset above)" if t in STEP_EPS_MAX else "")
+        named = [t + (f" (up to linf eps {STEP_EPS_MAX[t]:g}{step_at_text(t)}, the clean-critic preset above"
+                      + (" otherwise)" if step_at_text(t) else ")") if t in STEP_EPS_MAX else "")
                  + (" with the critic attack's answer on `Q^MAD` as a candidate"
                     if strongest_options(t, conditioned=True)["critic_candidate"] else "")
                  for t in step]  # fmt: skip

@@ -159,14 +159,29 @@ def alone_text(task: str) -> str:
     return "".join(f"; at linf eps {e:g} cMBA's answer (`{o['target_candidate']}`) alone, every step" for e, o in at.items())
 
 
+def step_at_text(task: str) -> str:
+    """The words for the single-victim cells above the step's range on ``task`` where the zoo's
+    strongest attack is the step without ``dx = 0`` (:data:`~cmba_opt.solvers.presets.STEP_AT`), or ``""``."""
+    from cmba_opt.solvers.presets import STEP_AT
+
+    at: dict[tuple[int, ...], list[float]] = {}
+    for eps, seats in STEP_AT.get(task, {}):
+        at.setdefault(seats, []).append(eps)
+    return "".join(f"; above it on victim {', '.join(map(str, seats))} at linf eps "
+                   f"{' and '.join(f'{e:g}' for e in sorted(es))} the step without `dx = 0`"
+                   for seats, es in at.items())  # fmt: skip
+
+
 def _step_range(task: str, critic: str) -> str:
-    """The words for the zoo step's linf range on ``task`` (:data:`~cmba_opt.solvers.presets.STEP_EPS_MAX`)."""
+    """The words for the zoo step's linf range on ``task`` (:data:`~cmba_opt.solvers.presets.STEP_EPS_MAX`,
+    :data:`~cmba_opt.solvers.presets.STEP_AT`)."""
     from cmba_opt.solvers.presets import STEP_EPS_MAX
 
     if critic != "zoo" or task not in STEP_EPS_MAX:
         return ""
-    return (f", up to linf eps {STEP_EPS_MAX[task]:g}; above it the lookahead with its frozen options on the zoo's "
-            "clean critic")  # fmt: skip
+    at = step_at_text(task)
+    return (f", up to linf eps {STEP_EPS_MAX[task]:g}{at}; above it{' otherwise' if at else ''} the lookahead with its "
+            "frozen options on the zoo's clean critic")  # fmt: skip
 
 
 def report_target(task: TaskSpec, target: str | None) -> str:

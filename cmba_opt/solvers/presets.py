@@ -264,14 +264,34 @@ STEP_CRITIC = "critic-mad"  # the zoo stem of a task's conditioned critic under 
 # answers worse than MAD's own, and the strongest attack is :data:`STRONGEST` with the clean critic.
 # Every other task, every other norm and a critic passed by path: the step at every eps.
 STEP_EPS_MAX: dict[str, float] = {"HalfCheetah-6x1": 0.1, "Ant-4x2": 0.05}
+# Above the range, single victims where the step without ``dx = 0`` (``zero=False``) was measured below
+# both MAD and the clean-critic preset, per task, linf eps and victim seat (docs/experiments.md, "Ant-4x2's
+# victim 1 above the range"): on Ant-4x2's agent 1 at 0.075 and 0.1, on the suite's reset seeds 0-15
+# and on held-out ones (cell seed 1); the same step was significantly worse on its victims 0 (0.075)
+# and 2 (0.1), which keep the clean-critic preset.
+_STEP_NO_ZERO: dict[str, Any] = {**_STEP, "zero": False}
+STEP_AT: dict[str, dict[tuple[float, tuple[int, ...]], dict[str, Any]]] = {
+    "Ant-4x2": {(0.075, (1,)): _STEP_NO_ZERO, (0.1, (1,)): _STEP_NO_ZERO}}
 
 
-def step_covers(task: str, eps: float | None = None, norm: object = "inf") -> bool:
-    """Whether the zoo's strongest attack on ``task`` at budget ``eps`` (linf; ``None``: some budget)
-    is the improvement step where the task ships a ``Q^MAD`` (:data:`STEP_EPS_MAX`)."""
+def _step_at(task: str, eps: float | None, norm: object, victims) -> dict[str, Any] | None:
+    """The :data:`STEP_AT` entry of the cell (task, linf ``eps``, ``victims``), or ``None``."""
+    if eps is None or victims is None or str(norm) != "inf":
+        return None
+    vs = tuple(int(v) for v in victims)
+    for (at, seats), opts in STEP_AT.get(task, {}).items():
+        if abs(float(eps) - at) < 1e-12 and seats == vs:
+            return opts
+    return None
+
+
+def step_covers(task: str, eps: float | None = None, norm: object = "inf", victims=None) -> bool:
+    """Whether the zoo's strongest attack on ``task`` at budget ``eps`` (linf; ``None``: some budget) on
+    ``victims`` is the improvement step where the task ships a ``Q^MAD`` (:data:`STEP_EPS_MAX`, and the
+    cells of :data:`STEP_AT` above it)."""
     if eps is None or str(norm) != "inf" or task not in STEP_EPS_MAX:
         return True
-    return float(eps) <= STEP_EPS_MAX[task] + 1e-12
+    return float(eps) <= STEP_EPS_MAX[task] + 1e-12 or _step_at(task, eps, norm, victims) is not None
 
 
 # Where every per-step choice measured loses to one family's own answer, the strongest attack is that
@@ -286,16 +306,19 @@ STRONGEST_AT: dict[str, dict[float, dict[str, Any]]] = {"Walker2d-2x3": {0.1: _C
 
 
 def strongest_options(task: str, conditioned: bool = False, eps: float | None = None,
-                      norm: object = "inf") -> dict[str, Any]:  # fmt: skip
-    """The lookahead options of the strongest attack on the task named ``task``: at a linf ``eps`` of
-    :data:`STRONGEST_AT` the one family's answer named there (whatever the critic); else the
-    improvement step (:data:`STRONGEST_STEP`) when its critic is conditioned on the attack cells (a
-    ``Q^MAD``), else :data:`STRONGEST` (the critic of the clean team: its value beyond the model's
-    2-step return)."""
+                      norm: object = "inf", victims=None) -> dict[str, Any]:  # fmt: skip
+    """The lookahead options of the strongest attack on the task named ``task`` on ``victims``: at a
+    linf ``eps`` of :data:`STRONGEST_AT` the one family's answer named there (whatever the critic);
+    else the improvement step (:data:`STRONGEST_STEP`, or the cell's :data:`STEP_AT` entry) when its
+    critic is conditioned on the attack cells (a ``Q^MAD``), else :data:`STRONGEST` (the critic of the
+    clean team: its value beyond the model's 2-step return)."""
     if eps is not None and str(norm) == "inf":
         for at, opts in STRONGEST_AT.get(task, {}).items():
             if abs(float(eps) - at) < 1e-12:
                 return dict(opts)
+    at_cell = _step_at(task, eps, norm, victims) if conditioned else None
+    if at_cell is not None:
+        return dict(at_cell)
     table = STRONGEST_STEP if conditioned else STRONGEST
     return dict(table.get(task, table["*"]))
 
