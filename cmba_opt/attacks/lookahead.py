@@ -412,7 +412,9 @@ class StrongestAttack(LookaheadAttack):
     (:data:`~cmba_opt.solvers.presets.STRONGEST`). A critic passed by path picks the same way: the
     step with a conditioned critic, the clean-critic preset with any other. The zoo's ``critic-mad``
     is the critic only up to the task's :data:`~cmba_opt.solvers.presets.STEP_EPS_MAX` (linf; above
-    it the zoo critic is the clean one, so the preset is the clean-critic one), and only at the budgets
+    it the zoo critic is the clean one, so the preset is the clean-critic one, except on the victim
+    seats :data:`~cmba_opt.solvers.presets.STEP_AT` names at an eps: the victims pick the critic
+    too, so :meth:`zoo_critic` takes them), and only at the budgets
     it was fitted at (another eps or norm: the clean critic): the budget picks the critic, so
     :func:`~cmba_opt.attacks.registry.load_models` takes ``eps``."""
 
