@@ -34,6 +34,7 @@ def test_suite_cells():
     # above Ant-4x2's range, its victim 1 at 0.075 and 0.1 runs the step without dx = 0 (STEP_AT), the others not
     ant = {(c["eps"], c["victims"][0]): c["attack_options"] for c in by["strongest"] if c["task"] == "Ant-4x2"}
     assert [ant[(e, 1)].get("zero", True) for e in (0.05, 0.075, 0.1)] == [True, False, False]
+    assert [ant[(e, 3)].get("zero", True) for e in (0.05, 0.075, 0.1)] == [True, False, True]
     assert ant[(0.075, 1)]["margin"] == 0.0 and ant[(0.075, 0)]["margin"] == 30.0 and "zero" not in ant[(0.075, 0)]
     assert {margin(c) for c in by["strongest"] if c["task"] == "HalfCheetah-2x3"} == {0.0}
     assert {c["eps"]: margin(c) for c in by["strongest"] if c["task"] == "HalfCheetah-6x1"} == {0.05: 0.0, 0.1: 0.0, 0.2: 10.0}

@@ -167,9 +167,11 @@ def step_at_text(task: str) -> str:
     at: dict[tuple[int, ...], list[float]] = {}
     for eps, seats in STEP_AT.get(task, {}):
         at.setdefault(seats, []).append(eps)
-    return "".join(f"; above it on victim {', '.join(map(str, seats))} at linf eps "
-                   f"{' and '.join(f'{e:g}' for e in sorted(es))} the step without `dx = 0`"
-                   for seats, es in at.items())  # fmt: skip
+    if not at:
+        return ""
+    where = " and ".join(f"on victim {', '.join(map(str, seats))} at linf eps {' and '.join(f'{e:g}' for e in sorted(es))}"
+                         for seats, es in sorted(at.items()))  # fmt: skip
+    return f"; above it the step without `dx = 0` {where}"
 
 
 def _step_range(task: str, critic: str) -> str:

@@ -266,12 +266,12 @@ STEP_CRITIC = "critic-mad"  # the zoo stem of a task's conditioned critic under 
 STEP_EPS_MAX: dict[str, float] = {"HalfCheetah-6x1": 0.1, "Ant-4x2": 0.05}
 # Above the range, single victims where the step without ``dx = 0`` (``zero=False``) was measured below
 # both MAD and the clean-critic preset, per task, linf eps and victim seat (docs/experiments.md, "Ant-4x2's
-# victim 1 above the range"): on Ant-4x2's agent 1 at 0.075 and 0.1, on the suite's reset seeds 0-15
-# and on held-out ones (cell seed 1); the same step was significantly worse on its victims 0 (0.075)
-# and 2 (0.1), which keep the clean-critic preset.
+# victim 1 above the range"): on Ant-4x2's agent 1 at 0.075 and 0.1 and agent 3 at 0.075, on the suite's
+# reset seeds 0-15 and on held-out ones (cell seed 1); the same step was significantly worse on its
+# victims 0 (0.075) and 2 (0.1), which keep the clean-critic preset.
 _STEP_NO_ZERO: dict[str, Any] = {**_STEP, "zero": False}
 STEP_AT: dict[str, dict[tuple[float, tuple[int, ...]], dict[str, Any]]] = {
-    "Ant-4x2": {(0.075, (1,)): _STEP_NO_ZERO, (0.1, (1,)): _STEP_NO_ZERO}}
+    "Ant-4x2": {(0.075, (1,)): _STEP_NO_ZERO, (0.1, (1,)): _STEP_NO_ZERO, (0.075, (3,)): _STEP_NO_ZERO}}
 
 
 def _step_at(task: str, eps: float | None, norm: object, victims) -> dict[str, Any] | None:
