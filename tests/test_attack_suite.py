@@ -115,3 +115,18 @@ def test_the_suite_report_says_which_recipe_each_tasks_strongest_cells_ran():
     # and the budgets at which it is one family's answer alone (STRONGEST_AT)
     assert "Walker2d-2x3; at linf eps 0.1 cMBA's answer (`default`) alone" in strongest_recipes(["Walker2d-2x3"])
     assert "alone" not in strongest_recipes(["HalfCheetah-6x1"])
+
+
+def test_a_strongest_at_entry_that_is_not_one_answer_alone_is_named_by_its_options(monkeypatch):
+    """``alone_text`` says "alone" only for an entry with one family's answer as its only candidate;
+    any other entry of :data:`~cmba_opt.solvers.presets.STRONGEST_AT` is named by its options."""
+    from cmba_opt.report.robustness import alone_text
+    from cmba_opt.solvers import presets
+
+    mixed = {**presets.STRONGEST["Walker2d-2x3"]}
+    monkeypatch.setitem(presets.STRONGEST_AT, "Walker2d-2x3", {0.1: presets.STRONGEST_AT["Walker2d-2x3"][0.1],
+                                                               0.2: mixed})  # fmt: skip
+    text = alone_text("Walker2d-2x3")
+    assert "at linf eps 0.1 cMBA's answer (`default`) alone, every step" in text
+    assert "at linf eps 0.2 the options `" in text and '"target_candidate": "default"' in text
+    assert text.count("alone") == 1

@@ -32,6 +32,7 @@
 
 from __future__ import annotations
 
+import json
 import platform
 import time
 from pathlib import Path
@@ -151,12 +152,21 @@ def strongest_text(task: TaskSpec, critic: str) -> str:
 
 
 def alone_text(task: str) -> str:
-    """The words for the budgets at which the strongest attack on ``task`` is one family's answer alone
-    (:data:`~cmba_opt.solvers.presets.STRONGEST_AT`), or ``""``."""
+    """The words for the budgets at which the strongest attack on ``task`` has its own options
+    (:data:`~cmba_opt.solvers.presets.STRONGEST_AT`): one family's answer alone, or else the options
+    themselves; ``""`` where there are none."""
     from cmba_opt.solvers.presets import STRONGEST_AT
 
-    at = STRONGEST_AT.get(task, {})
-    return "".join(f"; at linf eps {e:g} cMBA's answer (`{o['target_candidate']}`) alone, every step" for e, o in at.items())
+    def words(o: dict) -> str:
+        answers = [name for name, on in (("MAD's answer", o.get("mad")),
+                                         ("the critic attack's answer", o.get("critic_candidate")),
+                                         (f"cMBA's answer (`{o.get('target_candidate')}`)", o.get("target_candidate")))
+                   if on]  # fmt: skip
+        if len(answers) == 1 and not o.get("vertices") and not o.get("zero", True):
+            return f"{answers[0]} alone, every step"
+        return f"the options `{json.dumps(o, sort_keys=True)}`"
+
+    return "".join(f"; at linf eps {e:g} {words(o)}" for e, o in STRONGEST_AT.get(task, {}).items())
 
 
 def step_at_text(task: str) -> str:
