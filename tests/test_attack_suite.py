@@ -128,5 +128,5 @@ def test_a_strongest_at_entry_that_is_not_one_answer_alone_is_named_by_its_optio
                                                                0.2: mixed})  # fmt: skip
     text = alone_text("Walker2d-2x3")
     assert "at linf eps 0.1 cMBA's answer (`default`) alone, every step" in text
-    assert "at linf eps 0.2 the options `" in text and '"target_candidate": "default"' in text
+    assert "at linf eps 0.2 the options `" in text and f'"target_candidate": "{mixed["target_candidate"]}"' in text
     assert text.count("alone") == 1

@@ -147,6 +147,14 @@ REFERENCE: dict[str, Any] = {
 # the same 32 screened starts and 2 survivors, with the l1-steepest rule over 20 steps
 DEFAULT_L1: dict[str, Any] = {**DEFAULT, "update": "steepest", "step": 0.5, "steps": 20}
 
+# cMBA's answer inside Walker2d-2x3's strongest attack, whose other candidates cost about 5 ms per
+# episode-step beside it: the default's screened starts and 2 survivors, 16 starts over 20 Adam steps
+# (0.81x the default cMBA's cost per episode-step, where the ``default`` candidate cost 1.11-1.25x;
+# docs/experiments.md, "Walker2d-2x3's cost floor"). ``default-20`` (32 starts, 20 steps) names the
+# measured, unshipped variant whose cells are in the store.
+DEFAULT_16X20: dict[str, Any] = {**DEFAULT, "restarts": 16, "steps": 20}
+DEFAULT_20: dict[str, Any] = {**DEFAULT, "steps": 20}
+
 # dx = 0 and 16 starts aimed in action space, screened by value, the best one on for 20 of the default's Adam steps
 DEFAULT_ACTION: dict[str, Any] = {**DEFAULT, "init": "zero", "restarts": 1, "action_starts": 16,
                                   "action_steps": 4, "screen": 0, "keep": 1, "steps": 20}  # fmt: skip
@@ -212,7 +220,7 @@ CRITIC_L1: dict[str, Any] = {**_SEARCH_L1, "restarts": 8}
 # (the same dict, so a cell records the same ``solver_defaults`` under either name)
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "default-l1": DEFAULT_L1,
                                       "default-action": DEFAULT_ACTION, "default-target": DEFAULT_TARGET,
-                                      "default-drawn": DEFAULT,
+                                      "default-drawn": DEFAULT, "default-20": DEFAULT_20, "default-16x20": DEFAULT_16X20,
                                       "reference": REFERENCE, "mad": MAD, "critic": CRITIC,
                                       "action-match": ACTION_MATCH, "search-32x30": SEARCH_32X30, "critic-2x15": CRITIC_2X15,
                                       "default-action-l1": DEFAULT_ACTION_L1,
@@ -236,13 +244,14 @@ PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "defau
 # maxima are the other candidates, the 2 of them the critic values lowest scored beside MAD's by the
 # model's 2-step return with the critic's value beyond it; another candidate replaces MAD's only when
 # it scores lower by the margin (30 on Ant-4x2, where 10 kept a worse choice). On Walker2d-2x3,
-# where cMBA beats MAD, cMBA's answer (the ``default`` preset) is a candidate too.
+# where cMBA beats MAD, cMBA's answer is a candidate too, under ``default-16x20`` (16 starts and 20 Adam
+# steps: with ``default`` the attack cost more than the default cMBA, the issue's floor).
 _STRONGEST: dict[str, Any] = {"terminal": True, "fall_value": 0.0, "margin": 10.0, "horizon": 2, "vertices": 0,
                               "mad_starts": True, "critic_candidate": "critic-2x15", "screen": 2}  # fmt: skip
 STRONGEST: dict[str, dict[str, Any]] = {
     "*": _STRONGEST,
     "Ant-4x2": {**_STRONGEST, "margin": 30.0},
-    "Walker2d-2x3": {**_STRONGEST, "target_candidate": "default"},
+    "Walker2d-2x3": {**_STRONGEST, "target_candidate": "default-16x20"},
 }
 
 
