@@ -99,5 +99,6 @@ def main() -> None:
                     ratios.append(f"{float(np.median(each)):.2f}x{spread} {b}")
             print(f"{task:<16} {label:<14} {ms:>8.2f} ms/step  {'  '.join(ratios)}", flush=True)
 
+
 if __name__ == "__main__":
     main()

@@ -149,9 +149,9 @@ DEFAULT_L1: dict[str, Any] = {**DEFAULT, "update": "steepest", "step": 0.5, "ste
 
 # cMBA's answer inside Walker2d-2x3's strongest attack, whose other candidates cost about 5 ms per
 # episode-step beside it: the default's screened starts and 2 survivors, 16 starts over 20 Adam steps
-# (0.81x the default cMBA's cost per episode-step, where the ``default`` candidate cost 1.11-1.25x;
-# docs/experiments.md, "Walker2d-2x3's cost floor"). ``default-20`` (32 starts, 20 steps) names the
-# measured, unshipped variant whose cells are in the store.
+# (0.81x the default cMBA's cost per episode-step at eps 0.05, 0.97x at 0.2, where the ``default``
+# candidate cost 1.14x; docs/experiments.md, "Walker2d-2x3's cost floor"). ``default-20`` (32 starts,
+# 20 steps: 0.94-1.25x) names the measured, unshipped variant whose cells are in the store.
 DEFAULT_16X20: dict[str, Any] = {**DEFAULT, "restarts": 16, "steps": 20}
 DEFAULT_20: dict[str, Any] = {**DEFAULT, "steps": 20}
 
