@@ -196,3 +196,40 @@ def test_certified_deviation_bound_holds_against_an_attack():
         assert found.mean() > 0
         zero = FixedVictimProblem.build(task, team, None, obs, st, eps=0.0, victims=(i,), objective=ActionDeviation((i,)))
         assert deviation_bound(zero, i).max() < 1e-9
+
+
+def test_the_combined_method_is_the_adversarial_loss_plus_the_regulariser_on_one_inner_solve():
+    """``sa-adversarial`` on one batch of real states (fine-tuning the zoo team): its actor loss is the
+    adversarial method's loss plus ``kappa`` times the ``sa`` regulariser, both on MAD's one answer ``dx*``
+    (the same generator, so the same ``dx*`` as each method alone), up to float error; its rollouts are
+    attacked as the adversarial method's."""
+    import dataclasses
+
+    from cmba_opt.training.harden import ATTACKED
+
+    task = get_task("HalfCheetah-2x3")
+    team = load_agents("zoo", task)
+    _, st = sample_states(task, team, 16, seed=0, episodes=1)
+    s = torch.as_tensor(st, dtype=torch.float32)
+    losses, outs = {}, {}
+    for method in ("adversarial", "sa", "sa-adversarial"):
+        h = HardenConfig(method=method, kappa=2.0, critic_warmup=0, kappa_ramp=0)
+        role = HardenRole(task, h, team, "zoo")
+        cfg = dataclasses.replace(default_config(), hidden=tuple(team.actors[0].hidden),
+                                  critic_hidden=tuple(role.critic0.hidden))  # fmt: skip
+        torch.manual_seed(0)
+        learner = role.make_learner(cfg)
+        learner.n_updates = 1
+        o = s.index_select(1, learner.obs_cols)
+        dx = learner.inner(o, 1)
+        with torch.no_grad():
+            perturbed = learner.view(o + dx)
+        moved = (learner.view(o) - perturbed).abs().max().item()
+        outs[method] = {}
+        losses[method] = float(learner.actor_loss(s, None, outs[method]))
+    assert moved > 1e-3
+    reg = outs["sa-adversarial"]["regulariser"]
+    assert reg > 0 and abs(reg - outs["sa"]["regulariser"]) <= 1e-5 * reg
+    assert abs(outs["sa-adversarial"]["attacked_q"] - outs["adversarial"]["attacked_q"]) <= 1e-4
+    assert abs(losses["sa-adversarial"] - (losses["adversarial"] + 2.0 * reg)) <= 1e-4 * (1 + abs(losses["adversarial"]))
+    assert "sa-adversarial" in ATTACKED and "sa" not in ATTACKED

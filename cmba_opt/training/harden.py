@@ -36,6 +36,16 @@ file and time limit are its own), starting from the team's actors and a fresh cr
   worst-case value instead): its gradient at ``o + dx*_i`` pulls ``pi_i``'s perturbed action
   toward what the critic values, along the directions that cost the team value, where ``sa``
   shrinks the deviation in every direction alike. The rollouts are MAD's, as above.
+- ``sa-adversarial``: both, in one run: the adversarial method's rollouts and mixed value, plus the
+  ``sa`` regulariser on the same ``dx*`` (MAD's answer on the batch: one inner solve serves both terms),
+
+      L_pi = - mean [ (1 - rho) Q_1(s, pi(o)) + rho Q_1(s, pi(o + dx*)) ]
+             + kappa_t mean_batch sum_i || pi_i(o_i + dx*_i) - pi_i(o_i) ||_2^2
+
+  (fine-tuning: the value part is the adversarial method's anchored loss). ``sa`` tightens the certified
+  deviation bound without a return gain, ``adversarial`` gains return under attack without a tighter
+  bound (docs/hardening.md); the sum asks for both. With ``inner_objective = "value"`` the perturbed
+  value is the critic attack's per victim, as above, and the regulariser keeps MAD's ``dx*`` (a second solve).
 
 The twin critics (and their targets) start from ``critic``, a team critic fitted for this team by
 fitted Q-evaluation (``cmba fit-critic``; the zoo ships one per task), with its input and output
@@ -81,9 +91,10 @@ from cmba_opt.tasks import TaskSpec
 from cmba_opt.training.maddpg import Learner, TeamRole, TrainConfig, clean_returns
 from cmba_opt.training.maddpg import train as _train
 
-__all__ = ["METHODS", "HardenConfig", "HardenLearner", "HardenRole", "ObsActors", "default_config", "harden", "ship"]
+__all__ = ["ATTACKED", "METHODS", "HardenConfig", "HardenLearner", "HardenRole", "ObsActors", "default_config", "harden", "ship"]
 
-METHODS = ("sa", "adversarial")
+METHODS = ("sa", "adversarial", "sa-adversarial")
+ATTACKED = ("adversarial", "sa-adversarial")  # the methods whose rollouts and value are attacked
 EVAL_VICTIMS = ("all", "each")
 INNER_OBJECTIVES = ("deviation", "value")
 STARTS = ("team", "scratch")
@@ -96,11 +107,11 @@ class HardenConfig:
     method: str = "sa"
     eps: float = 0.1
     norm: str = "inf"
-    kappa: float = 1.0  # sa: the regulariser's weight
-    agent_kappa: str = ""  # sa: one weight per agent, comma-separated (e.g. "1.5,3"), instead of kappa on every agent
+    kappa: float = 1.0  # sa, sa-adversarial: the regulariser's weight
+    agent_kappa: str = ""  # sa, sa-adversarial: one weight per agent, comma-separated (e.g. "1.5,3"), instead of kappa on every agent
     alpha: float = 2.5  # the value term's weight against the anchor to the starting team (TD3+BC's alpha; 0: none)
-    kappa_ramp: int = 10_000  # sa: updates over which kappa_t ramps from 0 to kappa (after the warm-up)
-    attack_ratio: float = 0.5  # adversarial: the share of attacked rollout steps and of the perturbed value
+    kappa_ramp: int = 10_000  # sa, sa-adversarial: updates over which kappa_t ramps from 0 to kappa (after the warm-up)
+    attack_ratio: float = 0.5  # adversarial, sa-adversarial: the share of attacked rollout steps and of the perturbed value
     inner: str = "sa-inner"  # the pgd preset of the inner max (MAD's objective)
     inner_objective: str = "deviation"  # adversarial: deviation (MAD on every agent) | value (the critic's min per victim)
     critic: str = "zoo"  # the critics' start: zoo | PATH (a critic fitted for this team, `cmba fit-critic`) | fresh
@@ -136,9 +147,9 @@ class HardenConfig:
                 raise CmbaError(f"agent_kappa must be finite numbers >= 0, got {self.agent_kappa!r}")
         if self.inner_objective not in INNER_OBJECTIVES:
             raise CmbaError(f"inner_objective must be one of {', '.join(INNER_OBJECTIVES)}, got {self.inner_objective!r}")
-        if self.inner_objective == "value" and self.method != "adversarial":
+        if self.inner_objective == "value" and self.method not in ATTACKED:
             raise CmbaError("inner_objective 'value' is the adversarial method's perturbed value; the sa regulariser is "
-                            "the action deviation: use --method adversarial")  # fmt: skip
+                            "the action deviation: use --method adversarial or sa-adversarial")  # fmt: skip
         if self.eval_victims not in EVAL_VICTIMS:
             raise CmbaError(f"eval_victims must be one of {', '.join(EVAL_VICTIMS)}, got {self.eval_victims!r}")
         if self.start not in STARTS:
@@ -289,34 +300,42 @@ class HardenLearner(Learner):
         h = self.hcfg
         o = s.index_select(1, self.obs_cols)
         pi = self.view(o)
+        anchor = None
         if self.actors0 is not None:
             anchor = (pi - self.actors0(s)).pow(2).sum(-1).mean()
             out["anchor"] = anchor.item()
+        dx = None  # MAD's answer on the batch, solved once for both terms
         if h.method == "sa":
-            if self.actors0 is None:  # from scratch: the trainer's own loss
+            if anchor is None:  # from scratch: the trainer's own loss
                 loss = super().actor_loss(s, a, out)
             else:
                 q = self.q1(s, pi)
                 loss = anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
-            k = self.kappa_now()
-            if k == 0:
-                return loss
-            dx = self.inner(o, self.n_updates)
-            sq = (self.view(o + dx) - pi).pow(2)
-            reg = (sq if self._columns is None else sq * self._columns).sum(-1).mean()
-            out["regulariser"] = reg.item()
-            return loss + k * reg
-        rho = float(h.attack_ratio)
-        if h.inner_objective == "value":
-            n = self.task.n_agents
-            qp = sum(self.q1(s, self.view(o + self.inner_value(o, s, i, self.n_updates))) for i in range(n)) / n
         else:
-            qp = self.q1(s, self.view(o + self.inner(o, self.n_updates)))
-        q = (1.0 - rho) * self.q1(s, pi) + rho * qp
-        out["attacked_q"] = q.mean().item()
-        if self.actors0 is None:  # from scratch: the mixed value alone, as the trainer's joint loss
-            return -q.mean()
-        return anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
+            rho = float(h.attack_ratio)
+            if h.inner_objective == "value":
+                n = self.task.n_agents
+                qp = sum(self.q1(s, self.view(o + self.inner_value(o, s, i, self.n_updates))) for i in range(n)) / n
+            else:
+                dx = self.inner(o, self.n_updates)
+                qp = self.q1(s, self.view(o + dx))
+            q = (1.0 - rho) * self.q1(s, pi) + rho * qp
+            out["attacked_q"] = q.mean().item()
+            if anchor is None:  # from scratch: the mixed value alone, as the trainer's joint loss
+                loss = -q.mean()
+            else:
+                loss = anchor - float(h.alpha) / q.abs().mean().detach().clamp_min(1e-6) * q.mean()
+            if h.method == "adversarial":
+                return loss
+        k = self.kappa_now()
+        if k == 0:
+            return loss
+        if dx is None:
+            dx = self.inner(o, self.n_updates)
+        sq = (self.view(o + dx) - pi).pow(2)
+        reg = (sq if self._columns is None else sq * self._columns).sum(-1).mean()
+        out["regulariser"] = reg.item()
+        return loss + k * reg
 
 
 class HardenRole(TeamRole):
@@ -361,7 +380,7 @@ class HardenRole(TeamRole):
         return HardenLearner(self.task, cfg, self.hcfg, self.team0, device, critic=self.critic0)
 
     def act(self, learner: HardenLearner, state: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        if self.hcfg.method != "adversarial" or rng.uniform() >= float(self.hcfg.attack_ratio):
+        if self.hcfg.method not in ATTACKED or rng.uniform() >= float(self.hcfg.attack_ratio):
             return super().act(learner, state, rng)
         with torch.no_grad():
             o = torch.from_numpy(state)[None].to(learner.device).index_select(1, learner.obs_cols)
