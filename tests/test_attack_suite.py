@@ -89,10 +89,15 @@ def test_verdict_rule():
     assert "no attack moves the team" in md
     # issue 28's rule, on the one moving cell: cMBA default and the strongest attack tie, both below MAD
     fam = stats["families"]
+    odds = {a: c.pop("lowest_odds") for a, c in fam.items()}
     assert fam["strongest"] == {"cells": 1, "best_or_tied": 1, "lowest_mean": 0, "below_mad": 1}
     assert fam["cMBA default"] == {"cells": 1, "best_or_tied": 1, "lowest_mean": 1, "below_mad": 1}
     assert fam["MAD"]["best_or_tied"] == 0 and fam["Uniform"]["best_or_tied"] == 0
-    assert "| strongest | 1 | 1 | 0 | 1 |" in md
+    # 2 return points apart at a paired noise of about 1: the lowest mean is cMBA's in most resamples, the
+    # strongest attack's in a few; the families 200 points above never have it; one cell, so the odds sum to 1
+    assert 0 < odds["strongest"] < 0.2 and odds["cMBA default"] > 0.8 and odds["MAD"] == odds["Uniform"] == 0
+    assert abs(sum(odds.values()) - 1) < 1e-9
+    assert f"| strongest | 1 | 1 | 0 | {odds['strongest']:.1f} | 1 |" in md
 
 
 def test_the_suite_report_says_which_recipe_each_tasks_strongest_cells_ran():

@@ -210,3 +210,20 @@ def test_recovered_share_covers_a_known_share_and_has_no_gap_without_one():
     assert np.isnan(recovered_share_ci(worst_b, clean, worst_h)[0])
     with pytest.raises(ValueError, match="same episodes"):
         recovered_share_ci(clean, worst_b[:10], worst_h)
+
+
+def test_lowest_mean_odds_split_ties_and_follow_the_sample():
+    """The bootstrap odds of the lowest mean: a cell far below the others has it in every resample, two
+    identical cells share it equally, the odds of a cell sum to 1, and unpaired cells are refused."""
+    from cmba_opt.report.bootstrap import lowest_mean_odds
+
+    rng = np.random.default_rng(1)
+    a = rng.normal(0, 10, 64)
+    far = lowest_mean_odds({"low": a - 100, "high": a + rng.normal(0, 10, 64)})
+    assert far == {"low": 1.0, "high": 0.0}
+    same = lowest_mean_odds({"x": a, "y": a.copy(), "above": a + 50})
+    assert same == {"x": 0.5, "y": 0.5, "above": 0.0}
+    close = lowest_mean_odds({"x": a, "y": a + rng.normal(0, 10, 64), "z": a + rng.normal(0, 10, 64)})
+    assert abs(sum(close.values()) - 1) < 1e-12 and all(0 < v < 1 for v in close.values())
+    with pytest.raises(ValueError, match="same episodes"):
+        lowest_mean_odds({"x": a, "y": a[:10]})

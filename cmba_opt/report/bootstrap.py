@@ -10,7 +10,10 @@ replacement, from a fixed seed (a report is reproducible):
   cells whose episodes are not paired);
 - :func:`recovered_share_ci`: the share of a baseline's gap a hardened team recovers,
   ``(mean(w_h) - mean(w_b)) / (mean(c_b) - mean(w_b))``, three cells over the same reset seeds
-  resampled together.
+  resampled together;
+- :func:`lowest_mean_odds`: for cells over the same reset seeds, the share of resamples (the
+  episodes of every cell resampled together) in which each cell has the lowest mean: how far a
+  "lowest mean" verdict is decided by the sample of reset seeds.
 
 At 16 episodes the percentile bootstrap runs somewhat narrow; an interval that holds 0 is the
 stronger statement (the difference is not resolved).
@@ -20,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["mean_ci", "mean_difference_ci", "paired_difference_ci", "recovered_share_ci"]
+__all__ = ["lowest_mean_odds", "mean_ci", "mean_difference_ci", "paired_difference_ci", "recovered_share_ci"]
 
 
 def _interval(samples: np.ndarray, level: float) -> tuple[float, float]:
@@ -76,3 +79,21 @@ def recovered_share_ci(clean_b: list[float], worst_b: list[float], worst_h: list
     shares = np.where(gaps > 0, (wh[idx].mean(1) - wb[idx].mean(1)) / np.where(gaps > 0, gaps, 1.0), np.nan)
     lo, hi = np.nanquantile(shares, [(1 - level) / 2, (1 + level) / 2])
     return float((wh.mean() - wb.mean()) / gap), float(lo), float(hi)
+
+
+def lowest_mean_odds(cells: dict[str, list[float]], draws: int = 4000, seed: int = 0) -> dict[str, float]:
+    """``P_bootstrap(mean(R_a) = min_b mean(R_b))`` for each cell ``a`` of ``cells`` (name -> returns over
+    the same reset seeds): the share of ``draws`` resamples of the episodes, drawn together for every
+    cell (the pairing kept), in which ``a``'s mean is the lowest, a tie shared equally among the tied
+    cells. The shares sum to 1; over many verdicts their sum is the expected count of lowest means
+    under resampling the reset seeds, against which an observed count can be read."""
+    names = list(cells)
+    sizes = [np.size(cells[k]) for k in names]
+    if len(set(sizes)) != 1:
+        raise ValueError(f"paired cells need the same episodes, got {sizes}")
+    r = np.stack([np.asarray(cells[k], dtype=np.float64).reshape(-1) for k in names])  # (F, E)
+    idx = np.random.default_rng(seed).integers(0, r.shape[1], (draws, r.shape[1]))
+    means = r[:, idx].mean(-1)  # (F, draws)
+    low = means == means.min(0, keepdims=True)
+    share = (low / low.sum(0, keepdims=True)).mean(1)
+    return {k: float(v) for k, v in zip(names, share)}

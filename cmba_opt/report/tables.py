@@ -14,7 +14,7 @@ import numpy as np
 
 from cmba_opt.experiments.store import ResultStore, config_hash
 from cmba_opt.experiments.sweep import cells, with_model_ids
-from cmba_opt.report.bootstrap import mean_difference_ci, paired_difference_ci
+from cmba_opt.report.bootstrap import lowest_mean_odds, mean_difference_ci, paired_difference_ci
 
 
 def label(cell: dict[str, Any], n_agents: int) -> str:
@@ -286,7 +286,8 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
                 "|---|---|---|" + "---|" * len(others)]  # fmt: skip
     rows: list[dict[str, Any]] = []
     counts = {a: {"lower": 0, "higher": 0, "no": 0} for a in others}
-    families = {a: {"cells": 0, "best_or_tied": 0, "lowest_mean": 0, "below_mad": 0} for a in SUITE_COLUMNS}
+    families = {a: {"cells": 0, "best_or_tied": 0, "lowest_mean": 0, "lowest_odds": 0.0, "below_mad": 0}
+                for a in SUITE_COLUMNS}  # fmt: skip
     cost: dict[str, dict[str, list[float]]] = {}  # task -> attack -> each cell's solve seconds
     quiet = compared = 0
     for task, eps_list in LINF_EPS.items():
@@ -349,11 +350,15 @@ def attack_suite_table(paper: list[dict[str, Any]], default: list[dict[str, Any]
     fam = ["\n\n## Best or tied, per family\n",
            "Over the cells where some attack moves the team and the family has a cell of the same episodes: a family "
            "is *best or tied* in a cell when no other family's return is significantly lower (paired 95% interval "
-           "over the same reset seeds below 0); *lowest mean* counts the cells where its mean is the lowest; *below "
-           "MAD* where its paired interval against MAD lies below 0.\n",
-           "| family | cells | best or tied | lowest mean | below MAD |", "|---|---|---|---|---|"]  # fmt: skip
-    fam += [f"| {a} | {c['cells']} | {c['best_or_tied']} | {c['lowest_mean']} | {c['below_mad'] if a != 'MAD' else '-'} |"
-            for a, c in families.items() if c["cells"]]  # fmt: skip
+           "over the same reset seeds below 0); *lowest mean* counts the cells where its mean is the lowest; "
+           "*expected lowest means* is the same count's expectation when the reset seeds are resampled (per cell "
+           "the bootstrap share of resamples in which the family's mean is the lowest, summed over the cells: "
+           "how much of the count the sample of seeds decides); *below MAD* where its paired interval against MAD "
+           "lies below 0.\n",
+           "| family | cells | best or tied | lowest mean | expected lowest means (resampled) | below MAD |",
+           "|---|---|---|---|---|---|"]  # fmt: skip
+    fam += [f"| {a} | {c['cells']} | {c['best_or_tied']} | {c['lowest_mean']} | {c['lowest_odds']:.1f} | "
+            f"{c['below_mad'] if a != 'MAD' else '-'} |" for a, c in families.items() if c["cells"]]  # fmt: skip
     md = ("\n".join(lines) + "\n".join(fam) + "\n\n## Mean (std) return per attack\n\n" + "\n".join(head_means)
           + f"\n\n## {STRONGEST} against every other attack: paired difference of returns [95% CI]\n\n"
           + "\n".join(head_cmp) + "\n" + _suite_cost(cost, sorted({r["episodes"] for r in (*paper, *default, *extra)})))  # fmt: skip
@@ -364,20 +369,24 @@ def family_verdicts(cell: dict[str, dict[str, Any] | None], row: dict[str, Any],
                     families: dict[str, dict[str, int]]) -> None:  # fmt: skip
     """Issue 28's rule on one moving cell: ``cell`` maps each family to its record (or None). A
     family is *best or tied* when no other family is significantly lower (paired 95% interval of
-    ``other - family`` below 0, over the same reset seeds); the family of the lowest mean; whether
-    a family is significantly below MAD. Records each in ``row`` and counts it in ``families``."""
+    ``other - family`` below 0, over the same reset seeds); the family of the lowest mean, and each
+    family's bootstrap odds of the lowest mean (:func:`lowest_mean_odds`); whether a family is
+    significantly below MAD. Records each in ``row`` and counts it in ``families``."""
     have = {a: r for a, r in cell.items() if r is not None}
     if not have:
         return
     n = max(len(r["returns"]) for r in have.values())
     have = {a: r for a, r in have.items() if len(r["returns"]) == n}  # paired only over the same episodes
     low = min(have, key=lambda a: have[a]["mean"])
+    odds = lowest_mean_odds({a: r["returns"] for a, r in have.items()})
     for a, r in have.items():
         beaten = any(paired_difference_ci(o["returns"], r["returns"])[2] < 0 for b, o in have.items() if b != a)
         families[a]["cells"] += 1
         families[a]["best_or_tied"] += not beaten
         families[a]["lowest_mean"] += a == low
+        families[a]["lowest_odds"] += odds[a]
         row[f"{a} best or tied"] = not beaten
+        row[f"{a} lowest odds"] = odds[a]
         if a != "MAD" and "MAD" in have:
             d, lo, hi = paired_difference_ci(r["returns"], have["MAD"]["returns"])
             families[a]["below_mad"] += hi < 0
