@@ -513,13 +513,15 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise CmbaError(f"--critic-steps must be >= 1, got {args.critic_steps}")
     if args.bound_states < 1:
         raise CmbaError(f"--bound-states must be >= 1, got {args.bound_states}")
+    if args.batch_rows is not None and args.batch_rows < 1:
+        raise CmbaError(f"--batch-rows must be >= 1, got {args.batch_rows}")
     path = robustness_report(get_task(args.task), agents=args.agents, dynamics=args.dynamics, eps=eps,
                              episodes=args.episodes, max_steps=args.max_steps, preset=args.solver_options,
                              out=args.out, store_path=args.db, workers=args.workers, train_steps=args.train_steps,
                              collect_steps=args.collect_steps, epochs=args.epochs, target=args.target,
                              critic=args.critic, critic_steps=args.critic_steps, baseline=args.baseline,
-                             bound_states=args.bound_states, progress=not args.no_progress,
-                             device=args.device)  # fmt: skip
+                             bound_states=args.bound_states, batch_rows=args.batch_rows,
+                             progress=not args.no_progress, device=args.device)  # fmt: skip
     print(f"report: {path}")
     return 0
 
@@ -645,12 +647,14 @@ def _add_config_flags(parser: argparse.ArgumentParser, config: type, defaults: o
         else:
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         flag = "--" + f.name.replace("_", "-")
+        text = f.metadata.get("help")  # a field's own help text, where its dataclass gives one
+        text = None if text is None else f"{text} (default {default!r})".replace("%", "%%")
         if isinstance(default, bool):
-            group.add_argument(flag, type=_boolean, default=default, metavar="{true,false}")
+            group.add_argument(flag, type=_boolean, default=default, metavar="{true,false}", help=text)
         elif isinstance(default, tuple):
-            group.add_argument(flag, type=int, nargs="+", default=list(default))
+            group.add_argument(flag, type=int, nargs="+", default=list(default), help=text)
         else:
-            group.add_argument(flag, type=type(default), default=default)
+            group.add_argument(flag, type=type(default), default=default, help=text)
 
 
 def _boolean(text: str) -> bool:
@@ -871,6 +875,8 @@ def _add_report(sub, device: argparse.ArgumentParser) -> None:
     rr.add_argument("--out", type=Path, default=Path("out/report"))
     rr.add_argument("--db", type=Path, default=None, help="results store (default OUT/store.sqlite)")
     rr.add_argument("--workers", type=int, default=2)
+    rr.add_argument("--batch-rows", type=int, default=None,
+                    help="episode rows per job (default 1024; 64 with 64 episodes stores each cell as it ends)")
     rr.add_argument("--train-steps", type=int, default=0,
                     help="train a team here (MATD3) for this many steps when --agents zoo has none for the task")
     rr.add_argument("--collect-steps", type=int, default=50_000, help="transitions for a dynamics model fitted here")

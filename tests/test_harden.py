@@ -174,6 +174,19 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, flags, message):
     assert not out.exists()  # caught before any work
 
 
+def test_every_hardening_flag_has_its_help_text_and_default(capsys, monkeypatch):
+    import dataclasses
+
+    monkeypatch.setenv("COLUMNS", "1000")  # argparse would break lines at hyphens
+    with pytest.raises(SystemExit):
+        main(["harden", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for f in dataclasses.fields(HardenConfig):
+        flag = "--" + f.name.replace("_", "-")
+        words = " ".join(f.metadata["help"].split())
+        assert f"{flag} {f.name.upper()} {words} (default {f.default!r})" in text, flag
+
+
 def test_certified_deviation_bound_holds_against_an_attack():
     """The certified bound on ``max ||pi_i(o_i + dx) - pi_i(o_i)||_inf`` (linear and interval relaxations)
     is at least what MAD's default search reaches on 24 real Walker2d-2x3 states at linf eps 0.1, for

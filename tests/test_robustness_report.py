@@ -128,7 +128,8 @@ def test_report_against_a_baseline_compares_the_two_teams(tmp_path):
 
 @pytest.mark.parametrize("bad,match", [(["--baseline", "zoo"], "is the team itself"),
                                        (["--baseline", "no/such/team"], "no/such/team"),
-                                       (["--bound-states", "0"], "--bound-states must be >= 1")])  # fmt: skip
+                                       (["--bound-states", "0"], "--bound-states must be >= 1"),
+                                       (["--batch-rows", "0"], "--batch-rows must be >= 1")])  # fmt: skip
 def test_report_bad_baseline(capsys, tmp_path, bad, match):
     rc = main(["report", "--task", "HalfCheetah-2x3", "--out", str(tmp_path), "--no-progress", *bad])
     err = capsys.readouterr().err.strip().splitlines()

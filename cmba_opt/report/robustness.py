@@ -453,10 +453,11 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
                       store_path: Path | None = None, workers: int = 2, train_steps: int = 0,
                       collect_steps: int = 50_000, epochs: int = 5, target: str | None = None,
                       critic: str = "zoo", critic_steps: int = 30_000, critic_episodes: int = 16,
-                      baseline: str | None = None, bound_states: int = 100, progress: bool = True,
-                      device: str = "cpu") -> Path:  # fmt: skip
+                      baseline: str | None = None, bound_states: int = 100, batch_rows: int | None = None,
+                      progress: bool = True, device: str = "cpu") -> Path:  # fmt: skip
     """Run the report's cells (resumable) and write ``out/report.md``; returns its path. With
-    ``baseline`` the baseline team's cells too, and the comparison (module docstring, 6.)."""
+    ``baseline`` the baseline team's cells too, and the comparison (module docstring, 6.);
+    ``batch_rows``: episode rows per job of the sweep (:func:`~cmba_opt.experiments.sweep.plan_jobs`)."""
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -503,7 +504,7 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     counts: dict[str, int] = {}
     try:
         for spec in specs:
-            for k, v in run_sweep(spec, store, workers=workers, progress=progress).items():
+            for k, v in run_sweep(spec, store, workers=workers, progress=progress, batch_rows=batch_rows).items():
                 counts[k] = counts.get(k, 0) + v
         recs = [_records(store, spec) for spec in specs]
     finally:

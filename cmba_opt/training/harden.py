@@ -71,7 +71,7 @@ widths). Give the trainer's settings for a run from scratch (``--actor-lr``, ``-
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -100,26 +100,40 @@ INNER_OBJECTIVES = ("deviation", "value")
 STARTS = ("team", "scratch")
 
 
+def _flag(default: Any, text: str) -> Any:
+    """A field of :class:`HardenConfig` with its ``--help`` text."""
+    return field(default=default, metadata={"help": text})
+
+
 @dataclass
 class HardenConfig:
     """What hardening does (module docstring). Every field is a ``--<field>`` flag of ``cmba harden``."""
 
-    method: str = "sa"
-    eps: float = 0.1
-    norm: str = "inf"
-    kappa: float = 1.0  # sa, sa-adversarial: the regulariser's weight
-    agent_kappa: str = ""  # sa, sa-adversarial: one weight per agent, comma-separated (e.g. "1.5,3"), instead of kappa on every agent
-    alpha: float = 2.5  # the value term's weight against the anchor to the starting team (TD3+BC's alpha; 0: none)
-    kappa_ramp: int = 10_000  # sa, sa-adversarial: updates over which kappa_t ramps from 0 to kappa (after the warm-up)
-    attack_ratio: float = 0.5  # adversarial, sa-adversarial: the share of attacked rollout steps and of the perturbed value
-    inner: str = "sa-inner"  # the pgd preset of the inner max (MAD's objective)
-    inner_objective: str = "deviation"  # adversarial: deviation (MAD on every agent) | value (the critic's min per victim)
-    critic: str = "zoo"  # the critics' start: zoo | PATH (a critic fitted for this team, `cmba fit-critic`) | fresh
-    critic_warmup: int = 5_000  # critic-only updates before the actors move
-    clean_floor: float = 0.95  # the best team keeps at least this share of the starting team's clean return
-    eval_attack: str = "mad"  # the pgd preset of the evaluation's MAD attack
-    eval_victims: str = "all"  # all: MAD on every agent at once; each: on each single agent, the worst one scores
-    start: str = "team"  # team: fine-tune the team's actors; scratch: fresh actors (SA-DDPG's setting), the team the reference
+    method: str = _flag("sa", "the hardening method: sa (the SA regulariser), adversarial (ATLA-style attacked "
+                              "rollouts), sa-adversarial (both)")
+    eps: float = _flag(0.1, "the perturbation budget trained against")
+    norm: str = _flag("inf", "the budget's norm (inf, 2, 1)")
+    kappa: float = _flag(1.0, "sa, sa-adversarial: the regulariser's weight")
+    agent_kappa: str = _flag("", "sa, sa-adversarial: one weight per agent, comma-separated (e.g. \"1.5,3\"), instead "
+                                 "of kappa on every agent")
+    alpha: float = _flag(2.5, "the value term's weight against the anchor to the starting team (TD3+BC's alpha; 0: "
+                              "none)")
+    kappa_ramp: int = _flag(10_000, "sa, sa-adversarial: updates over which kappa_t ramps from 0 to kappa (after the "
+                                    "warm-up)")
+    attack_ratio: float = _flag(0.5, "adversarial, sa-adversarial: the share of attacked rollout steps and of the "
+                                     "perturbed value")
+    inner: str = _flag("sa-inner", "the pgd preset of the inner max (MAD's objective)")
+    inner_objective: str = _flag("deviation", "adversarial: deviation (MAD on every agent) | value (the critic's min "
+                                              "per victim)")
+    critic: str = _flag("zoo", "the critics' start: zoo | PATH (a critic fitted for this team, `cmba fit-critic`) | "
+                               "fresh")
+    critic_warmup: int = _flag(5_000, "critic-only updates before the actors move")
+    clean_floor: float = _flag(0.95, "the best team keeps at least this share of the starting team's clean return")
+    eval_attack: str = _flag("mad", "the pgd preset of the evaluation's MAD attack")
+    eval_victims: str = _flag("all", "all: MAD on every agent at once; each: on each single agent, the worst one "
+                                     "scores")
+    start: str = _flag("team", "team: fine-tune the team's actors; scratch: fresh actors (SA-DDPG's setting), the team "
+                               "the reference")
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
