@@ -521,7 +521,7 @@ def cmd_report(args: argparse.Namespace) -> int:
                              collect_steps=args.collect_steps, epochs=args.epochs, target=args.target,
                              critic=args.critic, critic_steps=args.critic_steps, baseline=args.baseline,
                              bound_states=args.bound_states, batch_rows=args.batch_rows,
-                             progress=not args.no_progress, device=args.device)  # fmt: skip
+                             run=not args.report_only, progress=not args.no_progress, device=args.device)  # fmt: skip
     print(f"report: {path}")
     return 0
 
@@ -891,6 +891,8 @@ def _add_report(sub, device: argparse.ArgumentParser) -> None:
                          "deviation bounds), as for a team from `cmba harden`")  # fmt: skip
     rr.add_argument("--bound-states", type=int, default=100,
                     help="with --baseline: clean states of the baseline team the deviation bounds are taken over")
+    rr.add_argument("--report-only", action="store_true",
+                    help="run no cell (and fit nothing): write the report from the cells the store (--db) has")
     rr.add_argument("--no-progress", action="store_true")
     rr.set_defaults(func=cmd_report)
 

@@ -45,6 +45,13 @@ def test_report_covers_every_cell_and_resumes_without_recomputing(tmp_path):
     text2 = robustness_report(task, **kw).read_text()
     assert "this call computed 0 cells and took 29 from the store" in text2
     assert ResultStore(tmp_path / "store.sqlite").count() == n
+    # --report-only on a larger grid: nothing runs, the stored cells are reported as they were, the rest named
+    only = robustness_report(task, **{**kw, "eps": [0.05, 0.1, 0.2]}, run=False).read_text()
+    assert "this call computed 0 cells and took 29 from the store" in only
+    assert "**14 cells are not in the store yet**" in only  # 2 victims x 6 families + greedy + Lin et al. at 0.2
+    assert ResultStore(tmp_path / "store.sqlite").count() == n
+    for v in (0, 1):
+        assert _table_rows(only, v, 0.1)[0] == _table_rows(text, v, 0.1)[0]
 
 
 def test_report_takes_a_torchscript_team(tmp_path):
@@ -81,7 +88,8 @@ def test_report_fits_a_dynamics_model_where_the_zoo_has_none(tmp_path):
 @pytest.mark.parametrize("bad,match", [(["--eps", "a,b"], "not a comma-separated list"),
                                        (["--episodes", "0"], "--episodes >= 1"),
                                        (["--critic-steps", "0"], "--critic-steps must be >= 1"),
-                                       (["--critic", "no/such/critic"], "no/such/critic.safetensors does not exist")])  # fmt: skip
+                                       (["--critic", "no/such/critic"], "no/such/critic.safetensors does not exist"),
+                                       (["--report-only"], "store.sqlite does not exist: give --db")])  # fmt: skip
 def test_report_bad_input(capsys, tmp_path, bad, match):
     rc = main(["report", "--task", "HalfCheetah-2x3", "--out", str(tmp_path), *bad])
     err = capsys.readouterr().err.strip().splitlines()

@@ -62,9 +62,14 @@ def _in_zoo(task: TaskSpec, stem: str) -> bool:
     return (ZOO_DIR / task.name / f"{stem}.safetensors").exists()
 
 
+def _nothing_to_fit(what: str) -> CmbaError:
+    return CmbaError(f"--report-only runs nothing, and {what}: run the report once without --report-only")
+
+
 def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progress: bool,
-                 device: str = "cpu") -> tuple[str, str]:  # fmt: skip
-    """``(agents spec for the cells, how the team was obtained)``."""
+                 device: str = "cpu", run: bool = True) -> tuple[str, str]:  # fmt: skip
+    """``(agents spec for the cells, how the team was obtained)``; ``run=False``: a team it would
+    train is an error instead."""
     from cmba_opt.agents import load_agents
 
     if spec != "zoo":
@@ -79,6 +84,8 @@ def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progres
                        f"{team.meta.get('clean_return', float('nan')):.0f} when shipped)")  # fmt: skip
     trained = out / "agents"
     if not weights_path(trained).exists():
+        if not run:
+            raise _nothing_to_fit(f"the zoo has no team for {task.name} and {trained} does not exist")
         if train_steps <= 0:
             raise CmbaError(f"the zoo has no team for {task.name}: pass --agents PATH | DIR | package.module:function, "
                             "or --train-steps N to train one here (MATD3)")  # fmt: skip
@@ -94,14 +101,17 @@ def prepare_team(task: TaskSpec, spec: str, out: Path, train_steps: int, progres
 
 
 def prepare_dynamics(task: TaskSpec, agents: str, spec: str, out: Path, collect_steps: int, epochs: int,
-                     progress: bool, device: str = "cpu") -> tuple[str, str]:  # fmt: skip
-    """``(dynamics spec for the cells, how the model was obtained)``."""
+                     progress: bool, device: str = "cpu", run: bool = True) -> tuple[str, str]:  # fmt: skip
+    """``(dynamics spec for the cells, how the model was obtained)``; ``run=False``: a model it would
+    fit is an error instead."""
     if spec != "zoo":
         return spec, f"the user's model `{spec}`"
     if _in_zoo(task, "dynamics"):
         return "zoo", "the zoo model (Algorithm 2, 3 x 1000)"
     model = out / "dynamics"
     if not weights_path(model).exists():
+        if not run:
+            raise _nothing_to_fit(f"the zoo has no dynamics model for {task.name} and {model} does not exist")
         from cmba_opt.dynamics.data import collect, load_transitions
         from cmba_opt.dynamics.fit import FitConfig, fit
 
@@ -116,17 +126,20 @@ def prepare_dynamics(task: TaskSpec, agents: str, spec: str, out: Path, collect_
 
 
 def prepare_critic(task: TaskSpec, agents: str, spec: str, out: Path, steps: int, episodes: int,
-                   progress: bool) -> tuple[str, str]:  # fmt: skip
+                   progress: bool, run: bool = True) -> tuple[str, str]:  # fmt: skip
     """``(critic spec for the cells, how it was obtained)``: the user's, the zoo's for the zoo team,
     else one fitted here for this team (:func:`~cmba_opt.training.critic.fit_critic`, ``steps`` FQE
     steps on ``episodes`` whole episodes per noise level, checked on ``min(episodes, 4)`` held-out
-    clean ones, into ``OUT/critic``, reused on the next call)."""
+    clean ones, into ``OUT/critic``, reused on the next call); ``run=False``: a critic it would fit
+    is an error instead."""
     if spec != "zoo":
         return spec, f"the user's critic `{spec}`"
     if agents == "zoo" and _in_zoo(task, "critic"):
         return "zoo", "the zoo critic (fitted Q evaluation of the zoo team, `cmba fit-critic`)"
     path = out / "critic"
     if not weights_path(path).exists():
+        if not run:
+            raise _nothing_to_fit(f"this team has no critic yet ({path} does not exist; or give --critic PATH)")
         from cmba_opt.training.critic import fit_critic
 
         print(f"no critic of this team for {task.name}: fitting one here ({steps} FQE steps) into {path}")
@@ -454,10 +467,12 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
                       collect_steps: int = 50_000, epochs: int = 5, target: str | None = None,
                       critic: str = "zoo", critic_steps: int = 30_000, critic_episodes: int = 16,
                       baseline: str | None = None, bound_states: int = 100, batch_rows: int | None = None,
-                      progress: bool = True, device: str = "cpu") -> Path:  # fmt: skip
+                      run: bool = True, progress: bool = True, device: str = "cpu") -> Path:  # fmt: skip
     """Run the report's cells (resumable) and write ``out/report.md``; returns its path. With
     ``baseline`` the baseline team's cells too, and the comparison (module docstring, 6.);
-    ``batch_rows``: episode rows per job of the sweep (:func:`~cmba_opt.experiments.sweep.plan_jobs`)."""
+    ``batch_rows``: episode rows per job of the sweep (:func:`~cmba_opt.experiments.sweep.plan_jobs`);
+    ``run=False``: no cell runs (nor a team, model or critic is fitted), the report is written from the
+    cells the store has."""
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -466,7 +481,7 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     if critic != "zoo" and not Path(critic).with_suffix(".safetensors").exists():  # before any team or model is made
         raise CmbaError(f"--critic {critic!r}: {weights_path(critic)} does not exist (give zoo, or "
                         "the --out PATH of `cmba fit-critic`)")  # fmt: skip
-    agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress, device)
+    agents_spec, how_agents = prepare_team(task, agents, out, train_steps, progress, device, run)
     how = {"agents": how_agents}
     seat = adversary_seat(task.name)
     if seat is not None:
@@ -476,16 +491,18 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     if baseline is not None:  # the baseline team loads before anything runs
         base_out = out / "baseline"
         base_out.mkdir(exist_ok=True)
-        base_spec, how["baseline"] = prepare_team(task, baseline, base_out, 0, progress, device)
+        base_spec, how["baseline"] = prepare_team(task, baseline, base_out, 0, progress, device, run)
         if base_spec == agents_spec:
             raise CmbaError(f"--baseline {baseline!r} is the team itself: give the team it is compared with (e.g. zoo)")
-    dyn_spec, how["dynamics"] = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress, device)
-    critic_spec, how["critic"] = prepare_critic(task, agents_spec, critic, out, critic_steps, critic_episodes, progress)
+    dyn_spec, how["dynamics"] = prepare_dynamics(task, agents_spec, dynamics, out, collect_steps, epochs, progress, device,
+                                                 run)  # fmt: skip
+    critic_spec, how["critic"] = prepare_critic(task, agents_spec, critic, out, critic_steps, critic_episodes, progress,
+                                                run)  # fmt: skip
     how["strongest"] = strongest_text(task, critic_spec)
     steps = int(max_steps or task.max_episode_steps)
     specs = [report_spec(task, agents_spec, dyn_spec, eps, episodes, steps, preset, target, critic_spec)]
     if baseline is not None:
-        base_critic, _ = prepare_critic(task, base_spec, "zoo", base_out, critic_steps, critic_episodes, progress)
+        base_critic, _ = prepare_critic(task, base_spec, "zoo", base_out, critic_steps, critic_episodes, progress, run)
         from cmba_opt.agents.zoo import ZOO_DIR
         from cmba_opt.attacks.lookahead import StrongestAttack
 
@@ -500,15 +517,19 @@ def robustness_report(task: TaskSpec, *, agents: str = "zoo", dynamics: str = "z
     for spec in specs:
         spec["sweep"]["device"] = device  # kept out of the cells' configs when cpu
     store_path = Path(store_path or out / "store.sqlite")
+    if not run and not store_path.exists():
+        raise CmbaError(f"--report-only reports the cells of a store, and {store_path} does not exist: give --db")
     store = ResultStore(store_path)
-    counts: dict[str, int] = {}
+    counts: dict[str, int] = {"run": 0, "skipped": 0, "failed": 0}
     try:
-        for spec in specs:
+        for spec in specs if run else ():
             for k, v in run_sweep(spec, store, workers=workers, progress=progress, batch_rows=batch_rows).items():
                 counts[k] = counts.get(k, 0) + v
         recs = [_records(store, spec) for spec in specs]
     finally:
         store.close()
+    if not run:
+        counts["skipped"] = sum(len(r) for r in recs)
     against = None
     if baseline is not None:
         against = _against_baseline(task, agents_spec, base_spec, recs[0], recs[1], eps, bound_states)
