@@ -246,3 +246,41 @@ def test_the_combined_method_is_the_adversarial_loss_plus_the_regulariser_on_one
     assert abs(outs["sa-adversarial"]["attacked_q"] - outs["adversarial"]["attacked_q"]) <= 1e-4
     assert abs(losses["sa-adversarial"] - (losses["adversarial"] + 2.0 * reg)) <= 1e-4 * (1 + abs(losses["adversarial"]))
     assert "sa-adversarial" in ATTACKED and "sa" not in ATTACKED
+
+
+def test_the_shipped_hardened_teams_load_by_name_with_their_recipe_and_a_tighter_certificate(capsys):
+    """Every team ``cmba harden --ship`` put in the zoo loads as ``--agents zoo:hardened``, is not the zoo
+    team, records its recipe (method, eps, start, steps) in its sidecar, and its certified bound on
+    ``max ||pi_i(o_i + dx) - pi_i(o_i)||_inf`` at the recipe's eps, mean over 24 clean states of the zoo
+    team, is below the zoo team's on every agent (the claim of ``docs/hardening.md``); a task the zoo has
+    no hardened team for gets one line naming the tasks that have one, and exit 2."""
+    import json
+
+    from cmba_opt.agents.zoo import ZOO_DIR
+    from cmba_opt.certify.deviation import deviation_bound
+
+    shipped = sorted(p.parent.name for p in ZOO_DIR.glob("*/agents-hardened.safetensors"))
+    assert shipped, "no hardened team in the zoo"
+    for name in shipped:
+        task = get_task(name)
+        zoo, hard = load_agents("zoo", task), load_agents("zoo:hardened", task)
+        meta = json.loads((ZOO_DIR / name / "agents-hardened.json").read_text())
+        recipe = meta["hardening"]
+        assert {"method", "eps", "start", "kappa", "attack_ratio"} <= set(recipe) and meta["steps"] > 0
+        obs, st = sample_states(task, zoo, 24, seed=0, episodes=1)
+        o = torch.as_tensor(obs, dtype=torch.float32)
+        with torch.no_grad():
+            assert (hard(o) - zoo(o)).abs().max() > 1e-3, f"{name}: zoo:hardened acts as the zoo team"
+        for i in range(task.n_agents):
+            bounds = [
+                deviation_bound(FixedVictimProblem.build(task, team, None, obs, st, eps=recipe["eps"], victims=(i,),
+                                                         objective=ActionDeviation((i,))), i).mean()
+                for team in (zoo, hard)
+            ]  # fmt: skip
+            assert bounds[1] < bounds[0], f"{name} agent {i}: certified bound {bounds[1]:.3f} >= zoo's {bounds[0]:.3f}"
+    missing = next((t for t in ("Ant-4x2", "HalfCheetah-6x1", "Walker2d-2x3", "HalfCheetah-2x3") if t not in shipped), None)
+    if missing is None:
+        return
+    assert main(["evaluate", "--task", missing, "--agents", "zoo:hardened", "--attack", "none", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'zoo:hardened' is shipped for: " + ", ".join(shipped) in err[0], err
