@@ -162,6 +162,9 @@ def test_the_fitted_critic_starts_the_twin_critics_exactly():
     (["--agents", "HC"], "was made for task='HalfCheetah-2x3'"),
     (["--start", "zero"], "start must be one of team, scratch"),
     (["--start", "scratch"], "give --critic fresh"),
+    (["--method", "adversarial", "--rollout-attack", "mad,pgd"], "rollout_attack 'mad,pgd': give one or more of mad, cmba"),
+    (["--rollout-attack", "cmba"], "perturbs the attacked rollouts of the adversarial methods"),
+    (["--method", "adversarial", "--rollout-attack", "cmba", "--rollout-options", "fast"], "rollout_options 'fast' is not"),
 ])  # fmt: skip
 def test_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, flags, message):
     if "HC" in flags:  # a team of another task
@@ -284,3 +287,44 @@ def test_the_shipped_hardened_teams_load_by_name_with_their_recipe_and_a_tighter
     assert main(["evaluate", "--task", missing, "--agents", "zoo:hardened", "--attack", "none", "--episodes", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'zoo:hardened' is shipped for: " + ", ".join(shipped) in err[0], err
+
+
+def test_a_cmba_rollout_step_is_a_feasible_single_victim_perturbation_through_the_current_actors():
+    """``--rollout-attack cmba``: an attacked rollout step perturbs one agent's observation inside its
+    linf ball of radius eps (the other agents' observations untouched), through the learner's actors as
+    they are now; the same generator state gives the same step; with ``mad,cmba`` both kinds of step
+    occur (MAD moves every agent's action, cMBA one agent's)."""
+    import numpy as np
+
+    task = get_task("Walker2d-2x3")
+    team = load_agents("zoo", task)
+    hcfg = HardenConfig(method="sa-adversarial", attack_ratio=1.0, rollout_attack="mad,cmba",
+                        rollout_options="default-16x20", critic="fresh")  # fmt: skip
+    role = HardenRole(task, hcfg, team, "zoo")
+    learner = role.make_learner(TrainConfig(hidden=tuple(team.actors[0].hidden), critic_hidden=(64, 64)))
+    _, st = sample_states(task, team, 3, seed=0, episodes=1)
+    state = st[1].astype(np.float32)
+    o = torch.from_numpy(state)[None].index_select(1, learner.obs_cols)
+    starts = np.cumsum([0] + [len(i) for i in task.obs_index])
+    hit, first = set(), None
+    for k in range(6):
+        dx = role.rollout_dx(learner, o, state, np.random.default_rng(k))
+        assert dx.shape == (1, o.shape[1]) and np.abs(dx).max() <= 0.1 + 1e-9
+        moved = [i for i in range(task.n_agents) if np.abs(dx[0, starts[i] : starts[i + 1]]).max() > 0]
+        assert len(moved) == 1, moved
+        hit.add(moved[0])
+        assert np.array_equal(dx, role.rollout_dx(learner, o, state, np.random.default_rng(k)))
+        first = dx if first is None else first
+    assert hit == set(range(task.n_agents))
+    with torch.no_grad():
+        clean = learner.view(o)[0].numpy()
+    kinds = set()
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        a = role.act(learner, state, rng)
+        kinds.add(sum(np.abs(a[sl] - clean[sl]).max() > 1e-6 for sl in task.act_slices))
+    assert kinds == {1, task.n_agents}, kinds
+    with torch.no_grad():  # move the actors: the answer is solved through them as they are now
+        for p in learner.actors.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    assert not np.array_equal(first, role.rollout_dx(learner, o, state, np.random.default_rng(0)))

@@ -36,6 +36,15 @@ file and time limit are its own), starting from the team's actors and a fresh cr
   worst-case value instead): its gradient at ``o + dx*_i`` pulls ``pi_i``'s perturbed action
   toward what the critic values, along the directions that cost the team value, where ``sa``
   shrinks the deviation in every direction alike. The rollouts are MAD's, as above.
+
+  ``rollout_attack`` says which attacks perturb the attacked rollout steps (ATLA trains against
+  the strongest adversary it has): ``mad`` (the default: MAD's answer on every agent at once, the
+  ``inner`` preset), ``cmba`` (the engine's cMBA, problem (1) with the paper's target and the zoo's
+  dynamics model, preset ``rollout_options``, on one agent drawn per step: the judgement's threat
+  model, single victims; each step solved afresh, without the previous step's warm start, so a
+  resumed run equals an uninterrupted one), or both, comma-separated, one drawn per attacked step.
+  It changes what the buffer holds (where the attacked team goes), not the actor loss: its ``dx*``
+  stays MAD's on the batch.
 - ``sa-adversarial``: both, in one run: the adversarial method's rollouts and mixed value, plus the
   ``sa`` regulariser on the same ``dx*`` (MAD's answer on the batch: one inner solve serves both terms),
 
@@ -55,8 +64,9 @@ critics learn first; a fresh critic's gradient would otherwise drag the actors a
 over the next ``kappa_ramp`` updates. Every ``eval_every`` steps the team is evaluated clean and
 under MAD at ``eps`` (``eval_attack``): on every agent at once (``eval_victims = "all"``, curve kind
 ``eval-mad``) or on each single agent (``"each"``, kinds ``eval-mad-<i>``, the threat model the
-judgement uses, every single victim); the best team is the one with the highest attacked return (of
-the worst victim, for ``"each"``) among those whose clean return is at least ``clean_floor`` times
+judgement uses, every single victim), and where ``rollout_attack`` holds ``cmba`` also under cMBA on
+each single victim (kinds ``eval-cmba-<i>``); the best team is the one with the highest attacked return (of
+the worst victim and attack) among those whose clean return is at least ``clean_floor`` times
 the starting team's (measured at step 0 on the same evaluation seeds).
 
 With ``start = "scratch"`` (SA-DDPG's own setting: the regulariser from the first update) the actors
@@ -97,6 +107,7 @@ METHODS = ("sa", "adversarial", "sa-adversarial")
 ATTACKED = ("adversarial", "sa-adversarial")  # the methods whose rollouts and value are attacked
 EVAL_VICTIMS = ("all", "each")
 INNER_OBJECTIVES = ("deviation", "value")
+ROLLOUT_ATTACKS = ("mad", "cmba")
 STARTS = ("team", "scratch")
 
 
@@ -134,6 +145,10 @@ class HardenConfig:
                                      "scores")
     start: str = _flag("team", "team: fine-tune the team's actors; scratch: fresh actors (SA-DDPG's setting), the team "
                                "the reference")
+    rollout_attack: str = _flag("mad", "adversarial, sa-adversarial: the attacks of the attacked rollout steps, "
+                                       "comma-separated, one drawn per step: mad (every agent, the inner preset) | cmba "
+                                       "(one agent drawn per step, the zoo's dynamics model)")
+    rollout_options: str = _flag("default", "the pgd preset of the cmba rollout attack")
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -171,7 +186,11 @@ class HardenConfig:
         if self.start == "scratch" and self.critic != "fresh":
             raise CmbaError(f"--start scratch trains fresh actors, and a critic fitted for the starting team "
                             f"(--critic {self.critic}) values another team's actions: give --critic fresh")  # fmt: skip
-        for key in ("inner", "eval_attack"):
+        rollout = self.rollout_attacks()
+        if rollout != ("mad",) and self.method not in ATTACKED:
+            raise CmbaError(f"rollout_attack {self.rollout_attack!r} perturbs the attacked rollouts of the adversarial "
+                            "methods: use --method adversarial or sa-adversarial")  # fmt: skip
+        for key in ("inner", "eval_attack", "rollout_options"):
             if getattr(self, key) not in PRESETS:
                 raise CmbaError(f"{key} {getattr(self, key)!r} is not a pgd preset: use one of {', '.join(PRESETS)}")
 
@@ -179,10 +198,19 @@ class HardenConfig:
         d = dataclasses.asdict(self)
         # runs saved before these fields resume
         for key, unset in (("eval_victims", "all"), ("agent_kappa", ""), ("inner_objective", "deviation"),
-                           ("start", "team")):
+                           ("start", "team"), ("rollout_attack", "mad"), ("rollout_options", "default")):
             if d[key] == unset:
                 del d[key]
         return d
+
+    def rollout_attacks(self) -> tuple[str, ...]:
+        """The families of ``rollout_attack``, each once, in the order given."""
+        names = tuple(dict.fromkeys(n.strip() for n in str(self.rollout_attack).split(",")))
+        bad = [n for n in names if n not in ROLLOUT_ATTACKS]
+        if bad or not names:
+            raise CmbaError(f"rollout_attack {self.rollout_attack!r}: give one or more of {', '.join(ROLLOUT_ATTACKS)}, "
+                            "comma-separated (e.g. mad,cmba)")  # fmt: skip
+        return names
 
     def agent_kappas(self, n_agents: int) -> list[float]:
         """The regulariser's weight per agent: ``agent_kappa``'s, or ``kappa`` on every agent."""
@@ -379,6 +407,12 @@ class HardenRole(TeamRole):
                                 "cells): hardening starts from a critic of (s, a) alone, e.g. --critic zoo")  # fmt: skip
             self.critic0 = c.q
         self._clean0: float | None = None
+        self._dynamics = None  # the zoo's dynamics model, for a cmba rollout attack
+        if "cmba" in hcfg.rollout_attacks():
+            from cmba_opt.dynamics import load_dynamics
+
+            self._dynamics = load_dynamics("zoo", task)  # a task without one is refused here, in one line
+        self._rollout: dict[int, Any] = {}  # cMBA on each single victim, built on the learner's actors
 
     def describe(self) -> dict[str, Any]:
         return {"hardening": self.hcfg.to_dict(), "source_team": self.source}
@@ -398,9 +432,31 @@ class HardenRole(TeamRole):
             return super().act(learner, state, rng)
         with torch.no_grad():
             o = torch.from_numpy(state)[None].to(learner.device).index_select(1, learner.obs_cols)
-        dx = learner.inner(o, int(rng.integers(2**31)))
+        families = self.hcfg.rollout_attacks()
+        family = families[int(rng.integers(len(families)))] if len(families) > 1 else families[0]
+        if family == "mad":
+            dx = learner.inner(o, int(rng.integers(2**31)))
+        else:
+            dx = torch.as_tensor(self.rollout_dx(learner, o, state, rng), dtype=o.dtype, device=o.device)
         with torch.no_grad():
             return learner.view(o + dx)[0].cpu().numpy()
+
+    def rollout_dx(self, learner: HardenLearner, obs: torch.Tensor, state: np.ndarray,
+                   rng: np.random.Generator) -> np.ndarray:  # fmt: skip
+        """cMBA's perturbation ``(1, D)`` of the joint observation ``obs`` at the true ``state``, on one agent
+        drawn from ``rng``, through the learner's current actors (no warm start: every step afresh)."""
+        from cmba_opt.attacks import make_attack
+
+        victim = int(rng.integers(self.task.n_agents))
+        if victim not in self._rollout or self._rollout[victim].team is not learner.view:
+            self._rollout[victim] = make_attack("cmba", self.task, eps=self.hcfg.eps, norm=self.hcfg.norm,
+                                                victims=(victim,), team=learner.view, dynamics=self._dynamics,
+                                                solver_options=self.hcfg.rollout_options)  # fmt: skip
+        attack = self._rollout[victim]
+        sub = np.random.default_rng(int(rng.integers(2**31)))
+        attack.reset(1, sub)
+        o = obs.detach().double().cpu().numpy()
+        return attack.perturb(o, np.asarray(state, dtype=np.float64)[None], sub).dx
 
     def evaluate(self, task, agents, episodes, seed):
         from cmba_opt.attacks import make_attack
@@ -413,12 +469,18 @@ class HardenRole(TeamRole):
         groups = [tuple(range(n))] if self.hcfg.eval_victims == "all" else [(i,) for i in range(n)]
         attacks = [make_attack("mad", task, eps=self.hcfg.eps, norm=self.hcfg.norm, team=agents, victims=v,
                                attack_options=self.hcfg.eval_attack) for v in groups]  # fmt: skip
-        res = evaluate_many(task, agents, attacks, episodes=episodes, seeds=seed)
         kinds = ["eval-mad"] if len(groups) == 1 else [f"eval-mad-{v[0]}" for v in groups]
+        if self._dynamics is not None:  # trained against cMBA too: scored against it, on each single victim
+            attacks += [make_attack("cmba", task, eps=self.hcfg.eps, norm=self.hcfg.norm, victims=(i,), team=agents,
+                                    dynamics=self._dynamics, solver_options=self.hcfg.rollout_options)
+                        for i in range(n)]  # fmt: skip
+            kinds += [f"eval-cmba-{i}" for i in range(n)]
+        res = evaluate_many(task, agents, attacks, episodes=episodes, seeds=seed)
         return [("eval", clean), *((k, np.asarray(r.returns, dtype=np.float64)) for k, r in zip(kinds, res))]
 
     def score(self, rows):
-        # the attacked return of the worst victim group (one group, every agent, unless eval_victims is "each")
+        # the attacked return of the worst victim group (one group, every agent, unless eval_victims is "each"),
+        # over the evaluation's attacks (MAD; and cMBA on each single victim where the rollouts are cMBA's too)
         clean, attacked = float(rows[0][1].mean()), min(float(r.mean()) for _, r in rows[1:])
         floor = float(self.hcfg.clean_floor) * (self._clean0 if self._clean0 is not None else clean)
         # a team under the floor ranks below every team over it, by its clean return
