@@ -135,3 +135,17 @@ def test_the_cli_flags_of_training_are_the_config_dataclass():
         plain = build_parser().parse_args([cmd, *base])
         assert _config_from_args(plain, TrainConfig) == TrainConfig()
         assert all(hasattr(plain, f.name) for f in dataclasses.fields(TrainConfig))
+
+
+def test_a_resumed_learner_takes_the_rates_of_the_runs_config():
+    """A rate changed in a run's ``config.json`` between resumes is the one the resumed run steps with
+    (Adam's saved state holds the old rate); the networks and Adam's moments are the checkpoint's."""
+    task = get_task("HalfCheetah-2x3")
+    old = Learner(task, TrainConfig(hidden=(16, 16), critic_hidden=(16, 16), actor_lr=1e-3, critic_lr=1e-3))
+    sd = old.state_dict()
+    new = Learner(task, TrainConfig(hidden=(16, 16), critic_hidden=(16, 16), actor_lr=3e-4, critic_lr=2e-4))
+    new.load_state_dict(sd)
+    assert [g["lr"] for g in new.actor_opt.param_groups] == [3e-4]
+    assert [g["lr"] for g in new.critic_opt.param_groups] == [2e-4]
+    for a, b in zip(old.actors.parameters(), new.actors.parameters()):
+        assert torch.equal(a, b)

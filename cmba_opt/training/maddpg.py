@@ -199,6 +199,10 @@ class Learner:
     def load_state_dict(self, sd: dict[str, Any]) -> None:
         for name in ("actors", "critic", "actors_t", "critic_t", "actor_opt", "critic_opt"):
             getattr(self, name).load_state_dict(sd[name])
+        # the run's config wins on resume (a rate changed by hand in config.json): Adam's saved state holds the old one
+        for opt, lr in ((self.actor_opt, self.cfg.actor_lr), (self.critic_opt, self.cfg.critic_lr)):
+            for group in opt.param_groups:
+                group["lr"] = float(lr)
         self.n_updates = int(sd["n_updates"])
 
     def team(self, meta: dict[str, Any] | None = None) -> Team:
