@@ -426,3 +426,45 @@ def test_the_experiments_name_the_preset_their_stored_ant_cells_ran():
     user = {"sweep": {"solver_options": "default"},
             "grid": [{"tasks": ["Ant-4x2"], "attacks": ["cmba"], "eps": [0.1], "norms": ["inf"]}]}
     assert [c["solver_defaults"] for c in cells(user)] == [DEFAULT_TARGET]
+
+
+_POOL_SCRIPT = """
+import multiprocessing as mp, os, signal, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from cmba_opt.experiments.sweep import init_worker
+if __name__ == "__main__":
+    pool = ProcessPoolExecutor(2, mp_context=mp.get_context("spawn"), initializer=init_worker)
+    pids = {pool.submit(os.getpid).result() for _ in range(8)}
+    [pool.submit(time.sleep, 300) for _ in range(2)]
+    print(" ".join(map(str, pids)), flush=True)
+    time.sleep(1)
+    os.kill(os.getpid(), signal.SIGKILL)  # the sweep's own process only: its workers are not signalled
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has exited
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_killed_sweep_leaves_no_worker_running(tmp_path):
+    """A sweep's process killed alone (``kill PID``, not its process group) takes its spawn workers with it."""
+    script = tmp_path / "pool.py"
+    script.write_text(_POOL_SCRIPT)
+    out = tmp_path / "pids.txt"
+    with open(out, "w") as fh:  # a file, not a pipe: a surviving worker would hold a pipe open
+        proc = subprocess.run([sys.executable, str(script)], stdout=fh, stderr=subprocess.STDOUT, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, out.read_text()[-2000:]
+    pids = [int(p) for p in out.read_text().split()]
+    assert len(pids) >= 1
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.2)
+    survivors = [p for p in pids if _alive(p)]
+    for p in survivors:
+        os.kill(p, signal.SIGKILL)
+    assert not survivors, f"workers {survivors} outlived the sweep"

@@ -368,10 +368,36 @@ def plan_jobs(todo: list[dict[str, Any]], workers: int, batch_rows: int) -> list
     return jobs
 
 
-def _init_worker() -> None:
+def init_worker() -> None:
+    """A sweep worker's setup: one torch thread, and (on Linux) a SIGTERM when the sweep's process
+    dies, however it dies, so a killed sweep leaves no worker computing cells nobody will store
+    (the store holds every finished cell already; a rerun resumes)."""
     import torch
 
     torch.set_num_threads(1)
+    die_with_parent()
+
+
+def die_with_parent() -> None:
+    """Ask the kernel to send this process SIGTERM when its parent exits (``prctl(PR_SET_PDEATHSIG)``;
+    Linux only, a no-op elsewhere). If the parent is already gone, exit now."""
+    import ctypes
+    import os
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # no libc prctl: keep the default (orphans run to the job's end)
+        return
+    import multiprocessing as mp
+
+    parent = mp.parent_process()
+    if parent is not None and os.getppid() != parent.pid:  # it died before the call: nobody reads our results
+        os._exit(1)
 
 
 def run_sweep(
@@ -415,7 +441,7 @@ def run_sweep(
         else:
             import multiprocessing as mp
 
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=init_worker) as pool:
                 futures = {pool.submit(runner, job): job for job in jobs}
                 for fut in as_completed(futures):
                     finished(futures[fut], fut.result)
