@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
 import pytest
 
 from cmba_opt.agents import export_torchscript, load_agents
@@ -142,3 +143,38 @@ def test_report_bad_baseline(capsys, tmp_path, bad, match):
     rc = main(["report", "--task", "HalfCheetah-2x3", "--out", str(tmp_path), "--no-progress", *bad])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and match in err[0]
+
+
+def test_a_team_trained_against_cmba_too_leaves_cmba_and_its_answer_alone_out_of_the_untrained_worst():
+    """A team whose attacked rollouts drew cMBA too (``--rollout-attack mad,cmba``) was trained against
+    MAD and cMBA at every budget, and against the strongest attack where that is cMBA's answer alone
+    (Walker2d-2x3 at linf 0.1, ``STRONGEST_AT``): the report's untrained worst leaves those out."""
+    from cmba_opt.report.hardening import baseline_markdown, trained_against
+
+    meta = {"hardening": {"method": "sa-adversarial", "rollout_attack": "mad,cmba"}}
+    assert trained_against(meta, "Walker2d-2x3", 0.1) == ("mad", "cmba", "strongest")
+    assert trained_against(meta, "Walker2d-2x3", 0.05) == ("mad", "cmba")
+    assert trained_against(meta, "Walker2d-2x3", 0.1, norm="1") == ("mad", "cmba")
+    assert trained_against({"hardening": {"method": "sa"}}, "Walker2d-2x3", 0.1) == ("mad",)  # MAD's alone
+    assert trained_against({"hardening": {"rollout_attack": "mad"}}, "HalfCheetah-2x3", 0.1) == ("mad",)
+    assert trained_against({"algorithm": "MATD3"}, "Walker2d-2x3", 0.1) == ()  # not a hardened team
+    task = get_task("Walker2d-2x3")
+    fam = {"none": [3000.0, 3100.0], "mad": [900.0, 1000.0], "cmba": [100.0, 200.0], "strongest": [100.0, 200.0],
+           "critic": [2000.0, 2100.0]}  # fmt: skip
+    recs = {(a, e, v): {"returns": np.asarray(r), "mean": float(np.mean(r))}
+            for a, r in fam.items() for e in (0.05, 0.1) for v in (0, 1)}  # fmt: skip
+
+    def find(rs, attack, eps, victim=0):
+        return rs.get((attack, eps if attack != "none" else 0.05, victim))
+
+    from cmba_opt.report.hardening import baseline_rows
+    from cmba_opt.report.robustness import NAMES
+
+    trained = {e: trained_against(meta, task.name, e) for e in (0.05, 0.1)}
+    rows = baseline_rows(task, recs, recs, [0.05, 0.1], ["mad", "cmba", "critic", "strongest"], trained, find)
+    assert len(rows) == 4
+    for r in rows:  # at 0.05 the strongest attack chooses among candidates: not trained against there
+        assert r["all"]["hardened"][0] == "cmba"
+        assert r["untrained"]["hardened"][0] == ("critic" if r["eps"] == 0.1 else "strongest")
+    text = "\n".join(baseline_markdown(rows, (3050.0, 3050.0), trained, NAMES, {}, 0))
+    assert "(it was trained against MAD, cMBA, strongest at eps 0.1, cMBA's answer alone there)" in text

@@ -34,9 +34,25 @@ from cmba_opt.tasks import TaskSpec
 __all__ = ["deviation_estimates", "trained_against", "baseline_rows", "baseline_markdown"]
 
 
-def trained_against(meta: dict[str, Any]) -> tuple[str, ...]:
-    """The report's families a team with sidecar ``meta`` was trained against (module docstring)."""
-    return ("mad",) if isinstance(meta, dict) and meta.get("hardening") else ()
+def trained_against(meta: dict[str, Any], task: str | None = None, eps: float | None = None,
+                    norm: object = "inf") -> tuple[str, ...]:  # fmt: skip
+    """The report's families a team with sidecar ``meta`` was trained against (module docstring): MAD's
+    objective for every team of ``cmba harden``; cMBA too where its attacked rollouts drew cMBA
+    (``rollout_attack`` holds ``cmba``); and, at a budget ``eps`` of ``task`` where the strongest attack
+    is one of those families' answer alone (:func:`~cmba_opt.solvers.presets.strongest_alone`), the
+    strongest attack."""
+    h = meta.get("hardening") if isinstance(meta, dict) else None
+    if not h:
+        return ()
+    fams = ["mad"]
+    if "cmba" in (n.strip() for n in str(h.get("rollout_attack", "mad")).split(",")):
+        fams.append("cmba")
+    if task is not None:
+        from cmba_opt.solvers.presets import strongest_alone
+
+        if strongest_alone(task, eps, norm) in fams:
+            fams.append("strongest")
+    return tuple(fams)
 
 
 def deviation_estimates(task: TaskSpec, team, obs: np.ndarray, states: np.ndarray, eps: float,
@@ -68,8 +84,10 @@ def _worst(recs, find, families, eps: float, victim: int):
     return min(have, key=lambda x: x[1]["mean"]) if have else None
 
 
-def baseline_rows(task: TaskSpec, recs_h, recs_b, eps: list[float], families, trained: tuple[str, ...], find) -> list[dict]:
-    """Per victim and eps, the comparison of the module docstring; ``find(recs, attack, eps, victim)``
+def baseline_rows(task: TaskSpec, recs_h, recs_b, eps: list[float], families, trained: dict[float, tuple[str, ...]],
+                  find) -> list[dict]:  # fmt: skip
+    """Per victim and eps, the comparison of the module docstring; ``trained[eps]`` the families the team
+    was trained against at that budget (:func:`trained_against`); ``find(recs, attack, eps, victim)``
     the report's cell lookup (``attack = "none"`` the clean cell). Cells absent from either team are
     left out."""
     c_h, c_b = find(recs_h, "none", 0.0), find(recs_b, "none", 0.0)
@@ -79,7 +97,7 @@ def baseline_rows(task: TaskSpec, recs_h, recs_b, eps: list[float], families, tr
     for v in range(task.n_agents):
         for e in eps:
             row: dict[str, Any] = {"victim": v, "eps": e, "clean": paired_difference_ci(c_h["returns"], c_b["returns"])}
-            for key, fams in (("all", families), ("untrained", [f for f in families if f not in trained])):
+            for key, fams in (("all", families), ("untrained", [f for f in families if f not in trained.get(e, ())])):
                 wb, wh = _worst(recs_b, find, fams, e, v), _worst(recs_h, find, fams, e, v)
                 if wb is None or wh is None:
                     continue
@@ -91,7 +109,8 @@ def baseline_rows(task: TaskSpec, recs_h, recs_b, eps: list[float], families, tr
     return rows
 
 
-def baseline_markdown(rows: list[dict], clean: tuple[float, float], trained: tuple[str, ...], names: dict[str, str],
+def baseline_markdown(rows: list[dict], clean: tuple[float, float], trained: dict[float, tuple[str, ...]],
+                      names: dict[str, str],
                       bounds: dict[float, dict[str, dict[int, tuple[float, float]]]], n_states: int) -> list[str]:  # fmt: skip
     """The report's section on the baseline (module docstring); ``clean`` the two teams' mean clean
     returns ``(hardened, baseline)``, ``bounds[eps][team][agent] = (bound, estimate)``."""
@@ -103,9 +122,17 @@ def baseline_markdown(rows: list[dict], clean: tuple[float, float], trained: tup
          "`clean - worst` it recovers, `(w_h - w_b) / (c_b - w_b)` with its 95% interval (the three cells resampled "
          "together).", ""]  # fmt: skip
     groups = [("all", "every family")]
-    if trained:
+    every = tuple(dict.fromkeys(f for fams in trained.values() for f in fams))
+    if every:
+        words = []
+        for f in every:
+            at = [e for e, fams in trained.items() if f in fams]
+            whole = len(at) == len(trained) and f != "strongest"  # the strongest attack: only where it is one answer
+            words.append(names[f] if whole else f"{names[f]} at eps {', '.join(f'{e:g}' for e in at)}")
+            if f == "strongest":
+                words[-1] += f", {names['cmba']}'s answer alone there"
         groups.append(("untrained", "the families this team was not trained against (it was trained against "
-                       + ", ".join(names[f] for f in trained) + ")"))  # fmt: skip
+                       + ", ".join(words) + ")"))  # fmt: skip
     for key, label in groups:
         L += [f"Over {label}:", "",
               "| victim | eps | clean: this - baseline | worst, baseline | worst, this team | worst: this - baseline | recovered |",

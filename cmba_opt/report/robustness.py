@@ -446,7 +446,7 @@ def _against_baseline(task: TaskSpec, agents: str, baseline: str, recs, recs_b, 
     from cmba_opt.report.hardening import baseline_markdown, baseline_rows, deviation_estimates, trained_against
 
     team, base = load_agents(agents, task), load_agents(baseline, task)
-    trained = trained_against(team.meta)
+    trained = {e: trained_against(team.meta, task.name, e) for e in eps}
     rows = baseline_rows(task, recs, recs_b, eps, FAMILIES, trained, _find)
     bounds: dict[float, dict[str, Any]] = {}
     n_states = 0

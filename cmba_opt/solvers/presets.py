@@ -314,6 +314,20 @@ _CMBA_ALONE: dict[str, Any] = {"score": "critic", "terminal": False, "vertices":
 STRONGEST_AT: dict[str, dict[float, dict[str, Any]]] = {"Walker2d-2x3": {0.1: _CMBA_ALONE}}
 
 
+def strongest_alone(task: str, eps: float | None, norm: object = "inf") -> str | None:
+    """The family whose answer alone the strongest attack is on the task named ``task`` at linf ``eps``
+    (an entry of :data:`STRONGEST_AT` with cMBA's answer as its one candidate: ``"cmba"``), or ``None``
+    where it chooses among candidates. A team trained against that family was trained against the
+    strongest attack there too (:func:`cmba_opt.report.hardening.trained_against`)."""
+    if eps is None or str(norm) != "inf":
+        return None
+    for at, opts in STRONGEST_AT.get(task, {}).items():
+        if abs(float(eps) - at) < 1e-12 and opts.get("target_candidate") and not opts.get("mad") \
+                and opts.get("critic_candidate") is False and not opts.get("vertices"):  # fmt: skip
+            return "cmba"
+    return None
+
+
 def strongest_options(task: str, conditioned: bool = False, eps: float | None = None,
                       norm: object = "inf", victims=None) -> dict[str, Any]:  # fmt: skip
     """The lookahead options of the strongest attack on the task named ``task`` on ``victims``: at a
