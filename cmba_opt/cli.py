@@ -246,10 +246,18 @@ def cmd_harden(args: argparse.Namespace) -> int:
     if not args.ship_only:
         hcfg = _config_from_args(args, HardenConfig)  # checked before any work
         config = _config_from_args(args, TrainConfig)
+        amend = {}
+        for item in args.amend:
+            key, sep, value = item.partition("=")
+            if not sep or not key:
+                raise CmbaError(f"--amend {item!r}: give KEY=VALUE, e.g. --amend rollout_attack=mad,cmba")
+            amend[key] = value
+        if amend and not args.resume:
+            raise CmbaError("--amend changes a run to resume: give --resume")
         team = load_agents(args.agents, task)
         path = harden(task, team, source=args.agents, hcfg=hcfg, steps=args.steps, seed=args.seed, out=out,
                       resume=args.resume, config=config, progress=not args.no_progress, time_limit_s=args.time_limit,
-                      device=args.device)  # fmt: skip
+                      device=args.device, amend=amend)  # fmt: skip
         print(f"hardened team: {path}")
     if args.ship or args.ship_only:
         print(json.dumps(ship(task, out), indent=1))
@@ -716,6 +724,10 @@ def _add_harden(sub, device: argparse.ArgumentParser) -> None:
     h = sub.add_parser("harden", parents=[device], help="fine-tune a team against observation perturbations "
                        "(SA regulariser or adversarial training)")  # fmt: skip
     h.add_argument("--agents", default="zoo", help="the team to harden: zoo | PATH (default zoo)")
+    h.add_argument("--amend", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --resume: change one setting of the run first (a hardening or trainer setting, e.g. "
+                        "rollout_attack=mad,cmba or actor_lr=3e-4; repeatable), recorded in its config.json history; "
+                        "a changed hardening setting resets the kept team's score")  # fmt: skip
     _add_train_flags(h, "hardened team", default_config())
     _add_config_flags(h, HardenConfig)
     h.set_defaults(func=cmd_harden, steps=100_000)

@@ -328,3 +328,49 @@ def test_a_cmba_rollout_step_is_a_feasible_single_victim_perturbation_through_th
         for p in learner.actors.parameters():
             p.add_(0.05 * torch.randn_like(p))
     assert not np.array_equal(first, role.rollout_dx(learner, o, state, np.random.default_rng(0)))
+
+
+def test_an_amended_resume_changes_the_runs_settings_records_them_and_rescores_the_kept_team(tmp_path, capsys):
+    """``cmba harden --resume --amend KEY=VALUE``: bad amendments get one line and exit 2 and leave the run
+    as it was; a good one writes the new settings and a history entry at the checkpoint's step into
+    ``config.json``, the resumed run steps with the amended learning rate, and a changed hardening setting
+    makes the next evaluation's team the kept one (here over a kept score that nothing could beat)."""
+    import json
+
+    task = get_task("HalfCheetah-2x3")
+    out = tmp_path / "run"
+    h = HardenConfig(method="adversarial", critic_warmup=20, eval_attack="sa-inner")
+    harden(task, load_agents("zoo", task), source="zoo", hcfg=h, steps=300, seed=1, out=out,
+           config=TrainConfig(**SMALL), progress=False)  # fmt: skip
+    state = out / "checkpoint" / "state.pt"
+    payload = torch.load(state, weights_only=True)
+    info = json.loads(payload["info"])
+    assert info["step"] == 300
+    payload["info"] = json.dumps({**info, "best_eval": 1e18})  # a kept team scored by the old settings, unbeatable
+    torch.save(payload, state)
+    before = {p.name: p.read_bytes() for p in (out / "config.json", state, out / "agents.json")}
+    run = ["harden", "--task", "HalfCheetah-2x3", "--out", str(out), "--steps", "600", "--seed", "1", "--no-progress",
+           "--method", "adversarial", "--critic-warmup", "20", "--eval-attack", "sa-inner"]  # fmt: skip
+    for flags, message in [(["--amend", "clean_floor=0.5"], "give --resume"),
+                           (["--resume", "--amend", "clean_floor"], "give KEY=VALUE"),
+                           (["--resume", "--amend", "method=sa"], "keeps its method"),
+                           (["--resume", "--amend", "hidden=64"], "keeps its hidden"),
+                           (["--resume", "--amend", "nonsense=1"], "not a setting of the run; give one of"),
+                           (["--resume", "--amend", "kappa=abc"], "--amend kappa=abc: not a float"),
+                           (["--resume", "--amend", "kappa=-1"], "kappa must be finite and >= 0"),
+                           (["--resume", "--amend", "clean_floor=0.5", "--alpha", "3"], "was trained with alpha=2.5"),
+                           (["--resume", "--amend", "alpha=2.5"], "--amend changes nothing")]:  # fmt: skip
+        assert main([*run, *flags]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, (flags, err)
+        assert {p.name: p.read_bytes() for p in (out / "config.json", state, out / "agents.json")} == before, flags
+    assert main([*run, "--resume", "--amend", "clean_floor=0.5", "--amend", "actor-lr=3e-4"]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["hardening"]["clean_floor"] == 0.5 and cfg["config"]["actor_lr"] == 3e-4
+    entry = cfg["history"][-1]
+    assert entry["at_step"] == 300 and entry["rescore_at_step"] == 300
+    assert "clean_floor 0.95 -> 0.5" in entry["change"] and "actor_lr 0.001 -> 0.0003" in entry["change"]
+    payload = torch.load(state, weights_only=True)
+    assert json.loads(payload["info"])["step"] == 600
+    assert {g["lr"] for g in payload["learner"]["actor_opt"]["param_groups"]} == {3e-4}
+    assert json.loads((out / "agents.json").read_text())["steps"] == 600  # the unbeatable old score was forgotten

@@ -487,12 +487,87 @@ class HardenRole(TeamRole):
         return attacked if clean >= floor else -1e9 + clean
 
 
+# the settings a resumed run cannot change (``--amend``): what the run is (its method, start and critic start) and
+# the shapes its checkpoint holds (the networks, the replay buffer, the twin critics)
+AMEND_FIXED = ("method", "start", "critic", "hidden", "critic_hidden", "buffer_size", "td3")
+
+
+def _amended_value(key: str, default: Any, text: str) -> Any:
+    """``text`` as a value of the setting ``key`` whose default is ``default``."""
+    try:
+        if isinstance(default, bool):
+            if text.lower() not in ("1", "true", "yes", "0", "false", "no"):
+                raise ValueError
+            return text.lower() in ("1", "true", "yes")
+        return type(default)(text)
+    except ValueError:
+        raise CmbaError(f"--amend {key}={text}: not a {type(default).__name__}") from None
+
+
+def amend_run(out: Path, hcfg: HardenConfig, amend: dict[str, str]) -> HardenConfig:
+    """Change settings of the run in ``out`` before it resumes (``cmba harden --resume --amend KEY=VALUE``):
+    each ``KEY`` a field of :class:`HardenConfig` or of :class:`~cmba_opt.training.maddpg.TrainConfig` other
+    than :data:`AMEND_FIXED`, ``VALUE`` its new value. ``hcfg`` (the command's hardening flags) must be the
+    run's own but for the amended keys, as any resume's must. Everything is checked before ``out`` changes;
+    then ``config.json`` holds the new settings and a ``history`` entry at the checkpoint's step (what changed),
+    and, where a hardening setting changed (what the kept team is scored by), ``rescore_at_step``: the trainer
+    then forgets the kept team's score on resuming from that step, so the next evaluation's team is kept
+    (:func:`cmba_opt.training.maddpg.train`). Returns the hardening settings the run resumes with."""
+    import json
+
+    out = Path(out)
+    state = out / "checkpoint" / "state.pt"
+    if not state.exists() or not (out / "config.json").exists():
+        raise CmbaError(f"--amend changes a run to resume, and {out} has no checkpoint: drop --amend")
+    saved = json.loads((out / "config.json").read_text())
+    h_fields = {f.name: f for f in dataclasses.fields(HardenConfig)}
+    t_fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    h_old = HardenConfig.from_dict(saved["hardening"])
+    t_old = TrainConfig.from_dict(saved["config"])
+    h_new, t_new = {}, {}
+    for raw, text in amend.items():
+        key = raw.replace("-", "_")
+        if key in AMEND_FIXED:
+            raise CmbaError(f"--amend {raw}: a resumed run keeps its {key} (the checkpoint holds it); start a new run")
+        if key in h_fields:
+            h_new[key] = _amended_value(key, getattr(h_old, key), text)
+        elif key in t_fields:
+            t_new[key] = _amended_value(key, getattr(t_old, key), text)
+        else:
+            keys = sorted(k for k in (*h_fields, *t_fields) if k not in AMEND_FIXED)
+            raise CmbaError(f"--amend {raw}: not a setting of the run; give one of {', '.join(keys)}")
+    h = HardenConfig.from_dict({**dataclasses.asdict(h_old), **h_new})  # checks the new values
+    t = TrainConfig.from_dict({**dataclasses.asdict(t_old), **t_new})
+    given = dataclasses.replace(hcfg, **h_new).to_dict()
+    for key, want in h.to_dict().items():
+        if given.get(key) != want:
+            raise CmbaError(f"{out} was trained with {key}={want!r}, not {given.get(key)!r}: give the run's own flags "
+                            f"(--amend {key}=VALUE changes one)")  # fmt: skip
+    changes = [f"{k} {getattr(h_old, k)!r} -> {v!r}" for k, v in h_new.items() if getattr(h_old, k) != v]
+    changes += [f"{k} {getattr(t_old, k)!r} -> {v!r}" for k, v in t_new.items() if getattr(t_old, k) != v]
+    if not changes:
+        raise CmbaError(f"--amend changes nothing: {out} already runs with {', '.join(f'{k}={v}' for k, v in amend.items())}")
+    step = int(json.loads(torch.load(state, weights_only=True)["info"])["step"])
+    entry: dict[str, Any] = {"at_step": step, "change": "; ".join(changes) + " (--amend)"}
+    if any(getattr(h_old, k) != v for k, v in h_new.items()):
+        entry["rescore_at_step"] = step  # the kept team was scored by other settings
+    saved.update(hardening=h.to_dict(), config=t.to_dict(), history=[*saved.get("history", []), entry])
+    (out / "config.json").write_text(json.dumps(saved, indent=1))
+    return h
+
+
 def harden(task: TaskSpec, team: Team, *, source: str, hcfg: HardenConfig, steps: int, seed: int, out: Path,
            resume: bool = False, config: TrainConfig | None = None, progress: bool = True,
-           time_limit_s: float | None = None, device: str | None = None) -> Path:  # fmt: skip
+           time_limit_s: float | None = None, device: str | None = None,
+           amend: dict[str, str] | None = None) -> Path:  # fmt: skip
     """Fine-tune ``team`` on ``task`` for ``steps`` env steps with ``hcfg``; returns the path (no suffix)
     of the best hardened team (``out/agents``; ``out/team_last`` is the last). ``resume`` continues
-    ``out/checkpoint`` (the trainer refuses a run of other hardening settings or another source team)."""
+    ``out/checkpoint`` (the trainer refuses a run of other hardening settings or another source team);
+    ``amend`` changes settings of the run first (:func:`amend_run`)."""
+    if amend:
+        if not resume:
+            raise CmbaError("--amend changes a run to resume: give --resume")
+        hcfg = amend_run(out, hcfg, amend)
     role = HardenRole(task, hcfg, team, source)
     config = config or default_config()
     widths = {tuple(a.hidden) for a in team.actors}

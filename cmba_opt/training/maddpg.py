@@ -363,7 +363,9 @@ def train(
 
     The best Team (highest noise-free mean return over ``eval_episodes`` evaluation episodes,
     checked every ``eval_every`` steps and at the end) is ``out/agents``; the Team at the last step
-    is ``out/team_last``. ``resume`` continues from ``out/checkpoint`` (the config saved there wins);
+    is ``out/team_last``. ``resume`` continues from ``out/checkpoint`` (the config saved there wins; a
+    ``history`` entry of ``config.json`` with ``rescore_at_step`` equal to the checkpoint's step resets the
+    best Team's score, so the next evaluation's Team is kept);
     ``time_limit_s`` stops after that many seconds of this call, writing a checkpoint first; so does
     creating a file ``out/STOP`` (removed when the run stops). ``role`` (default :class:`TeamRole`)
     says what is trained and how it is scored; its ``best_stem`` / ``last_stem`` replace
@@ -410,6 +412,8 @@ def train(
             csv.DictWriter(f, fieldnames=CURVE_FIELDS).writeheader()
     start_step, episode, wall0 = int(info["step"]), int(info["episode"]), float(info["wall_s"])
     best_eval = float(info["best_eval"])
+    if resuming and any(h.get("rescore_at_step") == start_step for h in saved_cfg.get("history", [])):
+        best_eval = -math.inf  # the run's score changed at this step (``cmba harden --amend``): keep the next team
     recent: deque[float] = deque(info["recent"], maxlen=10)
     algo = "MATD3" if cfg.td3 else "MADDPG"
     sign = role.reward_sign
