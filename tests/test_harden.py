@@ -359,7 +359,13 @@ def test_an_amended_resume_changes_the_runs_settings_records_them_and_rescores_t
                            (["--resume", "--amend", "kappa=abc"], "--amend kappa=abc: not a float"),
                            (["--resume", "--amend", "kappa=-1"], "kappa must be finite and >= 0"),
                            (["--resume", "--amend", "clean_floor=0.5", "--alpha", "3"], "was trained with alpha=2.5"),
+                           (["--resume", "--amend", "clean_floor=0.5", "--eval-victims", "each"],
+                            "was trained with eval_victims='all'"),
+                           (["--resume", "--amend", "clean_floor=0.5", "--agents", "HC"], "was trained from the team 'zoo'"),
                            (["--resume", "--amend", "alpha=2.5"], "--amend changes nothing")]:  # fmt: skip
+        if "HC" in flags:  # the same task's team, saved elsewhere: another source
+            load_agents("zoo", task).save(tmp_path / "hc")
+            flags = [str(tmp_path / "hc") if f == "HC" else f for f in flags]
         assert main([*run, *flags]) == 2
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1, (flags, err)

@@ -504,11 +504,11 @@ def _amended_value(key: str, default: Any, text: str) -> Any:
         raise CmbaError(f"--amend {key}={text}: not a {type(default).__name__}") from None
 
 
-def amend_run(out: Path, hcfg: HardenConfig, amend: dict[str, str]) -> HardenConfig:
+def amend_run(out: Path, hcfg: HardenConfig, amend: dict[str, str], source: str | None = None) -> HardenConfig:
     """Change settings of the run in ``out`` before it resumes (``cmba harden --resume --amend KEY=VALUE``):
     each ``KEY`` a field of :class:`HardenConfig` or of :class:`~cmba_opt.training.maddpg.TrainConfig` other
     than :data:`AMEND_FIXED`, ``VALUE`` its new value. ``hcfg`` (the command's hardening flags) must be the
-    run's own but for the amended keys, as any resume's must. Everything is checked before ``out`` changes;
+    run's own but for the amended keys, and ``source`` (the team's spec) the run's, as any resume's must. Everything is checked before ``out`` changes;
     then ``config.json`` holds the new settings and a ``history`` entry at the checkpoint's step (what changed),
     and, where a hardening setting changed (what the kept team is scored by), ``rescore_at_step``: the trainer
     then forgets the kept team's score on resuming from that step, so the next evaluation's team is kept
@@ -538,11 +538,13 @@ def amend_run(out: Path, hcfg: HardenConfig, amend: dict[str, str]) -> HardenCon
             raise CmbaError(f"--amend {raw}: not a setting of the run; give one of {', '.join(keys)}")
     h = HardenConfig.from_dict({**dataclasses.asdict(h_old), **h_new})  # checks the new values
     t = TrainConfig.from_dict({**dataclasses.asdict(t_old), **t_new})
-    given = dataclasses.replace(hcfg, **h_new).to_dict()
-    for key, want in h.to_dict().items():
-        if given.get(key) != want:
-            raise CmbaError(f"{out} was trained with {key}={want!r}, not {given.get(key)!r}: give the run's own flags "
-                            f"(--amend {key}=VALUE changes one)")  # fmt: skip
+    given, runs = dataclasses.replace(hcfg, **h_new), h
+    for key in h_fields:
+        if getattr(given, key) != getattr(runs, key):
+            raise CmbaError(f"{out} was trained with {key}={getattr(runs, key)!r}, not {getattr(given, key)!r}: give the "
+                            f"run's own flags (--amend {key}=VALUE changes one)")  # fmt: skip
+    if source is not None and saved.get("source_team") != source:
+        raise CmbaError(f"{out} was trained from the team {saved.get('source_team')!r}, not {source!r}: give its --agents")
     changes = [f"{k} {getattr(h_old, k)!r} -> {v!r}" for k, v in h_new.items() if getattr(h_old, k) != v]
     changes += [f"{k} {getattr(t_old, k)!r} -> {v!r}" for k, v in t_new.items() if getattr(t_old, k) != v]
     if not changes:
@@ -567,7 +569,7 @@ def harden(task: TaskSpec, team: Team, *, source: str, hcfg: HardenConfig, steps
     if amend:
         if not resume:
             raise CmbaError("--amend changes a run to resume: give --resume")
-        hcfg = amend_run(out, hcfg, amend)
+        hcfg = amend_run(out, hcfg, amend, source)
     role = HardenRole(task, hcfg, team, source)
     config = config or default_config()
     widths = {tuple(a.hidden) for a in team.actors}
