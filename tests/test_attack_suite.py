@@ -38,6 +38,11 @@ def test_suite_cells():
     assert ant[(0.075, 1)]["margin"] == 0.0 and ant[(0.075, 0)]["margin"] == 30.0 and "zero" not in ant[(0.075, 0)]
     assert {margin(c) for c in by["strongest"] if c["task"] == "HalfCheetah-2x3"} == {0.0}
     assert {c["eps"]: margin(c) for c in by["strongest"] if c["task"] == "HalfCheetah-6x1"} == {0.05: 0.0, 0.1: 0.0, 0.2: 10.0}
+    # above HalfCheetah-6x1's range the clean-critic preset's incumbent is the MAD family's own search
+    hc6 = {c["eps"]: c["attack_options"]["mad"] for c in by["strongest"] if c["task"] == "HalfCheetah-6x1"}
+    assert hc6 == {0.05: "search-32x30", 0.1: "search-32x30", 0.2: "search-32x30"}
+    assert {c["attack_options"]["mad"] for c in by["strongest"] if c["task"] == "Ant-4x2" and c["eps"] == 0.1
+            and c["victims"] == [0]} == {"mad"}  # Ant-4x2 keeps the older search (the other not measured there)
     lin = by["adversarial-policy"]
     assert {(c["task"], tuple(c["victims"])) for c in lin} == {
         (t, (adversary_seat(t),)) for t in LINF_EPS if adversary_seat(t) is not None}

@@ -245,13 +245,18 @@ PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "default": DEFAULT, "defau
 # model's 2-step return with the critic's value beyond it; another candidate replaces MAD's only when
 # it scores lower by the margin (30 on Ant-4x2, where 10 kept a worse choice). On Walker2d-2x3,
 # where cMBA beats MAD, cMBA's answer is a candidate too, under ``default-16x20`` (16 starts and 20 Adam
-# steps: with ``default`` the attack cost more than the default cMBA, the issue's floor).
+# steps: with ``default`` the attack cost more than the default cMBA, the issue's floor). On HalfCheetah-6x1
+# (above its step's range, eps 0.2) MAD's answer is the MAD family's own search (``search-32x30``, 32 starts of
+# 0.5 eps steps) instead of the older ``mad`` (8 starts of 0.2 eps), which the MAD family beat there: its 6 cells
+# moved by -75 return points on average, victim 4 significantly (-333 [-587, -80]; docs/experiments.md, "The
+# clean-critic preset's MAD candidate").
 _STRONGEST: dict[str, Any] = {"terminal": True, "fall_value": 0.0, "margin": 10.0, "horizon": 2, "vertices": 0,
                               "mad_starts": True, "critic_candidate": "critic-2x15", "screen": 2}  # fmt: skip
 STRONGEST: dict[str, dict[str, Any]] = {
     "*": _STRONGEST,
     "Ant-4x2": {**_STRONGEST, "margin": 30.0},
     "Walker2d-2x3": {**_STRONGEST, "target_candidate": "default-16x20"},
+    "HalfCheetah-6x1": {**_STRONGEST, "mad": "search-32x30"},
 }
 
 
